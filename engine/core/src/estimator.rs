@@ -1,0 +1,88 @@
+//! The interface of a per-tool pose estimator, and what it consumes and produces.
+//!
+//! The fusion process owns one estimator per tool. Each tick it feeds the tool's new
+//! measurements in measurement-time order, then asks for the estimate at the tick time.
+//! Every method is allocation-free and callable from the real-time tick.
+
+use nalgebra::{Isometry3, Vector3};
+
+use crate::{MAX_MARKERS, Matrix12};
+
+/// The markers of one tool in one optical frame, in the tracker frame (mm); slot `i` is
+/// marker `i` of the tool's geometry and is meaningful if bit `i` of `visible` is set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OpticalObservation {
+    /// Measurement time.
+    pub t_meas_ns: u64,
+    /// Measured marker positions.
+    pub markers_mm: [Vector3<f64>; MAX_MARKERS],
+    /// Bit `i`: marker `i` was seen.
+    pub visible: u32,
+    /// The device's own pose of the tool, when it reports one.
+    pub device_pose: Option<Isometry3<f64>>,
+}
+
+/// One EM measurement of the coil on a tool, in the EM tracker frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EmObservation {
+    /// Measurement time.
+    pub t_meas_ns: u64,
+    /// Pose of the coil in the EM tracker frame.
+    pub tracker_from_sensor: Isometry3<f64>,
+    /// The device's quality value (RMS fit error, mm).
+    pub error_rms_mm: f64,
+}
+
+/// How an estimate was obtained (maps onto the schema's status bits).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// From an optical frame in which every marker was visible.
+    FullOptical,
+    /// From an optical frame in which only some markers were visible.
+    PartialOptical,
+    /// Markers were hidden and EM data filled in.
+    EmAided,
+    /// No usable measurement: held or predicted from earlier ones.
+    PredictedOnly,
+}
+
+/// An estimator's output for one instant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    /// The instant the pose describes.
+    pub t_pose_ns: u64,
+    /// Measurement time of the newest measurement used.
+    pub t_meas_ns: u64,
+    /// The tool's pose in the tracker frame.
+    pub tracker_from_tool: Isometry3<f64>,
+    /// Linear velocity, tracker frame, mm/s.
+    pub velocity_mm_s: Vector3<f64>,
+    /// Angular velocity, tool (body) frame, rad/s.
+    pub angular_velocity_rad_s: Vector3<f64>,
+    /// Covariance of `[dp, dv, dtheta (body), dw]`.
+    pub covariance: Matrix12,
+    /// How the estimate was obtained.
+    pub source: Source,
+    /// Optical markers used in the newest update.
+    pub markers_used: u32,
+    /// Whether the newest update rejected a measurement as an outlier.
+    pub outlier_rejected: bool,
+    /// Online optical-EM discrepancy (mm, rad), zero when no EM data is fused.
+    pub em_discrepancy: (f64, f64),
+}
+
+/// A per-tool pose estimator. Measurements arrive in measurement-time order; `estimate`
+/// is asked for times at or after every measurement fed so far.
+pub trait PoseEstimator: Send {
+    /// Feeds one optical frame of the tool.
+    fn optical(&mut self, observation: &OpticalObservation);
+
+    /// Feeds one EM frame of the tool's coil.
+    fn em(&mut self, observation: &EmObservation);
+
+    /// The estimate for `t_ns`, or `None` while the tool has never been observed.
+    fn estimate(&mut self, t_ns: u64) -> Option<Estimate>;
+
+    /// Forgets everything (e.g. after the tool's source restarted).
+    fn reset(&mut self);
+}

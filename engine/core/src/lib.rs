@@ -1,0 +1,23 @@
+//! The fusion math of posebus: geometry, rigid fits and pose estimators.
+//!
+//! Pure functions and state machines over `f64` nalgebra types with const sizes: no I/O, no
+//! clock (time is a value in nanoseconds), and no heap allocation in any per-sample step,
+//! so the fusion process can call them from its real-time tick.
+//!
+//! - [`geometry`]: conversions and the closed-form rigid fit of marker sets (Kabsch) with
+//!   its first-order covariance.
+//! - [`estimator`]: the interface every per-tool estimator implements, and the inputs and
+//!   outputs it works on.
+//! - [`closed_form`]: the estimator that fits each optical frame on its own (no filter).
+#![deny(missing_docs)]
+
+pub mod closed_form;
+pub mod estimator;
+pub mod geometry;
+
+/// Maximum number of markers of one tool (equal to the schema's `MAX_MARKERS_PER_TOOL`;
+/// the fusion process checks the two agree at compile time).
+pub const MAX_MARKERS: usize = 8;
+
+/// 12 x 12 matrix over the tangent-space error `[dp, dv, dtheta, dw]`.
+pub type Matrix12 = nalgebra::SMatrix<f64, 12, 12>;

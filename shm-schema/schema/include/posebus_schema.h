@@ -1,0 +1,477 @@
+/* posebus shared-memory schema: sample layouts shared with Rust processes.
+ * Units: millimetres, radians, nanoseconds of CLOCK_MONOTONIC; quaternions (w, x, y, z).
+ * iceoryx2 type names: "posebus.<Type>.v<SCHEMA_VERSION>" (see POSEBUS_TYPE_NAME_* below). */
+
+#ifndef POSEBUS_SCHEMA_H
+#define POSEBUS_SCHEMA_H
+
+/* Generated from the posebus-shm-schema crate by cbindgen. Do not edit: run
+   POSEBUS_UPDATE_HEADER=1 cargo test -p posebus-shm-schema --test c_header */
+
+#include <stdint.h>
+
+// Version of the sample layouts. It is part of every iceoryx2 type name (`...v1`), so
+// processes built against different layouts refuse to share a service.
+#define POSEBUS_SCHEMA_VERSION 1
+
+// Maximum number of tools in one optical frame, and of fused tools in a deployment.
+#define POSEBUS_MAX_TOOLS 8
+
+// Maximum number of markers of one tool (NDI passive tool definitions use 3 to 6).
+#define POSEBUS_MAX_MARKERS_PER_TOOL 8
+
+// Maximum number of stray markers (markers not assigned to a tool) in one optical frame.
+#define POSEBUS_MAX_STRAY_MARKERS 32
+
+// Maximum number of sensors (coils) in one EM frame.
+#define POSEBUS_MAX_EM_SENSORS 8
+
+// Maximum number of input channels the fusion engine reports statistics for.
+#define POSEBUS_MAX_INPUTS 4
+
+// Length of a [`Name`] in bytes (UTF-8, NUL-padded, at most this many bytes).
+#define POSEBUS_NAME_LEN 32
+
+// Length of the free-text detail of a [`Health`] sample in bytes (UTF-8, NUL-padded).
+#define POSEBUS_HEALTH_DETAIL_LEN 96
+
+// Number of buckets of a [`LatencyHistogram`].
+#define POSEBUS_HISTOGRAM_BUCKETS 512
+
+// Largest coordinate magnitude accepted in a sample, in millimetres (100 m). Anything
+// beyond is a corrupt value, not a measurement.
+#define POSEBUS_MAX_COORDINATE_MM 100000.0
+
+// Largest deviation of a quaternion's norm from 1 accepted in a sample.
+#define POSEBUS_UNIT_QUATERNION_TOLERANCE 1e-3
+
+// Dimension of the tangent-space state whose covariance [`FusedPose::covariance`] holds:
+// position (3), velocity (3), rotation vector (3), angular velocity (3).
+#define POSEBUS_STATE_DIM 12
+
+// Number of entries of [`FusedPose::covariance`] (`STATE_DIM * STATE_DIM`; a plain literal
+// so the C header can name it).
+#define POSEBUS_COVARIANCE_LEN 144
+
+// The life-cycle states of a posebus process (the values of [`Health::state`]).
+enum PosebusHealthState
+#if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+ {
+  // Starting up: reading configuration, opening channels.
+  POSEBUS_HEALTH_STATE_STARTING = 0,
+  // Opening its device (serial port, video source) or waiting for its inputs.
+  POSEBUS_HEALTH_STATE_CONNECTING = 1,
+  // Configuring the device (tools, rates).
+  POSEBUS_HEALTH_STATE_CONFIGURING = 2,
+  // Running normally: acquiring and publishing.
+  POSEBUS_HEALTH_STATE_STREAMING = 3,
+  // A fault stopped acquisition; the process will try to recover.
+  POSEBUS_HEALTH_STATE_FAULTED = 4,
+  // Reconnecting after a fault, with back-off.
+  POSEBUS_HEALTH_STATE_RECONNECTING = 5,
+  // Shutting down cleanly.
+  POSEBUS_HEALTH_STATE_STOPPING = 6,
+};
+#ifndef __cplusplus
+#if __STDC_VERSION__ >= 202311L
+typedef enum PosebusHealthState PosebusHealthState;
+#else
+typedef uint32_t PosebusHealthState;
+#endif // __STDC_VERSION__ >= 202311L
+#endif // __cplusplus
+
+// A short UTF-8 name (tool, device, process), NUL-padded to [`NAME_LEN`] bytes.
+//
+// # Example
+// ```
+// use posebus_shm_schema::Name;
+// let name = Name::new("pointer").unwrap();
+// assert_eq!(name.as_str(), Some("pointer"));
+// assert!(Name::new("a name that is far too long to fit in 32 bytes").is_err());
+// ```
+typedef struct PosebusName {
+  // The UTF-8 bytes, followed by NUL bytes up to the end.
+  uint8_t bytes[POSEBUS_NAME_LEN];
+} PosebusName;
+
+// A rigid transform: a position in millimetres and a unit quaternion `(w, x, y, z)`.
+//
+// As a field named `a_from_b` it maps coordinates of frame `b` into frame `a`:
+// `p_a = R(q) * p_b + position_mm`.
+typedef struct PosebusPose {
+  // Translation in millimetres.
+  double position_mm[3];
+  // Unit quaternion `(w, x, y, z)`.
+  double orientation_wxyz[4];
+} PosebusPose;
+
+// The time stamps and counters every stream sample carries (see "Time" in DESIGN.md).
+//
+// All times are nanoseconds of the host's `CLOCK_MONOTONIC`.
+typedef struct PosebusStamp {
+  // Per-channel sequence number: 0 for the first sample a publisher sends, +1 for each
+  // next one. A gap means samples were lost; a smaller number means the publisher restarted.
+  uint64_t seq;
+  // Best estimate of when the physical measurement happened (device frame counter through
+  // a jitter filter, minus the device latency found by temporal calibration).
+  uint64_t t_meas_ns;
+  // When the driver read the bytes of this sample from the device.
+  uint64_t t_arrival_ns;
+  // When the sample was handed to shared memory.
+  uint64_t t_publish_ns;
+  // The device's own frame counter, unwrapped to 64 bits (0 if the device has none).
+  uint64_t device_frame;
+} PosebusStamp;
+
+// One tool as seen by an optical tracker in one frame.
+//
+// Marker `i` is marker `i` of the tool's geometry (its definition file), so a consumer can
+// pair measured and model points without a search.
+typedef struct PosebusOpticalTool {
+  // The device's pose of the tool (valid if `flags` has [`tool_flags::TRANSFORM_VALID`]).
+  struct PosebusPose tracker_from_tool;
+  // The device's fit residual for that pose, in millimetres.
+  double rms_error_mm;
+  // Measured marker positions in the tracker frame, in millimetres; slot `i` is meaningful
+  // only if bit `i` of `marker_visible` is set.
+  double markers_mm[POSEBUS_MAX_MARKERS_PER_TOOL][3];
+  // The tool's name (as in the deployment file).
+  struct PosebusName name;
+  // The device's port handle for the tool (0 if none).
+  uint32_t port_handle;
+  // The device's raw port status bits (NDI), 0 if none.
+  uint32_t port_status;
+  // [`tool_flags`] bits.
+  uint32_t flags;
+  // Number of markers of the tool's geometry that this sample reports (slots in use).
+  uint32_t marker_count;
+  // Bit `i` set: marker `i` was seen and `markers_mm[i]` holds its position.
+  uint32_t marker_visible;
+  // Bit `i` set: marker `i` is outside the characterized measurement volume.
+  uint32_t marker_out_of_volume;
+} PosebusOpticalTool;
+
+// One frame of an optical tracker (service `posebus/<device>/frames`).
+//
+// # Example
+// ```
+// use posebus_shm_schema::{Name, OpticalFrame, OpticalTool};
+// let mut frame = OpticalFrame::EMPTY;
+// let mut tool = OpticalTool::EMPTY;
+// tool.name = Name::new("pointer").unwrap();
+// tool.marker_count = 3;
+// tool.marker_visible = 0b101; // markers 0 and 2 seen
+// frame.tools[0] = tool;
+// frame.tool_count = 1;
+// assert_eq!(frame.tools().len(), 1);
+// assert_eq!(frame.tools()[0].visible_count(), 2);
+// ```
+typedef struct PosebusOpticalFrame {
+  // Time stamps and counters.
+  struct PosebusStamp stamp;
+  // The tools; the first `tool_count` slots are in use.
+  struct PosebusOpticalTool tools[POSEBUS_MAX_TOOLS];
+  // Markers not assigned to any tool, tracker frame, millimetres; the first
+  // `stray_count` slots are in use.
+  double stray_markers_mm[POSEBUS_MAX_STRAY_MARKERS][3];
+  // The device's name (as in the deployment file).
+  struct PosebusName device;
+  // Number of tool slots in use.
+  uint32_t tool_count;
+  // Number of stray marker slots in use.
+  uint32_t stray_count;
+  // The device's raw system status bits (NDI), 0 if none.
+  uint32_t system_status;
+  // Reserved, zero.
+  uint32_t reserved;
+} PosebusOpticalFrame;
+
+// One EM sensor (coil) in one frame.
+typedef struct PosebusEmSensor {
+  // Pose of the coil in the EM tracker (field generator) frame, if `flags` has
+  // [`em_flags::POSE_VALID`].
+  struct PosebusPose tracker_from_sensor;
+  // The device's quality value: RMS error of the pose fit in millimetres (NDI Aurora
+  // reports it as "error"); larger means less trustworthy.
+  double error_rms_mm;
+  // The sensor's name (as in the deployment file).
+  struct PosebusName name;
+  // The device's port handle (0 if none).
+  uint32_t port_handle;
+  // The device's raw port status bits (NDI), 0 if none.
+  uint32_t port_status;
+  // [`em_flags`] bits.
+  uint32_t flags;
+  // Reserved, zero.
+  uint32_t reserved;
+} PosebusEmSensor;
+
+// One frame of an EM tracker (service `posebus/<device>/frames`).
+//
+// # Example
+// ```
+// use posebus_shm_schema::{EmFrame, EmSensor, Name, em_flags};
+// let mut frame = EmFrame::EMPTY;
+// frame.sensors[0] = EmSensor { name: Name::new("coil").unwrap(), flags: em_flags::POSE_VALID, ..EmSensor::EMPTY };
+// frame.sensor_count = 1;
+// assert_eq!(frame.sensors().len(), 1);
+// ```
+typedef struct PosebusEmFrame {
+  // Time stamps and counters.
+  struct PosebusStamp stamp;
+  // The sensors; the first `sensor_count` slots are in use.
+  struct PosebusEmSensor sensors[POSEBUS_MAX_EM_SENSORS];
+  // The device's name (as in the deployment file).
+  struct PosebusName device;
+  // Number of sensor slots in use.
+  uint32_t sensor_count;
+  // The device's raw system status bits (NDI), 0 if none.
+  uint32_t system_status;
+} PosebusEmFrame;
+
+// The fused pose of one tool at one tick of the fusion loop.
+//
+// # Example
+// ```
+// use posebus_shm_schema::{FusedPose, status};
+// let mut pose = FusedPose::EMPTY;
+// pose.status = status::FULL_OPTICAL;
+// pose.valid = 1;
+// pose.t_meas_ns = 1_000_000_000;
+// pose.valid_for_ns = 50_000_000; // K = 50 ms
+// assert!(pose.is_valid_at(1_020_000_000));
+// assert!(!pose.is_valid_at(1_060_000_000)); // older than K now: not usable
+// ```
+typedef struct PosebusFusedPose {
+  // Sequence number of this tool's output: +1 per tick, no gaps while the engine runs.
+  uint64_t seq;
+  // The time the pose describes (the tick time once the estimate is predicted to it, or
+  // the measurement time for an estimator that does not predict).
+  uint64_t t_pose_ns;
+  // The scheduled deadline of the tick that produced this pose (strictly increasing).
+  uint64_t t_tick_ns;
+  // When the pose was handed to shared memory.
+  uint64_t t_publish_ns;
+  // Measurement time of the newest measurement used (0 if none).
+  uint64_t t_meas_ns;
+  // Arrival time of that measurement at its driver (0 if none).
+  uint64_t t_arrival_ns;
+  // Device frame counter of that measurement (0 if none).
+  uint64_t device_frame;
+  // `t_tick_ns - t_meas_ns` when the pose was produced (0 if no measurement).
+  uint64_t measurement_age_ns;
+  // The validity bound K: the pose is valid while its newest measurement is younger.
+  uint64_t valid_for_ns;
+  // The tool's pose in the tracker frame.
+  struct PosebusPose tracker_from_tool;
+  // Linear velocity of the tool origin in the tracker frame, mm/s.
+  double velocity_mm_s[3];
+  // Angular velocity in the tool (body) frame, rad/s.
+  double angular_velocity_rad_s[3];
+  // Covariance of the tangent-space error `[dp (mm), dv (mm/s), dtheta (rad, body
+  // frame), dw (rad/s)]`, 12 x 12 row-major.
+  double covariance[POSEBUS_COVARIANCE_LEN];
+  // Magnitude of the online optical-EM discrepancy (translation, mm): a live EM
+  // distortion indicator; 0 when no EM data is fused.
+  double em_discrepancy_mm;
+  // Magnitude of the online optical-EM discrepancy (rotation, rad); 0 when no EM data.
+  double em_discrepancy_rad;
+  // The tool's name (as in the deployment file).
+  struct PosebusName tool;
+  // [`status`] bits.
+  uint32_t status;
+  // Number of optical markers used in the newest update.
+  uint32_t markers_used;
+  // Number of markers of the tool's geometry.
+  uint32_t markers_total;
+  // 1 if the pose was valid when published (initialized and its newest measurement
+  // younger than `valid_for_ns` at the tick), else 0.
+  uint32_t valid;
+} PosebusFusedPose;
+
+// Counts of durations in log-linear buckets (see the module documentation).
+typedef struct PosebusLatencyHistogram {
+  // Number of recorded values per bucket.
+  uint64_t counts[POSEBUS_HISTOGRAM_BUCKETS];
+} PosebusLatencyHistogram;
+
+// Counters of one input channel of the engine.
+typedef struct PosebusInputStats {
+  // Samples received and accepted.
+  uint64_t received;
+  // Samples rejected by validation (NaN, out of range, bad counts...).
+  uint64_t rejected;
+  // Samples missing according to the sequence numbers (lost in transit).
+  uint64_t lost;
+  // Times the publisher's sequence restarted (a driver restart).
+  uint64_t restarts;
+  // Samples dropped because their measurement time was older than what was already fused.
+  uint64_t out_of_order;
+  // Measurement time of the newest accepted sample (0 if none).
+  uint64_t last_t_meas_ns;
+  // Number of publishers connected to the channel when the statistics were taken.
+  uint32_t publishers;
+  // Reserved, zero.
+  uint32_t reserved;
+  // The channel's service name, truncated to fit (e.g. `posebus/optical/frames`).
+  struct PosebusName service;
+} PosebusInputStats;
+
+// Statistics of the fusion loop, published a few times per second.
+//
+// Deadline bookkeeping: every period either runs one tick or is counted in
+// `skipped_periods` (when the loop woke up after the next deadline had already passed, it
+// runs the newest due tick only; it never emits two outputs for one stamp). So
+// `ticks + skipped_periods` is the number of periods since the loop started.
+typedef struct PosebusEngineStats {
+  // Sequence number of this statistics sample.
+  uint64_t seq;
+  // When the statistics were published.
+  uint64_t t_publish_ns;
+  // The first deadline of the loop.
+  uint64_t t_start_ns;
+  // The loop period.
+  uint64_t period_ns;
+  // Ticks executed.
+  uint64_t ticks;
+  // Periods skipped because the loop woke up too late to run them in time.
+  uint64_t skipped_periods;
+  // Ticks whose work ended after the next deadline.
+  uint64_t overruns;
+  // Wake-up lateness of the newest tick (wake-up time minus deadline).
+  uint64_t lateness_last_ns;
+  // Largest wake-up lateness since start.
+  uint64_t lateness_max_ns;
+  // Work time of the newest tick (drain, fuse, publish).
+  uint64_t compute_last_ns;
+  // Largest work time since start.
+  uint64_t compute_max_ns;
+  // Poses published (all tools).
+  uint64_t poses_published;
+  // Wake-up lateness of every tick since start.
+  struct PosebusLatencyHistogram lateness;
+  // Work time of every tick since start.
+  struct PosebusLatencyHistogram compute;
+  // Per-input counters; the first `input_count` are in use.
+  struct PosebusInputStats inputs[POSEBUS_MAX_INPUTS];
+  // Number of input slots in use.
+  uint32_t input_count;
+  // Number of tools fused.
+  uint32_t tool_count;
+  // [`rt_flags`] bits.
+  uint32_t rt_flags;
+  // CPU the loop is pinned to (-1 if not pinned).
+  int32_t cpu;
+  // `SCHED_FIFO` priority (0 if not real-time).
+  int32_t priority;
+  // Reserved, zero.
+  uint32_t reserved;
+} PosebusEngineStats;
+
+// One health report of a process.
+//
+// # Example
+// ```
+// use posebus_shm_schema::{Health, HealthState};
+// let mut health = Health::EMPTY;
+// health.set_state(HealthState::Streaming);
+// health.set_detail("3 tools, 60 Hz");
+// assert_eq!(health.state(), Some(HealthState::Streaming));
+// assert_eq!(health.detail(), "3 tools, 60 Hz");
+// ```
+typedef struct PosebusHealth {
+  // Sequence number of this report.
+  uint64_t seq;
+  // When the report was published.
+  uint64_t t_publish_ns;
+  // When the process started.
+  uint64_t t_start_ns;
+  // Samples the process has published (its main output).
+  uint64_t published;
+  // Input samples or device replies it rejected (validation, CRC, garbage).
+  uint64_t rejected;
+  // Errors it recovered from.
+  uint64_t errors;
+  // Reconnections to its device or inputs.
+  uint64_t reconnects;
+  // The process name (e.g. `fusion`, `sim`, `ndi-optical`).
+  struct PosebusName process;
+  // Free text: the newest notable event (UTF-8, NUL-padded).
+  uint8_t detail[POSEBUS_HEALTH_DETAIL_LEN];
+  // Operating-system process id.
+  uint32_t pid;
+  // A [`HealthState`] value.
+  uint32_t state;
+} PosebusHealth;
+
+// The true state of one simulated tool at one instant.
+typedef struct PosebusTruthTool {
+  // True pose of the tool in the optical tracker frame.
+  struct PosebusPose tracker_from_tool;
+  // True linear velocity of the tool origin, tracker frame, mm/s.
+  double velocity_mm_s[3];
+  // True angular velocity, tool (body) frame, rad/s.
+  double angular_velocity_rad_s[3];
+  // The tool's name.
+  struct PosebusName name;
+  // Bit `i` set: the occlusion schedule hides marker `i` at this instant.
+  uint32_t hidden_markers;
+  // Reserved, zero.
+  uint32_t reserved;
+} PosebusTruthTool;
+
+// The true state of every simulated tool at `stamp.t_meas_ns`.
+typedef struct PosebusTruthFrame {
+  // Time stamps; `t_meas_ns` is the instant described, `device_frame` the simulator step.
+  struct PosebusStamp stamp;
+  // The tools; the first `tool_count` slots are in use.
+  struct PosebusTruthTool tools[POSEBUS_MAX_TOOLS];
+  // Number of tool slots in use.
+  uint32_t tool_count;
+  // Reserved, zero.
+  uint32_t reserved;
+} PosebusTruthFrame;
+
+/* Flag bits (the Rust modules tool_flags, em_flags, status, rt_flags). */
+#define POSEBUS_TOOL_FLAG_TRANSFORM_VALID 0x1u
+#define POSEBUS_TOOL_FLAG_MISSING 0x2u
+#define POSEBUS_TOOL_FLAG_DISABLED 0x4u
+#define POSEBUS_TOOL_FLAG_OUT_OF_VOLUME 0x8u
+#define POSEBUS_TOOL_FLAG_PARTIALLY_OUT_OF_VOLUME 0x10u
+#define POSEBUS_EM_FLAG_POSE_VALID 0x1u
+#define POSEBUS_EM_FLAG_MISSING 0x2u
+#define POSEBUS_EM_FLAG_DISABLED 0x4u
+#define POSEBUS_EM_FLAG_OUT_OF_VOLUME 0x8u
+#define POSEBUS_EM_FLAG_PARTIALLY_OUT_OF_VOLUME 0x10u
+#define POSEBUS_STATUS_FULL_OPTICAL 0x1u
+#define POSEBUS_STATUS_PARTIAL_OPTICAL 0x2u
+#define POSEBUS_STATUS_EM_AIDED 0x4u
+#define POSEBUS_STATUS_IMU_AIDED 0x8u
+#define POSEBUS_STATUS_PREDICTED_ONLY 0x10u
+#define POSEBUS_STATUS_NOT_INITIALIZED 0x20u
+#define POSEBUS_STATUS_STALE 0x40u
+#define POSEBUS_STATUS_OUTLIER_REJECTED 0x80u
+#define POSEBUS_RT_FLAG_PINNED 0x1u
+#define POSEBUS_RT_FLAG_FIFO 0x2u
+#define POSEBUS_RT_FLAG_MEMORY_LOCKED 0x4u
+#define POSEBUS_RT_FLAG_INPUT_DRIVEN 0x8u
+
+/* iceoryx2 type names of the samples and their parts. */
+#define POSEBUS_TYPE_NAME_NAME "posebus.Name.v1"
+#define POSEBUS_TYPE_NAME_POSE "posebus.Pose.v1"
+#define POSEBUS_TYPE_NAME_STAMP "posebus.Stamp.v1"
+#define POSEBUS_TYPE_NAME_OPTICAL_TOOL "posebus.OpticalTool.v1"
+#define POSEBUS_TYPE_NAME_OPTICAL_FRAME "posebus.OpticalFrame.v1"
+#define POSEBUS_TYPE_NAME_EM_SENSOR "posebus.EmSensor.v1"
+#define POSEBUS_TYPE_NAME_EM_FRAME "posebus.EmFrame.v1"
+#define POSEBUS_TYPE_NAME_FUSED_POSE "posebus.FusedPose.v1"
+#define POSEBUS_TYPE_NAME_LATENCY_HISTOGRAM "posebus.LatencyHistogram.v1"
+#define POSEBUS_TYPE_NAME_INPUT_STATS "posebus.InputStats.v1"
+#define POSEBUS_TYPE_NAME_ENGINE_STATS "posebus.EngineStats.v1"
+#define POSEBUS_TYPE_NAME_HEALTH "posebus.Health.v1"
+#define POSEBUS_TYPE_NAME_TRUTH_TOOL "posebus.TruthTool.v1"
+#define POSEBUS_TYPE_NAME_TRUTH_FRAME "posebus.TruthFrame.v1"
+
+#endif  /* POSEBUS_SCHEMA_H */

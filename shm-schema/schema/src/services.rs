@@ -1,0 +1,237 @@
+//! Service names and the quality of service each service is opened with.
+//!
+//! Both sides of a channel must agree on its settings, so the settings are part of the
+//! contract: every process opens a service through [`Topic::QOS`] of its payload type, and
+//! no process can open a channel differently.
+//!
+//! Every pub-sub service is paired with an event service of the same name: the publisher
+//! notifies it after each send so consumers can sleep until data arrives.
+//!
+//! ```
+//! use posebus_shm_schema::services::{self, Topic};
+//! use posebus_shm_schema::FusedPose;
+//! assert_eq!(services::fused("pointer"), "posebus/fused/pointer");
+//! assert_eq!(FusedPose::QOS.max_publishers, 1);
+//! ```
+
+use core::fmt::Debug;
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::{EmFrame, EngineStats, FusedPose, Health, InvalidSample, OpticalFrame, TruthFrame};
+
+/// Every posebus service name starts with this.
+pub const PREFIX: &str = "posebus/";
+/// Engine statistics.
+pub const ENGINE_STATS: &str = "posebus/engine/stats";
+/// The simulator's ground truth.
+pub const SIM_TRUTH: &str = "posebus/sim/truth";
+
+/// The frames of a tracking device named `device` in the deployment (optical or EM).
+pub fn device_frames(device: &str) -> String {
+    format!("{PREFIX}{device}/frames")
+}
+
+/// The fused poses of the tool named `tool`.
+pub fn fused(tool: &str) -> String {
+    format!("{PREFIX}fused/{tool}")
+}
+
+/// The health reports of the process named `process`.
+pub fn health(process: &str) -> String {
+    format!("{PREFIX}health/{process}")
+}
+
+/// Settings of a publish-subscribe service. When creating, these are the values; when
+/// opening, iceoryx2 treats them as the minimum the existing service must offer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PubSubQos {
+    /// Publishers allowed at once: 1, so a second writer is refused.
+    pub max_publishers: usize,
+    /// Subscribers allowed at once.
+    pub max_subscribers: usize,
+    /// Processes (nodes) allowed to open the service at once.
+    pub max_nodes: usize,
+    /// The largest queue a subscriber may ask for.
+    pub subscriber_max_buffer_size: usize,
+    /// Samples a late-joining subscriber receives from the past.
+    pub history_size: usize,
+    /// Samples a subscriber may hold at once.
+    pub subscriber_max_borrowed_samples: usize,
+    /// A full subscriber queue drops its oldest sample instead of blocking the publisher
+    /// (always true: a slow consumer never stalls a producer; it sees the gap in `seq`).
+    pub safe_overflow: bool,
+}
+
+/// Settings of the event service paired with each pub-sub service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EventQos {
+    /// Notifiers allowed at once (the publisher's).
+    pub max_notifiers: usize,
+    /// Listeners allowed at once.
+    pub max_listeners: usize,
+    /// Processes allowed to open the service at once.
+    pub max_nodes: usize,
+}
+
+/// The event settings of every posebus service.
+pub const EVENT_QOS: EventQos = EventQos {
+    max_notifiers: 1,
+    max_listeners: 16,
+    max_nodes: 24,
+};
+
+const STREAM_QOS: PubSubQos = PubSubQos {
+    max_publishers: 1,
+    max_subscribers: 12,
+    max_nodes: 24,
+    subscriber_max_buffer_size: 128,
+    history_size: 1,
+    subscriber_max_borrowed_samples: 4,
+    safe_overflow: true,
+};
+
+/// A payload type with its service settings: the link between a layout and a channel.
+pub trait Topic: ZeroCopySend + Copy + Debug + Send + 'static {
+    /// The settings every process opens this payload's services with.
+    const QOS: PubSubQos;
+
+    /// Checks the sample before use (see [`InvalidSample`]).
+    ///
+    /// # Errors
+    /// The first violation found.
+    fn validate(&self) -> Result<(), InvalidSample>;
+
+    /// The per-channel sequence number.
+    fn seq(&self) -> u64;
+
+    /// Measurement time of the sample, 0 if it is not a measurement.
+    fn t_meas_ns(&self) -> u64;
+
+    /// Called by the publisher right before sending: sets the sequence number and the
+    /// publish time.
+    fn set_published(&mut self, seq: u64, t_publish_ns: u64);
+}
+
+impl Topic for OpticalFrame {
+    /// 2 s of buffer at 60 Hz for recorders and monitors.
+    const QOS: PubSubQos = STREAM_QOS;
+    fn validate(&self) -> Result<(), InvalidSample> {
+        OpticalFrame::validate(self)
+    }
+    fn seq(&self) -> u64 {
+        self.stamp.seq
+    }
+    fn t_meas_ns(&self) -> u64 {
+        self.stamp.t_meas_ns
+    }
+    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
+        self.stamp.seq = seq;
+        self.stamp.t_publish_ns = t_publish_ns;
+    }
+}
+
+impl Topic for EmFrame {
+    const QOS: PubSubQos = STREAM_QOS;
+    fn validate(&self) -> Result<(), InvalidSample> {
+        EmFrame::validate(self)
+    }
+    fn seq(&self) -> u64 {
+        self.stamp.seq
+    }
+    fn t_meas_ns(&self) -> u64 {
+        self.stamp.t_meas_ns
+    }
+    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
+        self.stamp.seq = seq;
+        self.stamp.t_publish_ns = t_publish_ns;
+    }
+}
+
+impl Topic for FusedPose {
+    /// Half a second of buffer at 1 kHz; latest-value readers ask for a queue of 1.
+    const QOS: PubSubQos = PubSubQos {
+        subscriber_max_buffer_size: 512,
+        ..STREAM_QOS
+    };
+    fn validate(&self) -> Result<(), InvalidSample> {
+        FusedPose::validate(self)
+    }
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn t_meas_ns(&self) -> u64 {
+        self.t_meas_ns
+    }
+    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
+        self.seq = seq;
+        self.t_publish_ns = t_publish_ns;
+    }
+}
+
+impl Topic for TruthFrame {
+    /// A second of buffer at the simulator's 1 kHz truth rate.
+    const QOS: PubSubQos = PubSubQos {
+        max_subscribers: 4,
+        subscriber_max_buffer_size: 1024,
+        ..STREAM_QOS
+    };
+    fn validate(&self) -> Result<(), InvalidSample> {
+        TruthFrame::validate(self)
+    }
+    fn seq(&self) -> u64 {
+        self.stamp.seq
+    }
+    fn t_meas_ns(&self) -> u64 {
+        self.stamp.t_meas_ns
+    }
+    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
+        self.stamp.seq = seq;
+        self.stamp.t_publish_ns = t_publish_ns;
+    }
+}
+
+impl Topic for EngineStats {
+    const QOS: PubSubQos = PubSubQos {
+        subscriber_max_buffer_size: 16,
+        ..STREAM_QOS
+    };
+    fn validate(&self) -> Result<(), InvalidSample> {
+        if self.input_count as usize > crate::MAX_INPUTS {
+            return Err(InvalidSample::CountTooLarge {
+                field: "input_count",
+            });
+        }
+        Ok(())
+    }
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn t_meas_ns(&self) -> u64 {
+        0
+    }
+    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
+        self.seq = seq;
+        self.t_publish_ns = t_publish_ns;
+    }
+}
+
+impl Topic for Health {
+    const QOS: PubSubQos = PubSubQos {
+        subscriber_max_buffer_size: 16,
+        ..STREAM_QOS
+    };
+    fn validate(&self) -> Result<(), InvalidSample> {
+        Health::validate(self)
+    }
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn t_meas_ns(&self) -> u64 {
+        0
+    }
+    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
+        self.seq = seq;
+        self.t_publish_ns = t_publish_ns;
+    }
+}

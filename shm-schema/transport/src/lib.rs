@@ -1,0 +1,416 @@
+//! The one transport layer of posebus: opens every iceoryx2 service with the QoS of the
+//! schema ([`Topic::QOS`]), so no process can open a channel differently.
+//!
+//! - [`create_node`] makes a node in the deployment's namespace (the `POSEBUS_IPC_PREFIX`
+//!   environment variable; tests set a unique one so parallel runs never collide) and cleans
+//!   up the resources of processes that died (`kill -9`) before it.
+//! - [`Publisher`] sends samples zero-copy, numbers them (`seq`), stamps the publish time
+//!   and wakes listeners through the paired event service.
+//! - [`Subscriber`] receives, validates (counting rejections instead of passing bad values
+//!   on), and tracks sequence gaps and publisher restarts.
+//!
+//! Setup (`open`) allocates and may fail with a descriptive error; `publish` and `receive`
+//! do not allocate and are callable from a real-time tick.
+//!
+//! ```
+//! use posebus_shm_schema::{FusedPose, Name};
+//! use posebus_transport::{Publisher, Subscriber, create_node_with_prefix};
+//!
+//! let node = create_node_with_prefix("doc", "posebus_doc_transport_").unwrap();
+//! let mut publisher = Publisher::<FusedPose>::open(&node, "posebus/fused/doc").unwrap();
+//! let mut subscriber = Subscriber::<FusedPose>::open(&node, "posebus/fused/doc", 8).unwrap();
+//!
+//! let mut pose = FusedPose::EMPTY;
+//! pose.tool = Name::new("doc").unwrap();
+//! publisher.publish(&mut pose).unwrap();
+//! let sample = subscriber.receive().unwrap().expect("one sample");
+//! assert_eq!(sample.seq, 0);
+//! assert_eq!(subscriber.counters().received, 1);
+//! ```
+#![deny(missing_docs)]
+
+use core::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use posebus_rt::clock;
+use posebus_shm_schema::InvalidSample;
+use posebus_shm_schema::services::{EVENT_QOS, Topic};
+
+pub use iceoryx2;
+
+/// The environment variable that selects the iceoryx2 namespace (resource prefix) of a
+/// deployment. Unset: iceoryx2's default, shared with its own tools.
+pub const PREFIX_ENV: &str = "POSEBUS_IPC_PREFIX";
+
+/// A posebus node: one per process.
+pub type Node = iceoryx2::node::Node<ipc::Service>;
+
+/// A received sample: borrowed from shared memory, dereferences to the payload.
+pub type Received<T> = Sample<ipc::Service, T, ()>;
+
+/// Errors while opening a node or a channel. Setup-time only: they carry the names
+/// needed to act on them.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    /// The namespace prefix or a name is not usable by iceoryx2.
+    #[error("invalid name {name:?}: {reason}")]
+    InvalidName {
+        /// The offending name.
+        name: String,
+        /// Why iceoryx2 refused it.
+        reason: String,
+    },
+    /// The node could not be created.
+    #[error("cannot create the iceoryx2 node {name:?}: {reason}")]
+    Node {
+        /// The node name.
+        name: String,
+        /// iceoryx2's error.
+        reason: String,
+    },
+    /// The service could not be opened or created.
+    #[error("cannot open channel {service}: {reason}")]
+    Service {
+        /// The service name.
+        service: String,
+        /// iceoryx2's error, with a hint where one helps.
+        reason: String,
+    },
+    /// A port (publisher, subscriber, notifier, listener) could not be created.
+    #[error("cannot create a {port} on {service}: {reason}")]
+    Port {
+        /// Which kind of port.
+        port: &'static str,
+        /// The service name.
+        service: String,
+        /// iceoryx2's error, with a hint where one helps.
+        reason: String,
+    },
+}
+
+/// The iceoryx2 configuration of this deployment: iceoryx2's defaults, with the resource
+/// prefix taken from [`PREFIX_ENV`] when set.
+///
+/// # Errors
+/// [`TransportError::InvalidName`] if the prefix is not a valid file name.
+pub fn ipc_config() -> Result<Config, TransportError> {
+    match std::env::var(PREFIX_ENV) {
+        Ok(prefix) if !prefix.is_empty() => config_with_prefix(&prefix),
+        _ => Ok(Config::default()),
+    }
+}
+
+fn config_with_prefix(prefix: &str) -> Result<Config, TransportError> {
+    let mut config = Config::default();
+    config.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(|e| TransportError::InvalidName {
+            name: prefix.to_string(),
+            reason: format!("{e:?}"),
+        })?;
+    Ok(config)
+}
+
+/// Creates this process's node in the deployment's namespace (see [`ipc_config`]).
+/// Creating a node removes the resources of nodes whose process died.
+///
+/// # Errors
+/// [`TransportError`] if the name or prefix is invalid or iceoryx2 refuses the node.
+pub fn create_node(name: &str) -> Result<Node, TransportError> {
+    build_node(name, &ipc_config()?)
+}
+
+/// Like [`create_node`] with an explicit namespace prefix (tests, embedded use).
+///
+/// # Errors
+/// [`TransportError`] if the name or prefix is invalid or iceoryx2 refuses the node.
+pub fn create_node_with_prefix(name: &str, prefix: &str) -> Result<Node, TransportError> {
+    build_node(name, &config_with_prefix(prefix)?)
+}
+
+fn build_node(name: &str, config: &Config) -> Result<Node, TransportError> {
+    let node_name = NodeName::new(name).map_err(|e| TransportError::InvalidName {
+        name: name.to_string(),
+        reason: format!("{e:?}"),
+    })?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(config)
+        // Processes handle SIGINT/SIGTERM themselves (posebus_rt::Shutdown).
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| TransportError::Node {
+            name: name.to_string(),
+            reason: format!("{e:?}"),
+        })
+}
+
+fn service_name(name: &str) -> Result<ServiceName, TransportError> {
+    ServiceName::new(name).map_err(|e| TransportError::InvalidName {
+        name: name.to_string(),
+        reason: format!("{e:?}"),
+    })
+}
+
+/// Opens (or creates) the pub-sub service `name` for payload `T` with `T::QOS`.
+///
+/// # Errors
+/// [`TransportError::Service`], e.g. when another process opened it with another layout
+/// (a different schema version).
+pub fn open_service<T: Topic>(
+    node: &Node,
+    name: &str,
+) -> Result<PubSubFactory<ipc::Service, T, ()>, TransportError> {
+    let qos = T::QOS;
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<T>()
+        .max_publishers(qos.max_publishers)
+        .max_subscribers(qos.max_subscribers)
+        .max_nodes(qos.max_nodes)
+        .subscriber_max_buffer_size(qos.subscriber_max_buffer_size)
+        .history_size(qos.history_size)
+        .subscriber_max_borrowed_samples(qos.subscriber_max_borrowed_samples)
+        .enable_safe_overflow(qos.safe_overflow)
+        .open_or_create()
+        .map_err(|e| {
+            let hint = match e {
+                iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError::IncompatibleTypes,
+                ) => " (another process uses a different sample layout: rebuild every process from one schema version)",
+                _ => "",
+            };
+            TransportError::Service { service: name.to_string(), reason: format!("{e:?}{hint}") }
+        })
+}
+
+fn open_event(
+    node: &Node,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, TransportError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(EVENT_QOS.max_notifiers)
+        .max_listeners(EVENT_QOS.max_listeners)
+        .max_nodes(EVENT_QOS.max_nodes)
+        .open_or_create()
+        .map_err(|e| TransportError::Service {
+            service: format!("{name} (event)"),
+            reason: format!("{e:?}"),
+        })
+}
+
+/// Why a sample could not be published. `Copy` and string-free: counted on a hot path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum PublishError {
+    /// No shared-memory sample could be loaned.
+    #[error("cannot loan a sample: {0:?}")]
+    Loan(iceoryx2::port::LoanError),
+    /// The sample could not be delivered.
+    #[error("cannot send a sample: {0:?}")]
+    Send(iceoryx2::port::SendError),
+}
+
+/// The one publisher of a channel: sends zero-copy, numbers the samples, stamps the publish
+/// time and wakes the channel's listeners.
+pub struct Publisher<T: Topic> {
+    service: PubSubFactory<ipc::Service, T, ()>,
+    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    next_seq: u64,
+}
+
+impl<T: Topic> Publisher<T> {
+    /// Opens channel `name` as its publisher. Only one publisher per channel is allowed.
+    ///
+    /// # Errors
+    /// [`TransportError`]; in particular a [`TransportError::Port`] when another process
+    /// already publishes on the channel.
+    pub fn open(node: &Node, name: &str) -> Result<Self, TransportError> {
+        let service = open_service::<T>(node, name)?;
+        let publisher = service.publisher_builder().create().map_err(|e| TransportError::Port {
+            port: "publisher",
+            service: name.to_string(),
+            reason: match e {
+                iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
+                    "another process already publishes on this channel (one publisher per channel)".to_string()
+                }
+                e => format!("{e:?}"),
+            },
+        })?;
+        let notifier = open_event(node, name)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| TransportError::Port {
+                port: "notifier",
+                service: name.to_string(),
+                reason: format!("{e:?}"),
+            })?;
+        Ok(Self {
+            service,
+            publisher,
+            notifier,
+            next_seq: 0,
+        })
+    }
+
+    /// Sets `sample`'s sequence number and publish time, copies it into a loaned
+    /// shared-memory sample, sends it and wakes the listeners. Returns the sequence number.
+    /// Allocation-free.
+    ///
+    /// # Errors
+    /// [`PublishError`]; the sequence number is consumed anyway, so subscribers see the loss.
+    pub fn publish(&mut self, sample: &mut T) -> Result<u64, PublishError> {
+        let seq = self.next_seq;
+        self.next_seq += 1;
+        let slot = self.publisher.loan_uninit().map_err(PublishError::Loan)?;
+        sample.set_published(seq, clock::now_ns());
+        slot.write_payload(*sample)
+            .send()
+            .map_err(PublishError::Send)?;
+        // Nobody listening is not an error; a failed wake-up only delays a sleeping reader
+        // until its timeout, it loses no data.
+        let _ = self.notifier.notify();
+        Ok(seq)
+    }
+
+    /// Sequence number the next sample will get.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    /// Number of subscribers connected now.
+    pub fn subscribers(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+}
+
+/// What a [`Subscriber`] counted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ReceiveCounters {
+    /// Samples received and accepted.
+    pub received: u64,
+    /// Samples rejected by validation.
+    pub rejected: u64,
+    /// Samples lost according to the sequence numbers (overflowed while this subscriber
+    /// was slow, or never delivered).
+    pub lost: u64,
+    /// Times the publisher changed (restarted driver) or its sequence went backwards.
+    pub restarts: u64,
+    /// The newest rejection reason.
+    pub last_rejection: Option<InvalidSample>,
+}
+
+/// A subscriber of a channel that validates every sample and tracks sequence gaps.
+pub struct Subscriber<T: Topic> {
+    service: PubSubFactory<ipc::Service, T, ()>,
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    name: String,
+    last: Option<(iceoryx2::identifiers::UniquePublisherId, u64)>,
+    counters: ReceiveCounters,
+}
+
+impl<T: Topic> Subscriber<T> {
+    /// Opens channel `name` as a subscriber with a queue of `buffer` samples (1 for a
+    /// latest-value reader; at most the channel's `subscriber_max_buffer_size`). The
+    /// channel may exist before its publisher does: samples flow once it appears.
+    ///
+    /// # Errors
+    /// [`TransportError`], e.g. when `buffer` exceeds what the channel allows.
+    pub fn open(node: &Node, name: &str, buffer: usize) -> Result<Self, TransportError> {
+        let service = open_service::<T>(node, name)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| TransportError::Port {
+                port: "subscriber",
+                service: name.to_string(),
+                reason: format!(
+                    "{e:?} (queue of {buffer} asked, the channel allows {})",
+                    T::QOS.subscriber_max_buffer_size
+                ),
+            })?;
+        let listener = open_event(node, name)?
+            .listener_builder()
+            .create()
+            .map_err(|e| TransportError::Port {
+                port: "listener",
+                service: name.to_string(),
+                reason: format!("{e:?}"),
+            })?;
+        Ok(Self {
+            service,
+            subscriber,
+            listener,
+            name: name.to_string(),
+            last: None,
+            counters: ReceiveCounters::default(),
+        })
+    }
+
+    /// The next valid sample, if any. Invalid samples are counted and skipped; transport
+    /// errors are returned. Allocation-free.
+    ///
+    /// # Errors
+    /// iceoryx2's [`ReceiveError`](iceoryx2::port::ReceiveError).
+    pub fn receive(&mut self) -> Result<Option<Received<T>>, iceoryx2::port::ReceiveError> {
+        while let Some(sample) = self.subscriber.receive()? {
+            if let Err(why) = sample.validate() {
+                self.counters.rejected += 1;
+                self.counters.last_rejection = Some(why);
+                continue;
+            }
+            self.track_sequence(sample.origin(), sample.seq());
+            self.counters.received += 1;
+            return Ok(Some(sample));
+        }
+        Ok(None)
+    }
+
+    fn track_sequence(&mut self, publisher: iceoryx2::identifiers::UniquePublisherId, seq: u64) {
+        match self.last {
+            Some((last_publisher, last_seq)) if last_publisher == publisher && seq > last_seq => {
+                self.counters.lost += seq - last_seq - 1;
+            }
+            Some(_) => self.counters.restarts += 1,
+            None => {}
+        }
+        self.last = Some((publisher, seq));
+    }
+
+    /// Sleeps until the publisher signals new data or `timeout` passes (whichever first).
+    /// Returns immediately if samples are already queued.
+    ///
+    /// # Errors
+    /// iceoryx2's listener error (e.g. interrupted by a signal).
+    pub fn wait(
+        &self,
+        timeout: Duration,
+    ) -> Result<(), iceoryx2::port::listener::ListenerWaitError> {
+        if self.subscriber.has_samples().unwrap_or(false) {
+            // Consume pending wake-ups so the next wait sleeps.
+            self.listener.try_wait(|_| {})?;
+            return Ok(());
+        }
+        self.listener.timed_wait(|_| {}, timeout).map(|_| ())
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> &ReceiveCounters {
+        &self.counters
+    }
+
+    /// Number of publishers connected to the channel now.
+    pub fn publishers(&self) -> usize {
+        self.service.dynamic_config().number_of_publishers()
+    }
+
+    /// The channel's service name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+}

@@ -17,6 +17,9 @@ pub struct Tick {
     pub index: u64,
     /// The deadline this tick stands for: its time stamp.
     pub deadline_ns: u64,
+    /// The deadline the loop slept until (earlier than `deadline_ns` when periods were
+    /// skipped).
+    pub due_ns: u64,
     /// When the loop woke up (at or after the deadline).
     pub woke_ns: u64,
     /// Periods skipped right before this tick.
@@ -24,9 +27,10 @@ pub struct Tick {
 }
 
 impl Tick {
-    /// How late the loop woke up: `woke_ns - deadline_ns`.
+    /// How late the loop woke up: `woke_ns - due_ns`, the same measure as `cyclictest`'s
+    /// latency (it includes the skipped periods).
     pub fn lateness_ns(&self) -> u64 {
-        self.woke_ns.saturating_sub(self.deadline_ns)
+        self.woke_ns.saturating_sub(self.due_ns)
     }
 }
 
@@ -39,6 +43,7 @@ impl Tick {
 /// assert_eq!((t.index, t.deadline_ns, t.skipped), (0, 10_000_000, 0));
 /// let t = lp.tick_at(13_500_000); // woke 2.5 periods late: deadlines 11 and 12 ms skipped
 /// assert_eq!((t.index, t.deadline_ns, t.skipped), (3, 13_000_000, 2));
+/// assert_eq!(t.lateness_ns(), 2_500_000);
 /// assert_eq!(lp.skipped_periods(), 2);
 /// ```
 #[derive(Debug, Clone)]
@@ -119,6 +124,7 @@ impl DeadlineLoop {
         Tick {
             index: (deadline_ns - self.first_deadline_ns) / self.period_ns,
             deadline_ns,
+            due_ns: due,
             woke_ns: woke_ns.max(deadline_ns),
             skipped,
         }

@@ -8,6 +8,7 @@
 
 pub mod clock;
 mod deadline;
+pub mod logging;
 pub mod realtime;
 mod shutdown;
 

@@ -79,6 +79,9 @@ pub enum TransportError {
         service: String,
         /// iceoryx2's error, with a hint where one helps.
         reason: String,
+        /// Whether retrying later can succeed (a race with another process creating or
+        /// removing the service), as opposed to a mismatch that needs a fix.
+        transient: bool,
     },
     /// A port (publisher, subscriber, notifier, listener) could not be created.
     #[error("cannot create a {port} on {service}: {reason}")]
@@ -89,7 +92,19 @@ pub enum TransportError {
         service: String,
         /// iceoryx2's error, with a hint where one helps.
         reason: String,
+        /// Whether retrying later can succeed (e.g. the previous publisher is shutting down).
+        transient: bool,
     },
+}
+
+impl TransportError {
+    /// Whether retrying the same operation later can succeed.
+    pub fn is_transient(&self) -> bool {
+        match self {
+            Self::Service { transient, .. } | Self::Port { transient, .. } => *transient,
+            Self::InvalidName { .. } | Self::Node { .. } => false,
+        }
+    }
 }
 
 /// The iceoryx2 configuration of this deployment: iceoryx2's defaults, with the resource
@@ -176,13 +191,25 @@ pub fn open_service<T: Topic>(
         .enable_safe_overflow(qos.safe_overflow)
         .open_or_create()
         .map_err(|e| {
+            use iceoryx2::service::builder::publish_subscribe::{
+                PublishSubscribeCreateError as Create, PublishSubscribeOpenError as Open,
+                PublishSubscribeOpenOrCreateError as Either,
+            };
             let hint = match e {
-                iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
-                    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError::IncompatibleTypes,
-                ) => " (another process uses a different sample layout: rebuild every process from one schema version)",
+                Either::PublishSubscribeOpenError(Open::IncompatibleTypes) => {
+                    " (another process uses a different sample layout: rebuild every process from one schema version)"
+                }
                 _ => "",
             };
-            TransportError::Service { service: name.to_string(), reason: format!("{e:?}{hint}") }
+            let transient = matches!(
+                e,
+                Either::PublishSubscribeOpenError(
+                    Open::DoesNotExist | Open::HangsInCreation | Open::IsMarkedForDestruction | Open::ServiceInCorruptedState
+                ) | Either::PublishSubscribeCreateError(
+                    Create::AlreadyExists | Create::IsBeingCreatedByAnotherInstance | Create::HangsInCreation
+                ) | Either::SystemInFlux
+            );
+            TransportError::Service { service: name.to_string(), reason: format!("{e:?}{hint}"), transient }
         })
 }
 
@@ -199,6 +226,7 @@ fn open_event(
         .map_err(|e| TransportError::Service {
             service: format!("{name} (event)"),
             reason: format!("{e:?}"),
+            transient: true,
         })
 }
 
@@ -239,6 +267,8 @@ impl<T: Topic> Publisher<T> {
                 }
                 e => format!("{e:?}"),
             },
+            // The other publisher may be a process that is exiting.
+            transient: true,
         })?;
         let notifier = open_event(node, name)?
             .notifier_builder()
@@ -247,6 +277,7 @@ impl<T: Topic> Publisher<T> {
                 port: "notifier",
                 service: name.to_string(),
                 reason: format!("{e:?}"),
+                transient: true,
             })?;
         Ok(Self {
             service,
@@ -333,6 +364,7 @@ impl<T: Topic> Subscriber<T> {
                     "{e:?} (queue of {buffer} asked, the channel allows {})",
                     T::QOS.subscriber_max_buffer_size
                 ),
+                transient: false,
             })?;
         let listener = open_event(node, name)?
             .listener_builder()
@@ -341,6 +373,7 @@ impl<T: Topic> Subscriber<T> {
                 port: "listener",
                 service: name.to_string(),
                 reason: format!("{e:?}"),
+                transient: true,
             })?;
         Ok(Self {
             service,
@@ -412,5 +445,97 @@ impl<T: Topic> Subscriber<T> {
     /// The channel's service name.
     pub fn name(&self) -> &str {
         &self.name
+    }
+}
+
+/// Publishes a process's [`Health`](posebus_shm_schema::Health) on
+/// `posebus/health/<process>`: once per second and on every state change.
+pub struct HealthReporter {
+    publisher: Publisher<posebus_shm_schema::Health>,
+    report: posebus_shm_schema::Health,
+    next_report_ns: u64,
+}
+
+/// How often a process reports its health when nothing changes.
+pub const HEALTH_PERIOD_NS: u64 = 1_000_000_000;
+
+impl HealthReporter {
+    /// Opens the health channel of `process` and reports `Starting`.
+    ///
+    /// # Errors
+    /// [`TransportError`] if the channel cannot be opened (e.g. another process of the same
+    /// name runs).
+    pub fn open(node: &Node, process: &str) -> Result<Self, TransportError> {
+        let name =
+            posebus_shm_schema::Name::new(process).map_err(|e| TransportError::InvalidName {
+                name: process.to_string(),
+                reason: e.to_string(),
+            })?;
+        let publisher = Publisher::open(node, &posebus_shm_schema::services::health(process))?;
+        let mut report = posebus_shm_schema::Health::EMPTY;
+        report.process = name;
+        report.pid = std::process::id();
+        report.t_start_ns = clock::now_ns();
+        let mut reporter = Self {
+            publisher,
+            report,
+            next_report_ns: 0,
+        };
+        reporter.publish();
+        Ok(reporter)
+    }
+
+    /// Changes the state (and the detail text) and reports at once if the state changed.
+    pub fn set_state(&mut self, state: posebus_shm_schema::HealthState, detail: &str) {
+        let changed = self.report.state() != Some(state);
+        self.report.set_state(state);
+        self.report.set_detail(detail);
+        if changed {
+            self.publish();
+        }
+    }
+
+    /// The counters, for the process to update.
+    pub fn counters(&mut self) -> &mut posebus_shm_schema::Health {
+        &mut self.report
+    }
+
+    /// Reports if a period has passed since the last report. Cheap when not due.
+    pub fn tick(&mut self, now_ns: u64) {
+        if now_ns >= self.next_report_ns {
+            self.publish();
+        }
+    }
+
+    fn publish(&mut self) {
+        // A lost health report is superseded by the next one within a second.
+        let _ = self.publisher.publish(&mut self.report);
+        self.next_report_ns = clock::now_ns() + HEALTH_PERIOD_NS;
+    }
+}
+
+/// Runs `attempt` until it succeeds, its error is not `transient`, or a shutdown is
+/// requested; logs each failure and backs off from 100 ms to 2 s between tries. For setup
+/// only (it sleeps and logs).
+///
+/// # Errors
+/// The last error, when it is not transient or a shutdown was requested.
+pub fn retry<T, E: core::fmt::Display>(
+    what: &str,
+    shutdown: &posebus_rt::Shutdown,
+    transient: impl Fn(&E) -> bool,
+    mut attempt: impl FnMut() -> Result<T, E>,
+) -> Result<T, E> {
+    let mut backoff_ms = 100;
+    loop {
+        match attempt() {
+            Ok(value) => return Ok(value),
+            Err(e) if transient(&e) && !shutdown.requested() => {
+                tracing::warn!("{what}: {e}; retrying in {backoff_ms} ms");
+                let _ = clock::sleep_ns(backoff_ms * 1_000_000, || shutdown.requested());
+                backoff_ms = (backoff_ms * 2).min(2_000);
+            }
+            Err(e) => return Err(e),
+        }
     }
 }

@@ -1,0 +1,220 @@
+//! Ground-truth motion along the thesis' trajectory classes.
+//!
+//! Each class is a smooth function of time (C1 or better, so velocities are defined) giving
+//! the tool's position around a centre and its orientation as a bounded oscillation about
+//! a mean orientation. Freehand-like: every class also moves a little in depth.
+
+use std::f64::consts::PI;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use posebus_config::{SceneTool, TrajectoryKind};
+use rand::{RngExt, SeedableRng};
+
+/// Step of the central differences that give velocities, s.
+const DIFF_STEP_S: f64 = 1e-4;
+
+/// The true state of a tool at one instant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Motion {
+    /// Pose of the tool in the optical tracker frame.
+    pub tracker_from_tool: Isometry3<f64>,
+    /// Linear velocity of the tool origin, tracker frame, mm/s.
+    pub velocity_mm_s: Vector3<f64>,
+    /// Angular velocity, tool frame, rad/s.
+    pub angular_velocity_rad_s: Vector3<f64>,
+}
+
+/// One tool's trajectory.
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    kind: TrajectoryKind,
+    omega: f64,
+    amplitude_mm: f64,
+    center_mm: Vector3<f64>,
+    rotation_amplitude_rad: f64,
+    /// For `Random`: per axis, (amplitude fraction, angular frequency, phase) of 4 sinusoids.
+    random_terms: [[(f64, f64, f64); 4]; 3],
+}
+
+impl Trajectory {
+    /// The trajectory of a scene tool; `seed` fixes the random class's shape.
+    pub fn new(tool: &SceneTool, seed: u64) -> Self {
+        let omega = 2.0 * PI / tool.period_s;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut random_terms = [[(0.0, 0.0, 0.0); 4]; 3];
+        for axis in &mut random_terms {
+            for term in axis.iter_mut() {
+                // Frequencies between 0.5x and 3x the base rate; amplitudes sum to about 1.
+                *term = (
+                    rng.random_range(0.1..0.4),
+                    omega * rng.random_range(0.5..3.0),
+                    rng.random_range(0.0..2.0 * PI),
+                );
+            }
+        }
+        Self {
+            kind: tool.trajectory,
+            omega,
+            amplitude_mm: tool.amplitude_mm,
+            center_mm: Vector3::from(tool.center_mm),
+            rotation_amplitude_rad: tool.rotation_amplitude_rad,
+            random_terms,
+        }
+    }
+
+    /// Position of the tool origin at `t_s`, tracker frame, mm.
+    pub fn position_at(&self, t_s: f64) -> Vector3<f64> {
+        let (a, w) = (self.amplitude_mm, self.omega);
+        let phase = w * t_s;
+        let offset = match self.kind {
+            TrajectoryKind::Arcs => {
+                let theta = PI / 3.0 * phase.sin();
+                Vector3::new(a * theta.sin(), a * (1.0 - theta.cos()) - 0.25 * a, 0.0)
+            }
+            TrajectoryKind::Circles => Vector3::new(a * phase.cos(), a * phase.sin(), 0.0),
+            TrajectoryKind::CurveLines => {
+                let s = phase.sin();
+                Vector3::new(a * s, 0.4 * a * (PI * s).sin(), 0.0)
+            }
+            TrajectoryKind::StraightLines => {
+                Vector3::new(1.0, 0.5, 0.2).normalize() * (a * phase.sin())
+            }
+            TrajectoryKind::EightShaped => {
+                Vector3::new(a * phase.sin(), 0.5 * a * (2.0 * phase).sin(), 0.0)
+            }
+            TrajectoryKind::Random => Vector3::from_fn(|axis, _| {
+                self.random_terms[axis]
+                    .iter()
+                    .map(|(amp, freq, ph)| a * amp * (freq * t_s + ph).sin())
+                    .sum::<f64>()
+            }),
+            TrajectoryKind::Rectangles => rectangle(a, (t_s * w / (2.0 * PI)).rem_euclid(1.0)),
+            TrajectoryKind::Sinusoids => {
+                let x = a * phase.sin();
+                Vector3::new(x, 0.3 * a * (3.0 * PI * x / a.max(1e-9)).sin(), 0.0)
+            }
+        };
+        // Every class also drifts a little in depth, as a hand does.
+        let depth = Vector3::new(0.0, 0.0, 0.1 * a * (0.5 * phase + 1.0).sin());
+        let depth = if self.kind == TrajectoryKind::Random {
+            Vector3::zeros()
+        } else {
+            depth
+        };
+        self.center_mm + offset + depth
+    }
+
+    /// Orientation of the tool at `t_s`: a bounded oscillation about the mean orientation
+    /// (tool z axis towards the optical tracker).
+    pub fn orientation_at(&self, t_s: f64) -> UnitQuaternion<f64> {
+        let (r, w) = (self.rotation_amplitude_rad, self.omega);
+        let rotvec = Vector3::new(
+            r * (w * t_s).sin(),
+            0.7 * r * (1.3 * w * t_s + 1.0).sin(),
+            0.5 * r * (0.7 * w * t_s + 2.0).sin(),
+        );
+        UnitQuaternion::from_scaled_axis(rotvec)
+    }
+
+    /// Pose at `t_s`.
+    pub fn pose_at(&self, t_s: f64) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::from(self.position_at(t_s)),
+            self.orientation_at(t_s),
+        )
+    }
+
+    /// Pose and velocities at `t_s` (velocities by central differences).
+    pub fn motion_at(&self, t_s: f64) -> Motion {
+        let h = DIFF_STEP_S;
+        let velocity = (self.position_at(t_s + h) - self.position_at(t_s - h)) / (2.0 * h);
+        let angular = (self.orientation_at(t_s - h).inverse() * self.orientation_at(t_s + h))
+            .scaled_axis()
+            / (2.0 * h);
+        Motion {
+            tracker_from_tool: self.pose_at(t_s),
+            velocity_mm_s: velocity,
+            angular_velocity_rad_s: angular,
+        }
+    }
+}
+
+/// A 2a x a rectangle traversed once per unit of `u`, each edge with a smooth start and stop
+/// (velocity zero at the corners, as a hand slows there).
+fn rectangle(a: f64, u: f64) -> Vector3<f64> {
+    let corners = [(-a, -0.5 * a), (a, -0.5 * a), (a, 0.5 * a), (-a, 0.5 * a)];
+    let edge = ((u * 4.0) as usize).min(3);
+    let local = u * 4.0 - edge as f64;
+    let s = local * local * (3.0 - 2.0 * local);
+    let (x0, y0) = corners[edge];
+    let (x1, y1) = corners[(edge + 1) % 4];
+    Vector3::new(x0 + (x1 - x0) * s, y0 + (y1 - y0) * s, 0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use posebus_config::PoseConfig;
+
+    fn tool(kind: TrajectoryKind) -> SceneTool {
+        SceneTool {
+            tool: "t".into(),
+            trajectory: kind,
+            period_s: 4.0,
+            amplitude_mm: 100.0,
+            center_mm: [0.0, 0.0, -1500.0],
+            rotation_amplitude_rad: 0.2,
+            tool_from_coil: PoseConfig::IDENTITY,
+        }
+    }
+
+    #[test]
+    fn every_class_stays_bounded_and_moves() {
+        for (kind, name) in TrajectoryKind::ALL {
+            let t = Trajectory::new(&tool(kind), 3);
+            let mut max_offset: f64 = 0.0;
+            let mut travelled = 0.0;
+            let mut last = t.position_at(0.0);
+            for i in 1..=4000 {
+                let p = t.position_at(i as f64 * 0.002);
+                max_offset = max_offset.max((p - Vector3::new(0.0, 0.0, -1500.0)).norm());
+                travelled += (p - last).norm();
+                last = p;
+            }
+            assert!(
+                max_offset < 200.0,
+                "{name} stays near its centre ({max_offset} mm)"
+            );
+            assert!(travelled > 50.0, "{name} moves ({travelled} mm in 8 s)");
+        }
+    }
+
+    #[test]
+    fn velocities_match_the_motion() {
+        for (kind, name) in TrajectoryKind::ALL {
+            let t = Trajectory::new(&tool(kind), 3);
+            let dt = 1e-3;
+            for i in 0..50 {
+                let ts = 0.37 + i as f64 * 0.081;
+                let m = t.motion_at(ts);
+                let step = (t.position_at(ts + dt) - t.position_at(ts)) / dt;
+                assert!(
+                    (m.velocity_mm_s - step).norm() < 2.0 + 0.02 * step.norm(),
+                    "{name} at {ts}"
+                );
+                let rot = t.orientation_at(ts).inverse() * t.orientation_at(ts + dt);
+                assert!(
+                    (m.angular_velocity_rad_s - rot.scaled_axis() / dt).norm() < 0.05,
+                    "{name} at {ts}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn rectangles_stop_at_corners() {
+        let t = Trajectory::new(&tool(TrajectoryKind::Rectangles), 1);
+        let corner = t.motion_at(1.0); // a quarter period: the second corner
+        assert!(corner.velocity_mm_s.xy().norm() < 1.0);
+    }
+}

@@ -1,0 +1,422 @@
+//! The posebus deployment file: one TOML file lists the devices, the tools, the engine's
+//! rate and validity bound, the simulated scene and the consumers of a deployment.
+//!
+//! It is read in two stages: the text is parsed into raw structures (unknown keys are
+//! errors), then checked and resolved into a [`Deployment`] of plain values in the units the
+//! processes use. Every process resolves the same file before it opens anything, so a bad
+//! value stops the deployment at once with an error that names the file, line and column.
+//!
+//! ```
+//! let deployment = posebus_config::Deployment::embedded_default();
+//! assert_eq!(deployment.engine.period_ns, 1_000_000);
+//! assert_eq!(deployment.tools[0].name, "pointer");
+//!
+//! let err = posebus_config::Deployment::from_toml("[engine]\nrate_hz = -5\n", "bad.toml").unwrap_err();
+//! assert_eq!(err.to_string(), "bad.toml:2:11: engine.rate_hz must be positive and at most 20000 Hz");
+//! ```
+#![deny(missing_docs)]
+
+mod raw;
+mod resolve;
+
+use std::path::Path;
+
+pub use posebus_rt::RealtimeRequest;
+
+/// The embedded default deployment: a simulated optical and EM tracker, the fusion engine
+/// and an example robot loop.
+pub const DEFAULT_DEPLOYMENT: &str = include_str!("default.toml");
+
+/// Where the embedded default says it comes from in error messages.
+pub const DEFAULT_ORIGIN: &str = "<embedded default deployment>";
+
+/// A deployment file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file cannot be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML, has an unknown key or a value of the wrong type, or a
+    /// value fails a check.
+    #[error("{origin}:{line}:{column}: {message}")]
+    At {
+        /// The file.
+        origin: String,
+        /// 1-based line.
+        line: usize,
+        /// 1-based column.
+        column: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// A problem with no single location (e.g. a required section is missing).
+    #[error("{origin}: {message}")]
+    Whole {
+        /// The file.
+        origin: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// The fusion engine's settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Engine {
+    /// Loop period (default 1 ms: 1 kHz).
+    pub period_ns: u64,
+    /// Validity bound K: a pose is valid while its newest measurement is younger.
+    pub valid_for_ns: u64,
+    /// Which estimator runs per tool.
+    pub estimator: EstimatorKind,
+    /// Period of the statistics channel.
+    pub stats_period_ns: u64,
+    /// Real-time setup of the loop thread.
+    pub realtime: RealtimeRequest,
+}
+
+/// The per-tool estimator of the engine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EstimatorKind {
+    /// Fit each optical frame on its own (Kabsch), no filtering.
+    ClosedForm,
+}
+
+/// What a device measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceKind {
+    /// An optical tracker: tool poses and marker positions.
+    Optical,
+    /// An electromagnetic tracker: coil poses.
+    Em,
+}
+
+/// A tracking device.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Device {
+    /// Its name; its frames go to `posebus/<name>/frames`.
+    pub name: String,
+    /// What it measures.
+    pub kind: DeviceKind,
+    /// Its nominal frame rate, Hz.
+    pub rate_hz: f64,
+    /// Its latency (measurement to arrival), which the driver subtracts from arrival times;
+    /// the simulator delays each frame by this much.
+    pub latency_ns: u64,
+    /// Which process drives it.
+    pub driver: Driver,
+}
+
+impl Device {
+    /// The service its frames are published on.
+    pub fn service(&self) -> String {
+        posebus_shm_schema::services::device_frames(&self.name)
+    }
+}
+
+/// Which process drives a device.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Driver {
+    /// The scene simulator plays the device.
+    Sim(SimDevice),
+}
+
+/// The simulated device model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimDevice {
+    /// Noise standard deviation per axis (optical: per marker; EM: coil position), mm.
+    pub noise_mm: [f64; 3],
+    /// Orientation noise standard deviation (EM), rad.
+    pub noise_rad: f64,
+    /// How much faster the device's frame clock runs than the host clock, ppm.
+    pub clock_drift_ppm: f64,
+}
+
+/// A tracked tool.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tool {
+    /// Its name; its fused poses go to `posebus/fused/<name>`.
+    pub name: String,
+    /// The optical device that sees its markers.
+    pub optical_device: String,
+    /// Marker positions in the tool frame, mm, in the order the device reports them.
+    pub markers_mm: Vec<[f64; 3]>,
+    /// Marker noise standard deviation the estimator assumes, mm.
+    pub marker_sigma_mm: f64,
+    /// The EM coil on the tool, if any.
+    pub em: Option<ToolEm>,
+}
+
+impl Tool {
+    /// The service its fused poses are published on.
+    pub fn service(&self) -> String {
+        posebus_shm_schema::services::fused(&self.name)
+    }
+}
+
+/// The EM coil on a tool.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ToolEm {
+    /// The EM device.
+    pub device: String,
+    /// The coil's sensor name in that device's frames.
+    pub sensor: String,
+}
+
+/// A rigid transform given in the file as a position and a unit quaternion.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseConfig {
+    /// Translation, mm.
+    pub position_mm: [f64; 3],
+    /// Unit quaternion `(w, x, y, z)`.
+    pub orientation_wxyz: [f64; 4],
+}
+
+impl PoseConfig {
+    /// The identity.
+    pub const IDENTITY: Self = Self {
+        position_mm: [0.0; 3],
+        orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+    };
+}
+
+/// The simulated scene: ground-truth motion, occlusions and EM field.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scene {
+    /// Seed of every random number in the scene (noise, random trajectories).
+    pub seed: u64,
+    /// Rate of the ground-truth channel, Hz.
+    pub truth_rate_hz: f64,
+    /// Pose of the EM field generator in the optical tracker frame (Y).
+    pub optical_from_em: PoseConfig,
+    /// A static EM distortion field, if any.
+    pub distortion: Option<Distortion>,
+    /// The motion of each simulated tool.
+    pub tools: Vec<SceneTool>,
+    /// When markers are hidden.
+    pub occlusions: Vec<Occlusion>,
+}
+
+/// A static EM distortion: near a piece of metal the EM poses are shifted and rotated, with
+/// a weight `exp(-|p - center|^2 / (2 radius^2))`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Distortion {
+    /// Centre of the distortion, EM frame, mm.
+    pub center_mm: [f64; 3],
+    /// Its extent, mm.
+    pub radius_mm: f64,
+    /// Position offset at the centre, mm.
+    pub offset_mm: [f64; 3],
+    /// Rotation error at the centre (about the field's z axis), rad.
+    pub rotation_rad: f64,
+}
+
+/// The thesis' trajectory classes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrajectoryKind {
+    /// Back and forth along a circular arc.
+    Arcs,
+    /// Around a circle.
+    Circles,
+    /// Back and forth along a smooth curve.
+    CurveLines,
+    /// Back and forth along a straight line.
+    StraightLines,
+    /// A figure eight.
+    EightShaped,
+    /// Smooth random motion (a seeded sum of sinusoids).
+    Random,
+    /// Around a rectangle, slowing at its corners.
+    Rectangles,
+    /// Along a sinusoid, back and forth.
+    Sinusoids,
+}
+
+impl TrajectoryKind {
+    /// Every class with its name in the file.
+    pub const ALL: [(Self, &'static str); 8] = [
+        (Self::Arcs, "arcs"),
+        (Self::Circles, "circles"),
+        (Self::CurveLines, "curve-lines"),
+        (Self::StraightLines, "straight-lines"),
+        (Self::EightShaped, "eight-shaped"),
+        (Self::Random, "random"),
+        (Self::Rectangles, "rectangles"),
+        (Self::Sinusoids, "sinusoids"),
+    ];
+
+    /// The name in the file.
+    pub fn as_str(self) -> &'static str {
+        Self::ALL
+            .iter()
+            .find(|(k, _)| *k == self)
+            .map(|(_, n)| *n)
+            .unwrap_or("?")
+    }
+}
+
+/// The motion of one simulated tool.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneTool {
+    /// The tool.
+    pub tool: String,
+    /// Its trajectory class.
+    pub trajectory: TrajectoryKind,
+    /// Duration of one cycle, s.
+    pub period_s: f64,
+    /// Size of the motion, mm.
+    pub amplitude_mm: f64,
+    /// Centre of the motion, optical tracker frame, mm.
+    pub center_mm: [f64; 3],
+    /// Amplitude of the tool's rotation about its mean orientation, rad.
+    pub rotation_amplitude_rad: f64,
+    /// Pose of the EM coil in the tool frame (X).
+    pub tool_from_coil: PoseConfig,
+}
+
+/// A scheduled occlusion of some markers of one tool.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Occlusion {
+    /// Index of the tool in [`Deployment::tools`].
+    pub tool_index: usize,
+    /// First start, s after the simulation starts.
+    pub start_s: f64,
+    /// How long the markers stay hidden, s.
+    pub duration_s: f64,
+    /// Repeat period, s (`None`: once).
+    pub every_s: Option<f64>,
+    /// Bit `i`: marker `i` is hidden.
+    pub hidden_mask: u32,
+}
+
+impl Occlusion {
+    /// Whether the occlusion is active `t_s` seconds after the simulation start.
+    pub fn active_at(&self, t_s: f64) -> bool {
+        if t_s < self.start_s {
+            return false;
+        }
+        let since = t_s - self.start_s;
+        let phase = match self.every_s {
+            Some(every) => since % every,
+            None => since,
+        };
+        phase < self.duration_s
+    }
+}
+
+/// An example robot control loop.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotLoop {
+    /// Its name (process and health channel).
+    pub name: String,
+    /// The tool whose pose it reads.
+    pub tool: String,
+    /// Its rate, Hz.
+    pub rate_hz: f64,
+    /// Real-time setup of its loop thread.
+    pub realtime: RealtimeRequest,
+}
+
+/// A checked deployment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Deployment {
+    /// Where it was read from.
+    pub origin: String,
+    /// The fusion engine.
+    pub engine: Engine,
+    /// The tracking devices.
+    pub devices: Vec<Device>,
+    /// The tracked tools.
+    pub tools: Vec<Tool>,
+    /// The simulated scene (required when a device is simulated).
+    pub scene: Option<Scene>,
+    /// The robot loops.
+    pub robot_loops: Vec<RobotLoop>,
+}
+
+impl Deployment {
+    /// Reads and checks a deployment file.
+    ///
+    /// # Errors
+    /// [`ConfigError`] naming the file, line and column of the first problem.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// Reads `path` if given, else the embedded default.
+    ///
+    /// # Errors
+    /// [`ConfigError`] naming the file, line and column of the first problem.
+    pub fn load_or_default(path: Option<&Path>) -> Result<Self, ConfigError> {
+        match path {
+            Some(path) => Self::load(path),
+            None => Self::from_toml(DEFAULT_DEPLOYMENT, DEFAULT_ORIGIN),
+        }
+    }
+
+    /// Checks a deployment given as TOML text; `origin` names it in errors.
+    ///
+    /// # Errors
+    /// [`ConfigError`] naming `origin`, line and column of the first problem.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let file: raw::File = toml::from_str(text).map_err(|e| {
+            let (line, column) = e
+                .span()
+                .map(|s| line_column(text, s.start))
+                .unwrap_or((1, 1));
+            ConfigError::At {
+                origin: origin.to_string(),
+                line,
+                column,
+                message: e.message().trim().to_string(),
+            }
+        })?;
+        resolve::resolve(file, text, origin)
+    }
+
+    /// The embedded default deployment.
+    ///
+    /// # Panics
+    /// Never: a unit test checks that the embedded file resolves.
+    pub fn embedded_default() -> Self {
+        Self::from_toml(DEFAULT_DEPLOYMENT, DEFAULT_ORIGIN)
+            .expect("the embedded default deployment is valid")
+    }
+
+    /// The device named `name`.
+    pub fn device(&self, name: &str) -> Option<&Device> {
+        self.devices.iter().find(|d| d.name == name)
+    }
+
+    /// The tool named `name`.
+    pub fn tool(&self, name: &str) -> Option<&Tool> {
+        self.tools.iter().find(|t| t.name == name)
+    }
+
+    /// Whether any device is played by the simulator.
+    pub fn has_simulated_devices(&self) -> bool {
+        self.devices
+            .iter()
+            .any(|d| matches!(d.driver, Driver::Sim(_)))
+    }
+}
+
+/// 1-based line and column (in characters) of byte `offset` in `text`.
+pub(crate) fn line_column(text: &str, offset: usize) -> (usize, usize) {
+    let offset = offset.min(text.len());
+    let before = &text[..offset];
+    let line = before.matches('\n').count() + 1;
+    let line_start = before.rfind('\n').map(|i| i + 1).unwrap_or(0);
+    (line, before[line_start..].chars().count() + 1)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,132 @@
+//! The deployment file as written: serde structures with source spans, before any check.
+
+use serde::Deserialize;
+use toml::Spanned;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct File {
+    pub engine: Option<Engine>,
+    #[serde(default)]
+    pub devices: Vec<Device>,
+    #[serde(default)]
+    pub tools: Vec<Tool>,
+    pub scene: Option<Scene>,
+    #[serde(default)]
+    pub robot_loops: Vec<RobotLoop>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Engine {
+    pub rate_hz: Option<Spanned<f64>>,
+    pub valid_for_ms: Option<Spanned<f64>>,
+    pub estimator: Option<Spanned<String>>,
+    pub stats_rate_hz: Option<Spanned<f64>>,
+    pub realtime: Option<Realtime>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Realtime {
+    pub cpu: Option<Spanned<i64>>,
+    pub fifo_priority: Option<Spanned<i64>>,
+    pub lock_memory: Option<bool>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Device {
+    pub name: Spanned<String>,
+    pub kind: Spanned<String>,
+    pub driver: Spanned<String>,
+    pub rate_hz: Option<Spanned<f64>>,
+    pub latency_ms: Option<Spanned<f64>>,
+    pub sim: Option<SimDevice>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimDevice {
+    pub noise_mm: Option<Spanned<Vec<f64>>>,
+    pub noise_deg: Option<Spanned<f64>>,
+    pub clock_drift_ppm: Option<Spanned<f64>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Tool {
+    pub name: Spanned<String>,
+    pub optical_device: Spanned<String>,
+    pub markers_mm: Spanned<Vec<Vec<f64>>>,
+    pub marker_sigma_mm: Option<Spanned<f64>>,
+    pub em_device: Option<Spanned<String>>,
+    pub em_sensor: Option<Spanned<String>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scene {
+    pub seed: Option<u64>,
+    pub truth_rate_hz: Option<Spanned<f64>>,
+    pub optical_from_em: Option<Pose>,
+    pub distortion: Option<Distortion>,
+    #[serde(default)]
+    pub tools: Vec<SceneTool>,
+    #[serde(default)]
+    pub occlusions: Vec<Occlusion>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pose {
+    pub position_mm: Spanned<Vec<f64>>,
+    pub orientation_wxyz: Spanned<Vec<f64>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Distortion {
+    pub center_mm: Spanned<Vec<f64>>,
+    pub radius_mm: Spanned<f64>,
+    pub offset_mm: Spanned<Vec<f64>>,
+    pub rotation_deg: Option<Spanned<f64>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneTool {
+    pub tool: Spanned<String>,
+    pub trajectory: Spanned<String>,
+    pub period_s: Option<Spanned<f64>>,
+    pub amplitude_mm: Option<Spanned<f64>>,
+    pub center_mm: Option<Spanned<Vec<f64>>>,
+    pub rotation_amplitude_deg: Option<Spanned<f64>>,
+    pub tool_from_coil: Option<Pose>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Occlusion {
+    pub tool: Spanned<String>,
+    pub start_s: Spanned<f64>,
+    pub duration_s: Spanned<f64>,
+    pub every_s: Option<Spanned<f64>>,
+    pub hidden: Spanned<Hidden>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+pub enum Hidden {
+    Markers(Vec<i64>),
+    Word(String),
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotLoop {
+    pub name: Option<Spanned<String>>,
+    pub tool: Spanned<String>,
+    pub rate_hz: Option<Spanned<f64>>,
+    pub realtime: Option<Realtime>,
+}

@@ -1,0 +1,769 @@
+//! Checks the raw file and resolves it into a [`Deployment`].
+//!
+//! Bad values are rejected, never clamped. Each error points at the offending value.
+
+use std::collections::HashSet;
+use std::ops::Range;
+
+use posebus_shm_schema::{MAX_EM_SENSORS, MAX_MARKERS_PER_TOOL, MAX_TOOLS, NAME_LEN};
+use toml::Spanned;
+
+use crate::raw;
+use crate::*;
+
+const DEFAULT_RATE_HZ: f64 = 1000.0;
+const DEFAULT_VALID_FOR_MS: f64 = 50.0;
+const DEFAULT_STATS_RATE_HZ: f64 = 10.0;
+const DEFAULT_MARKER_SIGMA_MM: f64 = 0.25;
+
+struct Checker<'a> {
+    text: &'a str,
+    origin: &'a str,
+}
+
+impl Checker<'_> {
+    fn at(&self, span: Range<usize>, message: impl Into<String>) -> ConfigError {
+        let (line, column) = line_column(self.text, span.start);
+        ConfigError::At {
+            origin: self.origin.to_string(),
+            line,
+            column,
+            message: message.into(),
+        }
+    }
+
+    fn whole(&self, message: impl Into<String>) -> ConfigError {
+        ConfigError::Whole {
+            origin: self.origin.to_string(),
+            message: message.into(),
+        }
+    }
+
+    /// A number within `(min, max]` (`min_inclusive` for `[min, max]`).
+    fn number(
+        &self,
+        value: &Spanned<f64>,
+        key: &str,
+        min: f64,
+        min_inclusive: bool,
+        max: f64,
+        rule: &str,
+    ) -> Result<f64, ConfigError> {
+        let v = *value.get_ref();
+        let above = if min_inclusive { v >= min } else { v > min };
+        if v.is_finite() && above && v <= max {
+            Ok(v)
+        } else {
+            Err(self.at(value.span(), format!("{key} must be {rule}")))
+        }
+    }
+
+    fn optional(
+        &self,
+        value: &Option<Spanned<f64>>,
+        default: f64,
+        key: &str,
+        min: f64,
+        min_inclusive: bool,
+        max: f64,
+        rule: &str,
+    ) -> Result<f64, ConfigError> {
+        match value {
+            Some(v) => self.number(v, key, min, min_inclusive, max, rule),
+            None => Ok(default),
+        }
+    }
+
+    fn name(&self, value: &Spanned<String>, key: &str) -> Result<String, ConfigError> {
+        let name = value.get_ref();
+        let ok = !name.is_empty()
+            && name.len() <= NAME_LEN
+            && name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if ok {
+            Ok(name.clone())
+        } else {
+            Err(self.at(
+                value.span(),
+                format!(
+                    "{key} {name:?} must be 1 to {NAME_LEN} characters of a-z, A-Z, 0-9, '-' or '_'"
+                ),
+            ))
+        }
+    }
+
+    fn vector3(&self, value: &Spanned<Vec<f64>>, key: &str) -> Result<[f64; 3], ConfigError> {
+        match value.get_ref().as_slice() {
+            [x, y, z] if [x, y, z].iter().all(|v| v.is_finite()) => Ok([*x, *y, *z]),
+            _ => Err(self.at(
+                value.span(),
+                format!("{key} must be three finite numbers [x, y, z]"),
+            )),
+        }
+    }
+
+    fn pose(&self, value: &raw::Pose, key: &str) -> Result<PoseConfig, ConfigError> {
+        let position_mm = self.vector3(&value.position_mm, &format!("{key}.position_mm"))?;
+        let q = value.orientation_wxyz.get_ref();
+        let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if q.len() != 4 || !norm.is_finite() || (norm - 1.0).abs() > 1e-3 {
+            return Err(self.at(
+                value.orientation_wxyz.span(),
+                format!("{key}.orientation_wxyz must be a unit quaternion [w, x, y, z]"),
+            ));
+        }
+        Ok(PoseConfig {
+            position_mm,
+            orientation_wxyz: [q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm],
+        })
+    }
+
+    fn realtime(
+        &self,
+        value: &Option<raw::Realtime>,
+        key: &str,
+    ) -> Result<RealtimeRequest, ConfigError> {
+        let Some(rt) = value else {
+            return Ok(RealtimeRequest::default());
+        };
+        let cpu = match &rt.cpu {
+            Some(cpu) if *cpu.get_ref() >= 0 => Some(*cpu.get_ref() as usize),
+            Some(cpu) => {
+                return Err(self.at(
+                    cpu.span(),
+                    format!("{key}.cpu must be a CPU number (0, 1, ...)"),
+                ));
+            }
+            None => None,
+        };
+        let fifo_priority = match &rt.fifo_priority {
+            Some(p) if (1..=99).contains(p.get_ref()) => Some(*p.get_ref() as i32),
+            Some(p) => return Err(self.at(p.span(), format!("{key}.fifo_priority must be 1..=99"))),
+            None => None,
+        };
+        Ok(RealtimeRequest {
+            cpu,
+            fifo_priority,
+            lock_memory: rt.lock_memory.unwrap_or(false),
+        })
+    }
+}
+
+fn unique(
+    checker: &Checker,
+    seen: &mut HashSet<String>,
+    value: &Spanned<String>,
+    what: &str,
+) -> Result<(), ConfigError> {
+    if seen.insert(value.get_ref().clone()) {
+        Ok(())
+    } else {
+        Err(checker.at(
+            value.span(),
+            format!("{what} {:?} is defined twice", value.get_ref()),
+        ))
+    }
+}
+
+pub(crate) fn resolve(
+    file: raw::File,
+    text: &str,
+    origin: &str,
+) -> Result<Deployment, ConfigError> {
+    let c = Checker { text, origin };
+    let engine = resolve_engine(&c, file.engine.as_ref())?;
+    let devices = resolve_devices(&c, &file.devices)?;
+    let tools = resolve_tools(&c, &file.tools, &devices)?;
+    let scene = match &file.scene {
+        Some(scene) => Some(resolve_scene(&c, scene, &tools)?),
+        None => None,
+    };
+    if scene.is_none() && devices.iter().any(|d| matches!(d.driver, Driver::Sim(_))) {
+        return Err(c.whole(
+            "a device has driver = \"sim\" but there is no [scene] section describing what it sees",
+        ));
+    }
+    let mut robot_loops = Vec::new();
+    let mut names = HashSet::new();
+    for (i, raw_loop) in file.robot_loops.iter().enumerate() {
+        let key = format!("robot_loops[{i}]");
+        let tool = c.name(&raw_loop.tool, &format!("{key}.tool"))?;
+        if !tools.iter().any(|t| t.name == tool) {
+            return Err(c.at(
+                raw_loop.tool.span(),
+                format!("{key}.tool {tool:?} is not a tool of this deployment"),
+            ));
+        }
+        let name = match &raw_loop.name {
+            Some(name) => {
+                unique(&c, &mut names, name, "robot loop")?;
+                c.name(name, &format!("{key}.name"))?
+            }
+            None if file.robot_loops.len() == 1 => "robot-loop".to_string(),
+            None => format!("robot-loop-{i}"),
+        };
+        robot_loops.push(RobotLoop {
+            name,
+            tool,
+            rate_hz: c.optional(
+                &raw_loop.rate_hz,
+                1000.0,
+                &format!("{key}.rate_hz"),
+                0.0,
+                false,
+                20_000.0,
+                "positive and at most 20000 Hz",
+            )?,
+            realtime: c.realtime(&raw_loop.realtime, &format!("{key}.realtime"))?,
+        });
+    }
+    Ok(Deployment {
+        origin: origin.to_string(),
+        engine,
+        devices,
+        tools,
+        scene,
+        robot_loops,
+    })
+}
+
+fn resolve_engine(c: &Checker, engine: Option<&raw::Engine>) -> Result<Engine, ConfigError> {
+    let (rate, valid_for_ms, stats_rate, estimator, realtime) = match engine {
+        Some(e) => (
+            c.optional(
+                &e.rate_hz,
+                DEFAULT_RATE_HZ,
+                "engine.rate_hz",
+                0.0,
+                false,
+                20_000.0,
+                "positive and at most 20000 Hz",
+            )?,
+            c.optional(
+                &e.valid_for_ms,
+                DEFAULT_VALID_FOR_MS,
+                "engine.valid_for_ms",
+                0.0,
+                false,
+                60_000.0,
+                "positive and at most 60000 ms",
+            )?,
+            c.optional(
+                &e.stats_rate_hz,
+                DEFAULT_STATS_RATE_HZ,
+                "engine.stats_rate_hz",
+                0.0,
+                false,
+                1000.0,
+                "positive and at most 1000 Hz",
+            )?,
+            match &e.estimator {
+                None => EstimatorKind::ClosedForm,
+                Some(s) if s.get_ref() == "closed-form" => EstimatorKind::ClosedForm,
+                Some(s) => {
+                    return Err(c.at(
+                        s.span(),
+                        format!(
+                            "engine.estimator {:?} is unknown (known: \"closed-form\")",
+                            s.get_ref()
+                        ),
+                    ));
+                }
+            },
+            c.realtime(&e.realtime, "engine.realtime")?,
+        ),
+        None => (
+            DEFAULT_RATE_HZ,
+            DEFAULT_VALID_FOR_MS,
+            DEFAULT_STATS_RATE_HZ,
+            EstimatorKind::ClosedForm,
+            RealtimeRequest::default(),
+        ),
+    };
+    Ok(Engine {
+        period_ns: (1e9 / rate).round() as u64,
+        valid_for_ns: (valid_for_ms * 1e6).round() as u64,
+        estimator,
+        stats_period_ns: (1e9 / stats_rate).round() as u64,
+        realtime,
+    })
+}
+
+fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Device>, ConfigError> {
+    let mut devices = Vec::new();
+    let mut names = HashSet::new();
+    for (i, d) in raw_devices.iter().enumerate() {
+        let key = format!("devices[{i}]");
+        unique(c, &mut names, &d.name, "device")?;
+        let name = c.name(&d.name, &format!("{key}.name"))?;
+        let kind = match d.kind.get_ref().as_str() {
+            "optical" => DeviceKind::Optical,
+            "em" => DeviceKind::Em,
+            other => {
+                return Err(c.at(
+                    d.kind.span(),
+                    format!("{key}.kind {other:?} is unknown (known: \"optical\", \"em\")"),
+                ));
+            }
+        };
+        let default_rate = match kind {
+            DeviceKind::Optical => 60.0,
+            DeviceKind::Em => 40.0,
+        };
+        let rate_hz = c.optional(
+            &d.rate_hz,
+            default_rate,
+            &format!("{key}.rate_hz"),
+            0.0,
+            false,
+            2_000.0,
+            "positive and at most 2000 Hz",
+        )?;
+        let latency_ms = c.optional(
+            &d.latency_ms,
+            0.0,
+            &format!("{key}.latency_ms"),
+            0.0,
+            true,
+            10_000.0,
+            "between 0 and 10000 ms",
+        )?;
+        let driver = match d.driver.get_ref().as_str() {
+            "sim" => {
+                let sim = d.sim.as_ref();
+                let noise_mm = match sim.and_then(|s| s.noise_mm.as_ref()) {
+                    Some(n) => {
+                        let v = c.vector3(n, &format!("{key}.sim.noise_mm"))?;
+                        if v.iter().any(|x| *x < 0.0) {
+                            return Err(
+                                c.at(n.span(), format!("{key}.sim.noise_mm must not be negative"))
+                            );
+                        }
+                        v
+                    }
+                    None => match kind {
+                        DeviceKind::Optical => [0.25, 0.25, 0.25],
+                        DeviceKind::Em => [0.5, 0.5, 0.5],
+                    },
+                };
+                let noise_deg = c.optional(
+                    &sim.and_then(|s| s.noise_deg.clone()),
+                    0.3,
+                    &format!("{key}.sim.noise_deg"),
+                    0.0,
+                    true,
+                    90.0,
+                    "between 0 and 90 degrees",
+                )?;
+                let clock_drift_ppm = c.optional(
+                    &sim.and_then(|s| s.clock_drift_ppm.clone()),
+                    0.0,
+                    &format!("{key}.sim.clock_drift_ppm"),
+                    -10_000.0,
+                    true,
+                    10_000.0,
+                    "between -10000 and 10000 ppm",
+                )?;
+                Driver::Sim(SimDevice {
+                    noise_mm,
+                    noise_rad: noise_deg.to_radians(),
+                    clock_drift_ppm,
+                })
+            }
+            other => {
+                return Err(c.at(
+                    d.driver.span(),
+                    format!("{key}.driver {other:?} is unknown (known: \"sim\")"),
+                ));
+            }
+        };
+        devices.push(Device {
+            name,
+            kind,
+            rate_hz,
+            latency_ns: (latency_ms * 1e6).round() as u64,
+            driver,
+        });
+    }
+    Ok(devices)
+}
+
+fn resolve_tools(
+    c: &Checker,
+    raw_tools: &[raw::Tool],
+    devices: &[Device],
+) -> Result<Vec<Tool>, ConfigError> {
+    let mut tools = Vec::new();
+    let mut names = HashSet::new();
+    for (i, t) in raw_tools.iter().enumerate() {
+        let key = format!("tools[{i}]");
+        if i >= MAX_TOOLS {
+            return Err(c.at(
+                t.name.span(),
+                format!("at most {MAX_TOOLS} tools per deployment"),
+            ));
+        }
+        unique(c, &mut names, &t.name, "tool")?;
+        let name = c.name(&t.name, &format!("{key}.name"))?;
+        let optical_device = c.name(&t.optical_device, &format!("{key}.optical_device"))?;
+        match devices.iter().find(|d| d.name == optical_device) {
+            Some(d) if d.kind == DeviceKind::Optical => {}
+            Some(_) => {
+                return Err(c.at(
+                    t.optical_device.span(),
+                    format!("{key}.optical_device {optical_device:?} is not an optical device"),
+                ));
+            }
+            None => {
+                return Err(c.at(
+                    t.optical_device.span(),
+                    format!(
+                        "{key}.optical_device {optical_device:?} is not a device of this deployment"
+                    ),
+                ));
+            }
+        }
+        let markers_mm = resolve_markers(c, &t.markers_mm, &key)?;
+        let marker_sigma_mm = c.optional(
+            &t.marker_sigma_mm,
+            DEFAULT_MARKER_SIGMA_MM,
+            &format!("{key}.marker_sigma_mm"),
+            0.0,
+            false,
+            100.0,
+            "positive and at most 100 mm",
+        )?;
+        let em =
+            match (&t.em_device, &t.em_sensor) {
+                (None, None) => None,
+                (Some(device), Some(sensor)) => {
+                    let device_name = c.name(device, &format!("{key}.em_device"))?;
+                    match devices.iter().find(|d| d.name == device_name) {
+                        Some(d) if d.kind == DeviceKind::Em => {}
+                        Some(_) => {
+                            return Err(c.at(
+                                device.span(),
+                                format!("{key}.em_device {device_name:?} is not an EM device"),
+                            ));
+                        }
+                        None => return Err(c.at(
+                            device.span(),
+                            format!(
+                                "{key}.em_device {device_name:?} is not a device of this deployment"
+                            ),
+                        )),
+                    }
+                    Some(ToolEm {
+                        device: device_name,
+                        sensor: c.name(sensor, &format!("{key}.em_sensor"))?,
+                    })
+                }
+                (Some(device), None) => {
+                    return Err(c.at(
+                        device.span(),
+                        format!("{key}.em_device needs {key}.em_sensor (the coil's name)"),
+                    ));
+                }
+                (None, Some(sensor)) => {
+                    return Err(c.at(
+                        sensor.span(),
+                        format!("{key}.em_sensor needs {key}.em_device"),
+                    ));
+                }
+            };
+        tools.push(Tool {
+            name,
+            optical_device,
+            markers_mm,
+            marker_sigma_mm,
+            em,
+        });
+    }
+    for device in devices {
+        let (count, max) = match device.kind {
+            DeviceKind::Optical => (
+                tools
+                    .iter()
+                    .filter(|t| t.optical_device == device.name)
+                    .count(),
+                MAX_TOOLS,
+            ),
+            DeviceKind::Em => (
+                tools
+                    .iter()
+                    .filter(|t| t.em.as_ref().is_some_and(|e| e.device == device.name))
+                    .count(),
+                MAX_EM_SENSORS,
+            ),
+        };
+        if count > max {
+            return Err(c.whole(format!(
+                "device {:?} has {count} tools; a frame holds at most {max}",
+                device.name
+            )));
+        }
+    }
+    Ok(tools)
+}
+
+fn resolve_markers(
+    c: &Checker,
+    markers: &Spanned<Vec<Vec<f64>>>,
+    key: &str,
+) -> Result<Vec<[f64; 3]>, ConfigError> {
+    let list = markers.get_ref();
+    if list.len() < 3 || list.len() > MAX_MARKERS_PER_TOOL {
+        return Err(c.at(
+            markers.span(),
+            format!("{key}.markers_mm must list 3 to {MAX_MARKERS_PER_TOOL} markers"),
+        ));
+    }
+    let mut out = Vec::new();
+    for m in list {
+        match m.as_slice() {
+            [x, y, z] if [x, y, z].iter().all(|v| v.is_finite()) => out.push([*x, *y, *z]),
+            _ => return Err(c.at(
+                markers.span(),
+                format!(
+                    "{key}.markers_mm: every marker must be three finite numbers [x, y, z] in mm"
+                ),
+            )),
+        }
+    }
+    // The markers must span a plane (at least 1 mm off their best-fit line), or the tool's
+    // rotation about that line cannot be measured.
+    let n = out.len() as f64;
+    let mean = [0, 1, 2].map(|k| out.iter().map(|m| m[k]).sum::<f64>() / n);
+    let first = out
+        .iter()
+        .map(|m| [m[0] - mean[0], m[1] - mean[1], m[2] - mean[2]])
+        .max_by(|a, b| norm(a).total_cmp(&norm(b)))
+        .unwrap();
+    let axis_len = norm(&first);
+    let off_line = out
+        .iter()
+        .map(|m| {
+            let d = [m[0] - mean[0], m[1] - mean[1], m[2] - mean[2]];
+            if axis_len == 0.0 {
+                return 0.0;
+            }
+            let cross = [
+                d[1] * first[2] - d[2] * first[1],
+                d[2] * first[0] - d[0] * first[2],
+                d[0] * first[1] - d[1] * first[0],
+            ];
+            norm(&cross) / axis_len
+        })
+        .fold(0.0, f64::max);
+    for (i, a) in out.iter().enumerate() {
+        if out[..i]
+            .iter()
+            .any(|b| norm(&[a[0] - b[0], a[1] - b[1], a[2] - b[2]]) < 1.0)
+        {
+            return Err(c.at(
+                markers.span(),
+                format!("{key}.markers_mm: markers {i} and another are closer than 1 mm"),
+            ));
+        }
+    }
+    if off_line < 1.0 {
+        return Err(c.at(markers.span(), format!("{key}.markers_mm: the markers are collinear; the tool's rotation about their line could not be measured")));
+    }
+    Ok(out)
+}
+
+fn norm(v: &[f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scene, ConfigError> {
+    let truth_rate_hz = c.optional(
+        &scene.truth_rate_hz,
+        1000.0,
+        "scene.truth_rate_hz",
+        0.0,
+        false,
+        10_000.0,
+        "positive and at most 10000 Hz",
+    )?;
+    let optical_from_em = match &scene.optical_from_em {
+        Some(p) => c.pose(p, "scene.optical_from_em")?,
+        None => PoseConfig {
+            position_mm: [0.0, 0.0, -1200.0],
+            orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+        },
+    };
+    let distortion = match &scene.distortion {
+        Some(d) => Some(Distortion {
+            center_mm: c.vector3(&d.center_mm, "scene.distortion.center_mm")?,
+            radius_mm: c.number(
+                &d.radius_mm,
+                "scene.distortion.radius_mm",
+                0.0,
+                false,
+                10_000.0,
+                "positive and at most 10000 mm",
+            )?,
+            offset_mm: c.vector3(&d.offset_mm, "scene.distortion.offset_mm")?,
+            rotation_rad: c
+                .optional(
+                    &d.rotation_deg,
+                    0.0,
+                    "scene.distortion.rotation_deg",
+                    -90.0,
+                    true,
+                    90.0,
+                    "between -90 and 90 degrees",
+                )?
+                .to_radians(),
+        }),
+        None => None,
+    };
+    let mut scene_tools = Vec::new();
+    let mut seen = HashSet::new();
+    for (i, s) in scene.tools.iter().enumerate() {
+        let key = format!("scene.tools[{i}]");
+        unique(c, &mut seen, &s.tool, "scene tool")?;
+        let tool = s.tool.get_ref().clone();
+        if !tools.iter().any(|t| t.name == tool) {
+            return Err(c.at(
+                s.tool.span(),
+                format!("{key}.tool {tool:?} is not a tool of this deployment"),
+            ));
+        }
+        let Some(trajectory) = TrajectoryKind::ALL
+            .iter()
+            .find(|(_, n)| *n == s.trajectory.get_ref())
+            .map(|(k, _)| *k)
+        else {
+            let known: Vec<_> = TrajectoryKind::ALL.iter().map(|(_, n)| *n).collect();
+            return Err(c.at(
+                s.trajectory.span(),
+                format!(
+                    "{key}.trajectory {:?} is unknown (known: {})",
+                    s.trajectory.get_ref(),
+                    known.join(", ")
+                ),
+            ));
+        };
+        scene_tools.push(SceneTool {
+            tool,
+            trajectory,
+            period_s: c.optional(
+                &s.period_s,
+                8.0,
+                &format!("{key}.period_s"),
+                0.0,
+                false,
+                3600.0,
+                "positive and at most 3600 s",
+            )?,
+            amplitude_mm: c.optional(
+                &s.amplitude_mm,
+                100.0,
+                &format!("{key}.amplitude_mm"),
+                0.0,
+                true,
+                2000.0,
+                "between 0 and 2000 mm",
+            )?,
+            center_mm: match &s.center_mm {
+                Some(v) => c.vector3(v, &format!("{key}.center_mm"))?,
+                None => [0.0, 0.0, -1500.0],
+            },
+            rotation_amplitude_rad: c
+                .optional(
+                    &s.rotation_amplitude_deg,
+                    15.0,
+                    &format!("{key}.rotation_amplitude_deg"),
+                    0.0,
+                    true,
+                    90.0,
+                    "between 0 and 90 degrees",
+                )?
+                .to_radians(),
+            tool_from_coil: match &s.tool_from_coil {
+                Some(p) => c.pose(p, &format!("{key}.tool_from_coil"))?,
+                None => PoseConfig {
+                    position_mm: [0.0, 20.0, -10.0],
+                    orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+                },
+            },
+        });
+    }
+    let mut occlusions = Vec::new();
+    for (i, o) in scene.occlusions.iter().enumerate() {
+        let key = format!("scene.occlusions[{i}]");
+        let Some(tool_index) = tools.iter().position(|t| t.name == *o.tool.get_ref()) else {
+            return Err(c.at(
+                o.tool.span(),
+                format!(
+                    "{key}.tool {:?} is not a tool of this deployment",
+                    o.tool.get_ref()
+                ),
+            ));
+        };
+        let marker_count = tools[tool_index].markers_mm.len();
+        let hidden_mask = match o.hidden.get_ref() {
+            raw::Hidden::Word(w) if w == "all" => (1u32 << marker_count) - 1,
+            raw::Hidden::Markers(list)
+                if !list.is_empty()
+                    && list.iter().all(|&m| m >= 0 && (m as usize) < marker_count) =>
+            {
+                list.iter().fold(0, |mask, &m| mask | (1 << m))
+            }
+            _ => {
+                return Err(c.at(
+                    o.hidden.span(),
+                    format!(
+                        "{key}.hidden must be \"all\" or a list of marker indices 0..{}",
+                        marker_count - 1
+                    ),
+                ));
+            }
+        };
+        let start_s = c.number(
+            &o.start_s,
+            &format!("{key}.start_s"),
+            0.0,
+            true,
+            1e6,
+            "between 0 and 1e6 s",
+        )?;
+        let duration_s = c.number(
+            &o.duration_s,
+            &format!("{key}.duration_s"),
+            0.0,
+            false,
+            1e6,
+            "positive",
+        )?;
+        let every_s = match &o.every_s {
+            Some(e) => Some(c.number(
+                e,
+                &format!("{key}.every_s"),
+                duration_s,
+                false,
+                1e6,
+                "longer than duration_s",
+            )?),
+            None => None,
+        };
+        occlusions.push(Occlusion {
+            tool_index,
+            start_s,
+            duration_s,
+            every_s,
+            hidden_mask,
+        });
+    }
+    Ok(Scene {
+        seed: scene.seed.unwrap_or(1),
+        truth_rate_hz,
+        optical_from_em,
+        distortion,
+        tools: scene_tools,
+        occlusions,
+    })
+}

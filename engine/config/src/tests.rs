@@ -1,0 +1,155 @@
+use super::*;
+
+fn resolve(text: &str) -> Result<Deployment, ConfigError> {
+    Deployment::from_toml(text, "test.toml")
+}
+
+fn minimal() -> String {
+    r#"
+[[devices]]
+name = "optical"
+kind = "optical"
+driver = "sim"
+
+[[tools]]
+name = "pointer"
+optical_device = "optical"
+markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]
+
+[scene]
+"#
+    .to_string()
+}
+
+#[test]
+fn the_embedded_default_resolves() {
+    let d = Deployment::embedded_default();
+    assert_eq!(d.engine.period_ns, 1_000_000);
+    assert_eq!(d.engine.valid_for_ns, 50_000_000);
+    assert_eq!(d.devices.len(), 2);
+    assert_eq!(d.device("em").unwrap().latency_ns, 8_000_000);
+    assert_eq!(d.tools[0].em.as_ref().unwrap().sensor, "pointer-coil");
+    assert_eq!(d.robot_loops[0].name, "robot-loop");
+    let scene = d.scene.unwrap();
+    assert_eq!(scene.occlusions[1].hidden_mask, 0b1111);
+    assert_eq!(scene.tools[0].trajectory, TrajectoryKind::EightShaped);
+}
+
+#[test]
+fn defaults_fill_what_the_file_leaves_out() {
+    let d = resolve(&minimal()).unwrap();
+    assert_eq!(d.engine.period_ns, 1_000_000);
+    assert_eq!(d.devices[0].rate_hz, 60.0);
+    assert_eq!(d.tools[0].marker_sigma_mm, 0.25);
+}
+
+#[test]
+fn syntax_errors_name_line_and_column() {
+    let err = resolve("[engine]\nrate_hz = = 3\n").unwrap_err();
+    let ConfigError::At { line, column, .. } = err else {
+        panic!("{err}")
+    };
+    assert_eq!((line, column), (2, 11));
+}
+
+#[test]
+fn unknown_keys_are_refused_with_their_location() {
+    let text = format!("{}\n[engine]\nrate_hz = 500\nrat_hz = 3\n", minimal());
+    let line = text.lines().position(|l| l.starts_with("rat_hz")).unwrap() + 1;
+    let err = resolve(&text).unwrap_err().to_string();
+    assert!(
+        err.starts_with(&format!("test.toml:{line}:1: unknown field `rat_hz`")),
+        "{err}"
+    );
+}
+
+#[test]
+fn bad_values_are_refused_not_clamped() {
+    let cases = [
+        (
+            "[engine]\nvalid_for_ms = 0\n",
+            "engine.valid_for_ms must be positive",
+        ),
+        (
+            "[engine.realtime]\nfifo_priority = 120\n",
+            "fifo_priority must be 1..=99",
+        ),
+        (
+            "[[robot_loops]]\ntool = \"stylus\"\n",
+            "\"stylus\" is not a tool",
+        ),
+    ];
+    for (extra, expected) in cases {
+        let err = resolve(&format!("{}{extra}", minimal()))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(expected), "{err}");
+    }
+}
+
+#[test]
+fn collinear_or_too_few_markers_are_refused() {
+    let collinear = minimal().replace("[25, 100, 0]", "[0, 100, 0]");
+    assert!(
+        resolve(&collinear)
+            .unwrap_err()
+            .to_string()
+            .contains("collinear")
+    );
+    let two = minimal().replace(", [25, 100, 0]", "");
+    assert!(
+        resolve(&two)
+            .unwrap_err()
+            .to_string()
+            .contains("3 to 8 markers")
+    );
+}
+
+#[test]
+fn references_must_exist_and_have_the_right_kind() {
+    let wrong = minimal().replace("optical_device = \"optical\"", "optical_device = \"nope\"");
+    let line = wrong.lines().position(|l| l.contains("nope")).unwrap() + 1;
+    let err = resolve(&wrong).unwrap_err().to_string();
+    assert!(err.starts_with(&format!("test.toml:{line}:18:")), "{err}");
+    let em_as_optical = format!(
+        "{}\n[[devices]]\nname = \"em\"\nkind = \"em\"\ndriver = \"sim\"\n",
+        minimal()
+    )
+    .replace("optical_device = \"optical\"", "optical_device = \"em\"");
+    assert!(
+        resolve(&em_as_optical)
+            .unwrap_err()
+            .to_string()
+            .contains("not an optical device")
+    );
+}
+
+#[test]
+fn a_simulated_device_needs_a_scene() {
+    let text = minimal().replace("[scene]", "");
+    assert!(
+        resolve(&text)
+            .unwrap_err()
+            .to_string()
+            .contains("no [scene]")
+    );
+}
+
+#[test]
+fn occlusion_masks_and_periods() {
+    let text = format!(
+        "{}\n[[scene.occlusions]]\ntool = \"pointer\"\nstart_s = 1\nduration_s = 0.5\nevery_s = 2\nhidden = [0, 2]\n",
+        minimal()
+    );
+    let d = resolve(&text).unwrap();
+    let o = d.scene.unwrap().occlusions[0];
+    assert_eq!(o.hidden_mask, 0b101);
+    assert!(!o.active_at(0.9) && o.active_at(1.2) && !o.active_at(1.6) && o.active_at(3.1));
+    let bad = text.replace("hidden = [0, 2]", "hidden = [7]");
+    assert!(
+        resolve(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("hidden must be")
+    );
+}

@@ -1,0 +1,136 @@
+//! A fixed-capacity queue of measurements kept in measurement-time order.
+//!
+//! Inputs arrive with different latencies and rates; each tick drains every channel into this
+//! queue and then feeds the estimators, oldest measurement first, only with measurements taken
+//! at or before the tick's time. Later ones wait for the next tick. Allocation-free.
+
+use posebus_engine::estimator::{EmObservation, OpticalObservation};
+
+/// What was measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Payload {
+    /// An optical frame of one tool.
+    Optical(OpticalObservation),
+    /// An EM frame of one tool's coil.
+    Em(EmObservation),
+}
+
+/// One measurement of one tool, with where it came from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    /// Index of the tool.
+    pub tool: usize,
+    /// Index of the input channel.
+    pub input: usize,
+    /// Measurement time.
+    pub t_meas_ns: u64,
+    /// Arrival time at the driver.
+    pub t_arrival_ns: u64,
+    /// Device frame counter.
+    pub device_frame: u64,
+    /// The data.
+    pub payload: Payload,
+}
+
+/// The queue; holds at most `N` measurements.
+pub struct MeasurementQueue<const N: usize> {
+    items: [Option<Measurement>; N],
+    len: usize,
+}
+
+impl<const N: usize> MeasurementQueue<N> {
+    /// An empty queue.
+    pub fn new() -> Self {
+        Self {
+            items: [None; N],
+            len: 0,
+        }
+    }
+
+    /// Number of queued measurements.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether the queue is empty.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Inserts in time order (after equal times, so arrival order breaks ties). Returns the
+    /// measurement back if the queue is full.
+    pub fn insert(&mut self, m: Measurement) -> Result<(), Measurement> {
+        if self.len == N {
+            return Err(m);
+        }
+        let mut at = self.len;
+        while at > 0 && self.items[at - 1].is_some_and(|prev| prev.t_meas_ns > m.t_meas_ns) {
+            self.items[at] = self.items[at - 1];
+            at -= 1;
+        }
+        self.items[at] = Some(m);
+        self.len += 1;
+        Ok(())
+    }
+
+    /// Removes and returns the oldest measurement if it was taken at or before `t_ns`.
+    pub fn pop_until(&mut self, t_ns: u64) -> Option<Measurement> {
+        let first = self.items[0].filter(|m| m.t_meas_ns <= t_ns)?;
+        self.items.copy_within(1..self.len, 0);
+        self.len -= 1;
+        self.items[self.len] = None;
+        Some(first)
+    }
+}
+
+impl<const N: usize> Default for MeasurementQueue<N> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Vector3};
+
+    fn em(t: u64, input: usize) -> Measurement {
+        Measurement {
+            tool: 0,
+            input,
+            t_meas_ns: t,
+            t_arrival_ns: t,
+            device_frame: 0,
+            payload: Payload::Em(EmObservation {
+                t_meas_ns: t,
+                tracker_from_sensor: Isometry3::identity(),
+                error_rms_mm: 0.0,
+            }),
+        }
+    }
+
+    #[test]
+    fn measurements_come_out_in_time_order_up_to_the_tick() {
+        let mut q = MeasurementQueue::<8>::new();
+        for (t, input) in [(30, 0), (10, 1), (20, 0), (10, 2), (50, 0)] {
+            q.insert(em(t, input)).unwrap();
+        }
+        let mut out = Vec::new();
+        while let Some(m) = q.pop_until(30) {
+            out.push((m.t_meas_ns, m.input));
+        }
+        assert_eq!(out, [(10, 1), (10, 2), (20, 0), (30, 0)]);
+        assert_eq!(q.len(), 1, "the measurement after the tick waits");
+        assert_eq!(q.pop_until(49), None);
+        assert_eq!(q.pop_until(50).unwrap().t_meas_ns, 50);
+        let _ = Vector3::<f64>::zeros();
+    }
+
+    #[test]
+    fn a_full_queue_hands_the_measurement_back() {
+        let mut q = MeasurementQueue::<2>::new();
+        q.insert(em(1, 0)).unwrap();
+        q.insert(em(2, 0)).unwrap();
+        assert!(q.insert(em(3, 0)).is_err());
+    }
+}

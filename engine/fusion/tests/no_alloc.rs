@@ -1,0 +1,200 @@
+//! The fusion tick allocates nothing of its own: a counting global allocator counts every
+//! allocation made on the loop thread while `Fusion::tick` runs, over thousands of ticks with
+//! real optical and EM frames flowing through shared memory and poses published.
+//!
+//! iceoryx2 0.10 boxes one small reference count per loaned sample and frees it when the
+//! sample is sent (`ChunkMutSharedState::new` in `Publisher::loan_uninit`); receiving and
+//! notifying allocate nothing. So the tick's allocations must be exactly one per published
+//! sample, each small and freed before the tick returns.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use posebus_config::{Deployment, DeviceKind};
+use posebus_engine::geometry::parts_from_isometry;
+use posebus_fusion::Fusion;
+use posebus_fusion::events::EventSink;
+use posebus_rt::{DeadlineLoop, clock};
+use posebus_shm_schema::{
+    EmFrame, FusedPose, Name, OpticalFrame, OpticalTool, Pose, Stamp, em_flags, status, tool_flags,
+};
+use posebus_sim::scene::Scene;
+use posebus_transport::{Publisher, Subscriber, create_node_with_prefix};
+
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+static DEALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+static LARGEST: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+            LARGEST.fetch_max(layout.size() as u64, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if COUNTING.with(Cell::get) {
+            DEALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn counted<R>(f: impl FnOnce() -> R) -> R {
+    COUNTING.with(|c| c.set(true));
+    let r = f();
+    COUNTING.with(|c| c.set(false));
+    r
+}
+
+#[test]
+fn the_tick_allocates_nothing_while_fusing_and_publishing() {
+    let prefix = format!("posebus_noalloc_{}_", std::process::id());
+    let node = create_node_with_prefix("no-alloc", &prefix).unwrap();
+    let deployment = Deployment::embedded_default();
+    let mut scene = Scene::new(&deployment).unwrap();
+    let optical_index = scene
+        .devices
+        .iter()
+        .position(|d| d.kind == DeviceKind::Optical)
+        .unwrap();
+    let em_index = scene
+        .devices
+        .iter()
+        .position(|d| d.kind == DeviceKind::Em)
+        .unwrap();
+
+    let mut optical_pub = Publisher::<OpticalFrame>::open(&node, "posebus/optical/frames").unwrap();
+    let mut em_pub = Publisher::<EmFrame>::open(&node, "posebus/em/frames").unwrap();
+    let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
+    let mut fusion = Fusion::build(&node, &deployment, EventSink::discarding()).unwrap();
+
+    // Synthetic time, one tick per millisecond without sleeping, starting 20 s in the past so
+    // that every stamp stays before the real publish time (samples from the future are
+    // rejected by validation).
+    let t0 = clock::now_ns() - 20_000_000_000;
+    let mut ticks = DeadlineLoop::new(1_000_000, t0);
+    let mut optical;
+    let mut em;
+    let (warm_up, measured) = (2_000u64, 10_000u64);
+    let mut valid_poses = 0;
+    let mut published_inputs = 0;
+    let mut published_before = 0;
+    for step in 0..warm_up + measured {
+        let now = t0 + step * 1_000_000;
+        let t_s = (now - t0) as f64 * 1e-9;
+        if step % 16 == 0 {
+            optical = OpticalFrame::EMPTY;
+            optical.stamp = Stamp {
+                seq: 0,
+                t_meas_ns: now - 500_000,
+                t_arrival_ns: now,
+                t_publish_ns: 0,
+                device_frame: step,
+            };
+            optical.device = Name::new("optical").unwrap();
+            scene.measure_optical(optical_index, t_s, |m| {
+                let mut tool = OpticalTool::EMPTY;
+                tool.name = Name::new("pointer").unwrap();
+                tool.marker_count = m.marker_count as u32;
+                tool.marker_visible = m.visible;
+                tool.flags = tool_flags::MISSING;
+                for (slot, p) in tool.markers_mm.iter_mut().zip(&m.markers_mm) {
+                    *slot = (*p).into();
+                }
+                optical.tools[0] = tool;
+                optical.tool_count = 1;
+            });
+            optical_pub.publish(&mut optical).unwrap();
+            published_inputs += 1;
+        }
+        if step % 25 == 0 {
+            em = EmFrame::EMPTY;
+            em.stamp = Stamp {
+                seq: 0,
+                t_meas_ns: now - 500_000,
+                t_arrival_ns: now,
+                t_publish_ns: 0,
+                device_frame: step,
+            };
+            em.device = Name::new("em").unwrap();
+            scene.measure_em(em_index, t_s, |c| {
+                let (position_mm, orientation_wxyz) = parts_from_isometry(&c.tracker_from_sensor);
+                em.sensors[0].tracker_from_sensor = Pose {
+                    position_mm,
+                    orientation_wxyz,
+                };
+                em.sensors[0].name = Name::new("pointer-coil").unwrap();
+                em.sensors[0].flags = em_flags::POSE_VALID;
+                em.sensor_count = 1;
+            });
+            em_pub.publish(&mut em).unwrap();
+        }
+        let tick = ticks.tick_at(now);
+        if step == warm_up {
+            published_before = fusion.samples_published();
+        }
+        if step >= warm_up {
+            counted(|| fusion.tick(&tick));
+        } else {
+            fusion.tick(&tick);
+        }
+        while let Some(pose) = fused.receive().unwrap() {
+            if pose.status & (status::FULL_OPTICAL | status::PARTIAL_OPTICAL) != 0
+                && pose.valid == 1
+            {
+                valid_poses += 1;
+            }
+        }
+    }
+    let loans = fusion.samples_published() - published_before;
+    let allocations = ALLOCATIONS.load(Ordering::Relaxed);
+    assert_eq!(
+        allocations, loans,
+        "allocations inside Fusion::tick beyond iceoryx2's one per loaned sample"
+    );
+    assert_eq!(
+        DEALLOCATIONS.load(Ordering::Relaxed),
+        allocations,
+        "every allocation is freed within its tick"
+    );
+    assert!(
+        LARGEST.load(Ordering::Relaxed) <= 64,
+        "iceoryx2's loan block is a small reference count"
+    );
+    // The ticks did real work: frames were fused into valid poses and published.
+    assert!(published_inputs > 700);
+    assert!(
+        valid_poses > (measured as usize) / 2,
+        "only {valid_poses} valid poses"
+    );
+    assert_eq!(fused.counters().lost, 0);
+    assert_eq!(fusion.stats().ticks, warm_up + measured);
+    for entry in std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        if entry.file_name().to_string_lossy().starts_with(&prefix) {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}

@@ -317,6 +317,9 @@ pub struct RobotLoop {
     pub tool: String,
     /// Its rate, Hz.
     pub rate_hz: f64,
+    /// Offset of its deadlines after the engine's tick grid, ns (so it reads each pose just
+    /// after the engine publishes it).
+    pub phase_ns: u64,
     /// Real-time setup of its loop thread.
     pub realtime: RealtimeRequest,
 }

@@ -128,5 +128,6 @@ pub struct RobotLoop {
     pub name: Option<Spanned<String>>,
     pub tool: Spanned<String>,
     pub rate_hz: Option<Spanned<f64>>,
+    pub phase_us: Option<Spanned<f64>>,
     pub realtime: Option<Realtime>,
 }

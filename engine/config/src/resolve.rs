@@ -215,6 +215,16 @@ pub(crate) fn resolve(
                 20_000.0,
                 "positive and at most 20000 Hz",
             )?,
+            phase_ns: (c.optional(
+                &raw_loop.phase_us,
+                250.0,
+                &format!("{key}.phase_us"),
+                0.0,
+                true,
+                1e6,
+                "between 0 and 1e6 us",
+            )? * 1e3)
+                .round() as u64,
             realtime: c.realtime(&raw_loop.realtime, &format!("{key}.realtime"))?,
         });
     }

@@ -20,7 +20,7 @@ use posebus_shm_schema::{
     EmFrame, FusedPose, Name, OpticalFrame, OpticalTool, Pose, Stamp, em_flags, status, tool_flags,
 };
 use posebus_sim::scene::Scene;
-use posebus_transport::{Publisher, Subscriber, create_node_with_prefix};
+use posebus_transport::{Publisher, Subscriber, create_node_with_prefix, remove_namespace_files};
 
 struct Counting;
 
@@ -65,10 +65,8 @@ fn counted<R>(f: impl FnOnce() -> R) -> R {
     r
 }
 
-#[test]
-fn the_tick_allocates_nothing_while_fusing_and_publishing() {
-    let prefix = format!("posebus_noalloc_{}_", std::process::id());
-    let node = create_node_with_prefix("no-alloc", &prefix).unwrap();
+fn fuse_and_count(prefix: &str) {
+    let node = create_node_with_prefix("no-alloc", prefix).unwrap();
     let deployment = Deployment::embedded_default();
     let mut scene = Scene::new(&deployment).unwrap();
     let optical_index = scene
@@ -188,13 +186,11 @@ fn the_tick_allocates_nothing_while_fusing_and_publishing() {
     );
     assert_eq!(fused.counters().lost, 0);
     assert_eq!(fusion.stats().ticks, warm_up + measured);
-    for entry in std::fs::read_dir("/dev/shm")
-        .into_iter()
-        .flatten()
-        .flatten()
-    {
-        if entry.file_name().to_string_lossy().starts_with(&prefix) {
-            let _ = std::fs::remove_file(entry.path());
-        }
-    }
+}
+
+#[test]
+fn the_tick_allocates_nothing_while_fusing_and_publishing() {
+    let prefix = format!("posebus_noalloc_{}_", std::process::id());
+    fuse_and_count(&prefix);
+    remove_namespace_files(&prefix);
 }

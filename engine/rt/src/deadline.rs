@@ -71,10 +71,21 @@ impl DeadlineLoop {
         }
     }
 
-    /// A loop whose first deadline is one period from now, aligned to the period grid.
+    /// A loop whose first deadline is one period from now, aligned to the period grid
+    /// (multiples of the period on `CLOCK_MONOTONIC`, so loops of one host share a grid).
     pub fn starting_now(period_ns: u64) -> Self {
+        Self::starting_now_with_phase(period_ns, 0)
+    }
+
+    /// Like [`starting_now`](Self::starting_now), with every deadline `phase_ns` after the
+    /// grid: a consumer running `phase_ns` behind the fusion engine's ticks reads each pose
+    /// right after it is published instead of just before.
+    pub fn starting_now_with_phase(period_ns: u64, phase_ns: u64) -> Self {
         let now = clock::now_ns();
-        Self::new(period_ns, (now / period_ns + 1) * period_ns)
+        Self::new(
+            period_ns,
+            (now / period_ns + 1) * period_ns + phase_ns % period_ns,
+        )
     }
 
     /// The loop period.

@@ -111,6 +111,13 @@ pub trait Topic: ZeroCopySend + Copy + Debug + Send + 'static {
     /// Called by the publisher right before sending: sets the sequence number and the
     /// publish time.
     fn set_published(&mut self, seq: u64, t_publish_ns: u64);
+
+    /// The iceoryx2 type name of the payload (`posebus.<Type>.v<SCHEMA_VERSION>`), which
+    /// every process opening the channel must declare.
+    fn iceoryx_type_name() -> &'static str {
+        // SAFETY: the derive only returns the literal given to #[type_name].
+        unsafe { <Self as ZeroCopySend>::type_name() }
+    }
 }
 
 impl Topic for OpticalFrame {

@@ -539,3 +539,27 @@ pub fn retry<T, E: core::fmt::Display>(
         }
     }
 }
+
+/// Removes every file of the iceoryx2 namespace `prefix` (shared memory in `/dev/shm` and
+/// the files under iceoryx2's root directory). For tests that give each run its own
+/// namespace: call it only once no process uses the namespace any more.
+pub fn remove_namespace_files(prefix: &str) {
+    let root = Config::default().global.root_path().to_string();
+    let mut dirs = vec![
+        std::path::PathBuf::from("/dev/shm"),
+        std::path::PathBuf::from(&root),
+    ];
+    let mut index = 0;
+    while index < dirs.len() {
+        let dir = dirs[index].clone();
+        index += 1;
+        for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+            let path = entry.path();
+            if path.is_dir() && path.starts_with(&root) {
+                dirs.push(path);
+            } else if entry.file_name().to_string_lossy().starts_with(prefix) {
+                let _ = std::fs::remove_file(path);
+            }
+        }
+    }
+}

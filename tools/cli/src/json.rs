@@ -1,0 +1,172 @@
+//! Samples as JSON objects, for `posebus echo --json` (one object per line).
+
+use posebus_shm_schema::{
+    EmFrame, EngineStats, FusedPose, Health, LatencyHistogram, Name, OpticalFrame, Pose, STATE_DIM,
+    Stamp, TruthFrame, em_flags, status, tool_flags,
+};
+use serde_json::{Value, json};
+
+fn name(n: &Name) -> Value {
+    n.as_str().map(Value::from).unwrap_or(Value::Null)
+}
+
+fn stamp(s: &Stamp) -> Value {
+    json!({
+        "seq": s.seq, "t_meas_ns": s.t_meas_ns, "t_arrival_ns": s.t_arrival_ns,
+        "t_publish_ns": s.t_publish_ns, "device_frame": s.device_frame,
+    })
+}
+
+fn pose(p: &Pose) -> Value {
+    json!({"position_mm": p.position_mm, "orientation_wxyz": p.orientation_wxyz})
+}
+
+fn ms(ns: u64) -> f64 {
+    ns as f64 * 1e-6
+}
+
+/// A fused pose, judged at `received_ns`: `valid` and `age_ms` are as of reception.
+pub fn fused(p: &FusedPose, received_ns: u64) -> Value {
+    let sigma = |range: std::ops::Range<usize>| -> Vec<f64> {
+        range
+            .map(|i| p.covariance[i * STATE_DIM + i].max(0.0).sqrt())
+            .collect()
+    };
+    json!({
+        "seq": p.seq,
+        "tool": name(&p.tool),
+        "t_ns": p.t_pose_ns,
+        "t_tick_ns": p.t_tick_ns,
+        "t_meas_ns": p.t_meas_ns,
+        "t_arrival_ns": p.t_arrival_ns,
+        "t_publish_ns": p.t_publish_ns,
+        "device_frame": p.device_frame,
+        "position_mm": p.tracker_from_tool.position_mm,
+        "orientation_wxyz": p.tracker_from_tool.orientation_wxyz,
+        "velocity_mm_s": p.velocity_mm_s,
+        "angular_velocity_rad_s": p.angular_velocity_rad_s,
+        "position_sigma_mm": sigma(0..3),
+        "rotation_sigma_rad": sigma(6..9),
+        "status": status::names(p.status).collect::<Vec<_>>(),
+        "markers_used": p.markers_used,
+        "markers_total": p.markers_total,
+        "valid": p.is_valid_at(received_ns),
+        "valid_when_published": p.valid == 1,
+        "age_ms": if p.t_meas_ns == 0 { Value::Null } else { json!(ms(p.age_at(received_ns))) },
+        "valid_for_ms": ms(p.valid_for_ns),
+        "em_discrepancy_mm": p.em_discrepancy_mm,
+        "em_discrepancy_rad": p.em_discrepancy_rad,
+    })
+}
+
+fn flag_names(bits: u32, names: &[(u32, &'static str)]) -> Vec<&'static str> {
+    names
+        .iter()
+        .filter(|(bit, _)| bits & bit != 0)
+        .map(|(_, n)| *n)
+        .collect()
+}
+
+/// An optical frame.
+pub fn optical(f: &OpticalFrame) -> Value {
+    let flags = [
+        (tool_flags::TRANSFORM_VALID, "transform_valid"),
+        (tool_flags::MISSING, "missing"),
+        (tool_flags::DISABLED, "disabled"),
+        (tool_flags::OUT_OF_VOLUME, "out_of_volume"),
+        (
+            tool_flags::PARTIALLY_OUT_OF_VOLUME,
+            "partially_out_of_volume",
+        ),
+    ];
+    let tools: Vec<Value> = f
+        .tools()
+        .iter()
+        .map(|t| {
+            let markers: Vec<Value> = (0..t.marker_count as usize)
+                .map(|i| if t.marker_visible & (1 << i) != 0 { json!(t.markers_mm[i]) } else { Value::Null })
+                .collect();
+            json!({
+                "name": name(&t.name), "port_handle": t.port_handle, "port_status": t.port_status,
+                "flags": flag_names(t.flags, &flags),
+                "tracker_from_tool": if t.flags & tool_flags::TRANSFORM_VALID != 0 { pose(&t.tracker_from_tool) } else { Value::Null },
+                "rms_error_mm": t.rms_error_mm, "markers_visible": t.visible_count(), "markers_mm": markers,
+            })
+        })
+        .collect();
+    json!({"stamp": stamp(&f.stamp), "device": name(&f.device), "system_status": f.system_status, "tools": tools, "stray_markers_mm": f.stray_markers()})
+}
+
+/// An EM frame.
+pub fn em(f: &EmFrame) -> Value {
+    let flags = [
+        (em_flags::POSE_VALID, "pose_valid"),
+        (em_flags::MISSING, "missing"),
+        (em_flags::DISABLED, "disabled"),
+        (em_flags::OUT_OF_VOLUME, "out_of_volume"),
+        (em_flags::PARTIALLY_OUT_OF_VOLUME, "partially_out_of_volume"),
+    ];
+    let sensors: Vec<Value> = f
+        .sensors()
+        .iter()
+        .map(|s| {
+            json!({
+                "name": name(&s.name), "port_handle": s.port_handle, "flags": flag_names(s.flags, &flags),
+                "tracker_from_sensor": if s.flags & em_flags::POSE_VALID != 0 { pose(&s.tracker_from_sensor) } else { Value::Null },
+                "error_rms_mm": s.error_rms_mm,
+            })
+        })
+        .collect();
+    json!({"stamp": stamp(&f.stamp), "device": name(&f.device), "system_status": f.system_status, "sensors": sensors})
+}
+
+fn quantiles(h: &LatencyHistogram) -> Value {
+    json!({"p50": h.quantile(0.5), "p99": h.quantile(0.99), "count": h.total()})
+}
+
+/// Engine statistics (histograms summarized as quantiles since start).
+pub fn stats(s: &EngineStats) -> Value {
+    let inputs: Vec<Value> = s
+        .inputs()
+        .iter()
+        .map(|i| {
+            json!({
+                "service": name(&i.service), "received": i.received, "rejected": i.rejected, "lost": i.lost,
+                "restarts": i.restarts, "out_of_order": i.out_of_order, "publishers": i.publishers,
+                "last_t_meas_ns": i.last_t_meas_ns,
+            })
+        })
+        .collect();
+    json!({
+        "seq": s.seq, "t_publish_ns": s.t_publish_ns, "period_ns": s.period_ns, "ticks": s.ticks,
+        "skipped_periods": s.skipped_periods, "overruns": s.overruns, "poses_published": s.poses_published,
+        "lateness_ns": quantiles(&s.lateness), "lateness_max_ns": s.lateness_max_ns,
+        "compute_ns": quantiles(&s.compute), "compute_max_ns": s.compute_max_ns,
+        "rt_flags": s.rt_flags, "cpu": s.cpu, "priority": s.priority, "inputs": inputs,
+    })
+}
+
+/// A health report.
+pub fn health(h: &Health) -> Value {
+    json!({
+        "seq": h.seq, "t_publish_ns": h.t_publish_ns, "process": name(&h.process), "pid": h.pid,
+        "state": h.state().map(|s| s.as_str()), "detail": h.detail(), "published": h.published,
+        "rejected": h.rejected, "errors": h.errors, "reconnects": h.reconnects,
+    })
+}
+
+/// A ground-truth frame.
+pub fn truth(f: &TruthFrame) -> Value {
+    let tools: Vec<Value> = f
+        .tools()
+        .iter()
+        .map(|t| {
+            json!({
+                "name": name(&t.name), "tracker_from_tool": pose(&t.tracker_from_tool),
+                "velocity_mm_s": t.velocity_mm_s, "angular_velocity_rad_s": t.angular_velocity_rad_s,
+                "hidden_markers": t.hidden_markers,
+            })
+        })
+        .collect();
+    json!({"stamp": stamp(&f.stamp), "tools": tools})
+}

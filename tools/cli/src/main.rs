@@ -1,0 +1,72 @@
+//! `posebus`: the command line of a posebus host.
+//!
+//! - `posebus up` starts a whole deployment from one TOML file (or the embedded default) as
+//!   child processes, shows a live status line per second, and stops them all cleanly.
+//! - `posebus list` lists posebus services and nodes (alive or dead).
+//! - `posebus echo SERVICE` prints a channel's samples, as text or JSON lines.
+//! - `posebus check` resolves a deployment file and reports the first problem.
+
+mod echo;
+mod json;
+mod list;
+mod status;
+mod up;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// posebus: hard-timed acquisition and sensor fusion for surgical navigation.
+#[derive(Parser)]
+#[command(name = "posebus", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Start a deployment (default: the embedded simulated one) and show its status live.
+    Up(up::Args),
+    /// List posebus services and nodes.
+    List(list::Args),
+    /// Print the samples of a service.
+    Echo(echo::Args),
+    /// Check a deployment file without starting anything.
+    Check {
+        /// Deployment file (default: the embedded default deployment).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+}
+
+fn main() -> ExitCode {
+    posebus_rt::logging::init("posebus");
+    match Cli::parse().command {
+        Command::Up(args) => up::run(&args),
+        Command::List(args) => list::run(&args),
+        Command::Echo(args) => echo::run(&args),
+        Command::Check { config } => check(config),
+    }
+}
+
+fn check(config: Option<PathBuf>) -> ExitCode {
+    match posebus_config::Deployment::load_or_default(config.as_deref()) {
+        Ok(d) => {
+            println!(
+                "{}: ok ({} devices, {} tools, {} robot loops, engine at {} Hz)",
+                d.origin,
+                d.devices.len(),
+                d.tools.len(),
+                d.robot_loops.len(),
+                1e9 / d.engine.period_ns as f64
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("{e}");
+            ExitCode::from(2)
+        }
+    }
+}

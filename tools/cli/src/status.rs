@@ -1,0 +1,236 @@
+//! The live status board of `posebus up`: one line per second with, per channel, its rate
+//! and the age of its newest measurement, per tool its status in words, the engine's
+//! wake-up lateness and skipped periods, and each process's health state.
+
+use posebus_config::{Deployment, DeviceKind};
+use posebus_rt::clock;
+use posebus_shm_schema::{EmFrame, EngineStats, FusedPose, Health, OpticalFrame, services, status};
+use posebus_transport::{Node, Subscriber, TransportError};
+
+enum DeviceSubscriber {
+    Optical(Subscriber<OpticalFrame>),
+    Em(Subscriber<EmFrame>),
+}
+
+struct DeviceWatch {
+    name: String,
+    subscriber: DeviceSubscriber,
+    count: u64,
+    newest_t_meas_ns: u64,
+}
+
+struct ToolWatch {
+    name: String,
+    subscriber: Subscriber<FusedPose>,
+    count: u64,
+    last: Option<FusedPose>,
+}
+
+struct HealthWatch {
+    process: String,
+    subscriber: Subscriber<Health>,
+    last: Option<Health>,
+}
+
+/// Subscribes to every channel of a deployment and summarizes it.
+pub struct StatusBoard {
+    devices: Vec<DeviceWatch>,
+    tools: Vec<ToolWatch>,
+    stats: Subscriber<EngineStats>,
+    stats_now: Option<EngineStats>,
+    stats_window_start: Option<EngineStats>,
+    health: Vec<HealthWatch>,
+    window_start_ns: u64,
+}
+
+/// The words a user reads for a pose's status.
+pub fn status_words(p: &FusedPose, now_ns: u64) -> String {
+    let source = if p.status & status::FULL_OPTICAL != 0 {
+        "tracked"
+    } else if p.status & status::PARTIAL_OPTICAL != 0 {
+        "partial"
+    } else if p.status & status::EM_AIDED != 0 {
+        "EM-aided"
+    } else if p.status & status::PREDICTED_ONLY != 0 {
+        "predicted"
+    } else {
+        "not seen"
+    };
+    let validity = if p.is_valid_at(now_ns) {
+        "valid"
+    } else {
+        "STALE"
+    };
+    format!("{source} {}/{} {validity}", p.markers_used, p.markers_total)
+}
+
+fn ms(ns: u64) -> String {
+    format!("{:.1} ms", ns as f64 * 1e-6)
+}
+
+impl StatusBoard {
+    /// Opens a subscriber on every device, tool, statistics and health channel.
+    pub fn open(
+        node: &Node,
+        deployment: &Deployment,
+        processes: &[String],
+    ) -> Result<Self, TransportError> {
+        let mut devices = Vec::new();
+        for d in &deployment.devices {
+            let subscriber = match d.kind {
+                DeviceKind::Optical => {
+                    DeviceSubscriber::Optical(Subscriber::open(node, &d.service(), 128)?)
+                }
+                DeviceKind::Em => DeviceSubscriber::Em(Subscriber::open(node, &d.service(), 128)?),
+            };
+            devices.push(DeviceWatch {
+                name: d.name.clone(),
+                subscriber,
+                count: 0,
+                newest_t_meas_ns: 0,
+            });
+        }
+        let mut tools = Vec::new();
+        for t in &deployment.tools {
+            tools.push(ToolWatch {
+                name: t.name.clone(),
+                subscriber: Subscriber::open(node, &t.service(), 512)?,
+                count: 0,
+                last: None,
+            });
+        }
+        let mut health = Vec::new();
+        for p in processes {
+            health.push(HealthWatch {
+                process: p.clone(),
+                subscriber: Subscriber::open(node, &services::health(p), 16)?,
+                last: None,
+            });
+        }
+        Ok(Self {
+            devices,
+            tools,
+            stats: Subscriber::open(node, services::ENGINE_STATS, 16)?,
+            stats_now: None,
+            stats_window_start: None,
+            health,
+            window_start_ns: clock::now_ns(),
+        })
+    }
+
+    /// Takes every queued sample. Call often (every 50 ms keeps up with 1 kHz poses).
+    pub fn poll(&mut self) {
+        for d in &mut self.devices {
+            loop {
+                let t_meas = match &mut d.subscriber {
+                    DeviceSubscriber::Optical(s) => {
+                        s.receive().ok().flatten().map(|f| f.stamp.t_meas_ns)
+                    }
+                    DeviceSubscriber::Em(s) => {
+                        s.receive().ok().flatten().map(|f| f.stamp.t_meas_ns)
+                    }
+                };
+                let Some(t_meas) = t_meas else { break };
+                d.count += 1;
+                d.newest_t_meas_ns = d.newest_t_meas_ns.max(t_meas);
+            }
+        }
+        for t in &mut self.tools {
+            while let Ok(Some(pose)) = t.subscriber.receive() {
+                t.count += 1;
+                t.last = Some(*pose);
+            }
+        }
+        while let Ok(Some(stats)) = self.stats.receive() {
+            self.stats_now = Some(*stats);
+        }
+        for h in &mut self.health {
+            while let Ok(Some(report)) = h.subscriber.receive() {
+                h.last = Some(*report);
+            }
+        }
+    }
+
+    /// The status line for the window since the previous line; starts a new window.
+    pub fn line(&mut self, elapsed_s: f64) -> String {
+        let now = clock::now_ns();
+        let window_s = ((now - self.window_start_ns) as f64 * 1e-9).max(1e-3);
+        let mut parts = vec![format!("[{elapsed_s:5.0} s]")];
+        for d in &mut self.devices {
+            let age = if d.newest_t_meas_ns == 0 {
+                "no data".to_string()
+            } else {
+                ms(now.saturating_sub(d.newest_t_meas_ns))
+            };
+            parts.push(format!(
+                "{} {:.0} Hz {age}",
+                d.name,
+                d.count as f64 / window_s
+            ));
+            d.count = 0;
+        }
+        for t in &mut self.tools {
+            let state = match &t.last {
+                Some(p) => format!(
+                    "{} {}",
+                    status_words(p, now),
+                    if p.t_meas_ns == 0 {
+                        "-".into()
+                    } else {
+                        ms(p.age_at(now))
+                    }
+                ),
+                None => "no poses".to_string(),
+            };
+            parts.push(format!(
+                "{} {:.0} Hz {state}",
+                t.name,
+                t.count as f64 / window_s
+            ));
+            t.count = 0;
+        }
+        match (&self.stats_now, &self.stats_window_start) {
+            (Some(now_stats), start) => {
+                let (lateness, ticks, skipped) = match start {
+                    Some(s) => (
+                        now_stats.lateness.since(&s.lateness),
+                        now_stats.ticks - s.ticks.min(now_stats.ticks),
+                        now_stats.skipped_periods.saturating_sub(s.skipped_periods),
+                    ),
+                    None => (
+                        now_stats.lateness,
+                        now_stats.ticks,
+                        now_stats.skipped_periods,
+                    ),
+                };
+                let late = lateness
+                    .quantile(0.5)
+                    .map(|v| format!("{:.0} us", v as f64 * 1e-3))
+                    .unwrap_or("-".into());
+                let share = 100.0 * skipped as f64 / (ticks + skipped).max(1) as f64;
+                parts.push(format!(
+                    "engine wake-up late p50 {late}, skipped {share:.1}%"
+                ));
+                self.stats_window_start = self.stats_now;
+            }
+            (None, _) => parts.push("engine: no statistics yet".to_string()),
+        }
+        let health: Vec<String> = self
+            .health
+            .iter()
+            .map(|h| {
+                format!(
+                    "{} {}",
+                    h.process,
+                    h.last
+                        .and_then(|r| r.state())
+                        .map(|s| s.as_str())
+                        .unwrap_or("?")
+                )
+            })
+            .collect();
+        parts.push(health.join(", "));
+        self.window_start_ns = now;
+        parts.join(" | ")
+    }
+}

@@ -1,0 +1,345 @@
+//! The posebus consumer client: read a tool's fused poses from shared memory.
+//!
+//! A [`PoseReader`] subscribes to `posebus/fused/<tool>`. [`PoseReader::latest`] returns the
+//! newest pose without blocking; [`PoseReader::wait_next`] sleeps until the fusion publishes
+//! the next one (or a timeout passes). Every reading is judged with this process's clock at
+//! the moment of reading: a pose that was valid when published but whose newest measurement
+//! is now older than the engine's bound K is *not* valid. The safe call is the short one:
+//! [`PoseReader::latest_valid`] returns a pose only if it may be acted on now.
+//!
+//! ```
+//! use posebus_client::{Freshness, PoseReader};
+//! use posebus_shm_schema::{FusedPose, Name, status};
+//! use posebus_transport::{Publisher, create_node_with_prefix};
+//!
+//! let node = create_node_with_prefix("doc-client", "posebus_doc_client_").unwrap();
+//! let mut reader = PoseReader::open(&node, "pointer").unwrap();
+//! assert_eq!(reader.latest().map(|r| r.freshness()), None); // nothing published yet
+//!
+//! // The fusion process publishes (here, in the same process for the example).
+//! let mut fusion = Publisher::<FusedPose>::open(&node, "posebus/fused/pointer").unwrap();
+//! let now = posebus_rt::clock::now_ns();
+//! let mut pose = FusedPose::EMPTY;
+//! pose.tool = Name::new("pointer").unwrap();
+//! pose.status = status::FULL_OPTICAL;
+//! pose.valid = 1;
+//! pose.t_meas_ns = now - 5_000_000; // measured 5 ms ago
+//! pose.t_tick_ns = now;
+//! pose.valid_for_ns = 50_000_000; // K = 50 ms
+//! fusion.publish(&mut pose).unwrap();
+//!
+//! let reading = reader.latest_valid().expect("fresh and valid");
+//! assert_eq!(reading.freshness(), Freshness::Valid);
+//! assert!(reading.age_ns() >= 5_000_000);
+//! ```
+#![deny(missing_docs)]
+
+use core::time::Duration;
+
+use nalgebra::Isometry3;
+use posebus_rt::clock;
+use posebus_shm_schema::{FusedPose, services, status};
+use posebus_transport::{Node, ReceiveCounters, Subscriber, TransportError};
+
+/// Errors of the client.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The tool's channel cannot be opened.
+    #[error(transparent)]
+    Open(#[from] TransportError),
+    /// Receiving failed (the shared-memory connection broke).
+    #[error("cannot receive a pose: {0:?}")]
+    Receive(posebus_transport::iceoryx2::port::ReceiveError),
+    /// Waiting failed (e.g. interrupted by a signal).
+    #[error("cannot wait for a pose: {0:?}")]
+    Wait(posebus_transport::iceoryx2::port::listener::ListenerWaitError),
+}
+
+/// How usable a reading is right now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Freshness {
+    /// Valid: the engine marked it valid and its newest measurement is younger than K.
+    Valid,
+    /// The engine marked it valid, but its newest measurement is now older than K.
+    Stale {
+        /// Age of the newest measurement now, ns.
+        age_ns: u64,
+    },
+    /// The engine did not mark it valid (tool never seen, or not measured recently).
+    Invalid {
+        /// The pose's [`status`] bits.
+        status: u32,
+    },
+}
+
+/// A pose as read by this process, with when it was received and how old it is now.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseReading {
+    /// The pose as published.
+    pub pose: FusedPose,
+    /// When this process received it (`CLOCK_MONOTONIC`).
+    pub received_ns: u64,
+    /// When this reading was made.
+    pub read_ns: u64,
+    /// Whether it arrived since the previous call (false: the same pose again).
+    pub is_new: bool,
+}
+
+impl PoseReading {
+    /// Age of the pose's newest measurement at the time of reading, ns.
+    pub fn age_ns(&self) -> u64 {
+        self.pose.age_at(self.read_ns)
+    }
+
+    /// How usable the pose is at the time of reading.
+    pub fn freshness(&self) -> Freshness {
+        if self.pose.valid != 1 {
+            Freshness::Invalid {
+                status: self.pose.status,
+            }
+        } else if self.pose.is_valid_at(self.read_ns) {
+            Freshness::Valid
+        } else {
+            Freshness::Stale {
+                age_ns: self.age_ns(),
+            }
+        }
+    }
+
+    /// Whether the pose may be acted on at the time of reading.
+    pub fn is_valid(&self) -> bool {
+        self.freshness() == Freshness::Valid
+    }
+
+    /// The pose of the tool in the tracker frame, only if it may be acted on now.
+    pub fn tracker_from_tool(&self) -> Option<Isometry3<f64>> {
+        self.is_valid().then(|| {
+            let p = &self.pose.tracker_from_tool;
+            let [w, x, y, z] = p.orientation_wxyz;
+            Isometry3::from_parts(
+                nalgebra::Translation3::from(p.position_mm),
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
+            )
+        })
+    }
+
+    /// Delay from the engine's publication to this process's reception, ns.
+    pub fn receive_latency_ns(&self) -> u64 {
+        self.received_ns.saturating_sub(self.pose.t_publish_ns)
+    }
+
+    /// Delay from the newest measurement to this process's reception, ns.
+    pub fn end_to_end_latency_ns(&self) -> u64 {
+        self.received_ns.saturating_sub(self.pose.t_meas_ns)
+    }
+
+    /// The names of the status bits, e.g. `["partial_optical"]`.
+    pub fn status_names(&self) -> impl Iterator<Item = &'static str> {
+        status::names(self.pose.status)
+    }
+}
+
+/// Reads one tool's fused poses (see the crate documentation). Allocation-free after
+/// [`open`](Self::open); callable from a real-time loop.
+pub struct PoseReader {
+    subscriber: Subscriber<FusedPose>,
+    newest: Option<(FusedPose, u64)>,
+    returned_seq: Option<u64>,
+}
+
+impl PoseReader {
+    /// Opens the fused-pose channel of `tool` with a queue of one pose: a latest-value
+    /// reader (a slow reader skips poses; it never delays the engine).
+    ///
+    /// # Errors
+    /// [`ClientError::Open`] if the channel cannot be opened.
+    pub fn open(node: &Node, tool: &str) -> Result<Self, ClientError> {
+        Self::open_with_queue(node, tool, 1)
+    }
+
+    /// Like [`open`](Self::open) with a queue of `queue` poses, for a reader that wants every
+    /// pose (a recorder); at most 512 (half a second at 1 kHz).
+    ///
+    /// # Errors
+    /// [`ClientError::Open`] if the channel cannot be opened or the queue is too long.
+    pub fn open_with_queue(node: &Node, tool: &str, queue: usize) -> Result<Self, ClientError> {
+        let subscriber = Subscriber::open(node, &services::fused(tool), queue)?;
+        Ok(Self {
+            subscriber,
+            newest: None,
+            returned_seq: None,
+        })
+    }
+
+    /// Takes every queued pose, keeps the newest. Returns how many arrived.
+    fn drain(&mut self) -> Result<u64, ClientError> {
+        let mut arrived = 0;
+        while let Some(sample) = self.subscriber.receive().map_err(ClientError::Receive)? {
+            self.newest = Some((*sample, clock::now_ns()));
+            arrived += 1;
+        }
+        Ok(arrived)
+    }
+
+    fn reading(&mut self) -> Option<PoseReading> {
+        let (pose, received_ns) = self.newest?;
+        let is_new = self.returned_seq != Some(pose.seq);
+        self.returned_seq = Some(pose.seq);
+        Some(PoseReading {
+            pose,
+            received_ns,
+            read_ns: clock::now_ns(),
+            is_new,
+        })
+    }
+
+    /// The newest pose received so far, judged now; `None` if none ever arrived. Never
+    /// blocks. A receive error is treated as "nothing new" and counted by the caller through
+    /// [`counters`](Self::counters) staying unchanged; use [`try_latest`](Self::try_latest)
+    /// to see it.
+    pub fn latest(&mut self) -> Option<PoseReading> {
+        let _ = self.drain();
+        self.reading()
+    }
+
+    /// Like [`latest`](Self::latest), returning receive errors.
+    ///
+    /// # Errors
+    /// [`ClientError::Receive`].
+    pub fn try_latest(&mut self) -> Result<Option<PoseReading>, ClientError> {
+        self.drain()?;
+        Ok(self.reading())
+    }
+
+    /// The newest pose only if it may be acted on now ([`Freshness::Valid`]).
+    pub fn latest_valid(&mut self) -> Option<PoseReading> {
+        self.latest().filter(PoseReading::is_valid)
+    }
+
+    /// Waits until a pose newer than the last one returned arrives, or `timeout` passes
+    /// (then `Ok(None)`).
+    ///
+    /// # Errors
+    /// [`ClientError::Receive`] or [`ClientError::Wait`].
+    pub fn wait_next(&mut self, timeout: Duration) -> Result<Option<PoseReading>, ClientError> {
+        let deadline = clock::now_ns() + timeout.as_nanos() as u64;
+        loop {
+            self.drain()?;
+            if let Some((pose, _)) = self.newest
+                && self.returned_seq != Some(pose.seq)
+            {
+                return Ok(self.reading());
+            }
+            let now = clock::now_ns();
+            if now >= deadline {
+                return Ok(None);
+            }
+            self.subscriber
+                .wait(Duration::from_nanos(deadline - now))
+                .map_err(ClientError::Wait)?;
+        }
+    }
+
+    /// What the reader counted: poses received, rejected by validation (NaN, out of range),
+    /// lost to overflow, publisher restarts.
+    pub fn counters(&self) -> &ReceiveCounters {
+        self.subscriber.counters()
+    }
+
+    /// Number of publishers (fusion processes) connected now: 0 means nobody fuses this tool.
+    pub fn publishers(&self) -> usize {
+        self.subscriber.publishers()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use posebus_shm_schema::Name;
+    use posebus_transport::{Publisher, create_node_with_prefix};
+
+    fn pose(now: u64, meas_age_ns: u64) -> FusedPose {
+        let mut pose = FusedPose::EMPTY;
+        pose.tool = Name::new("tool").unwrap();
+        pose.status = status::FULL_OPTICAL;
+        pose.valid = 1;
+        pose.t_meas_ns = now - meas_age_ns;
+        pose.t_tick_ns = now;
+        pose.valid_for_ns = 50_000_000;
+        pose
+    }
+
+    fn setup(name: &str) -> (Node, PoseReader, Publisher<FusedPose>) {
+        let node = create_node_with_prefix(
+            name,
+            &format!("posebus_test_client_{name}_{}_", std::process::id()),
+        )
+        .unwrap();
+        let reader = PoseReader::open(&node, "tool").unwrap();
+        let publisher = Publisher::open(&node, "posebus/fused/tool").unwrap();
+        (node, reader, publisher)
+    }
+
+    #[test]
+    fn an_old_pose_is_stale_even_if_it_was_valid_when_published() {
+        let (_node, mut reader, mut publisher) = setup("stale");
+        let now = clock::now_ns();
+        publisher.publish(&mut pose(now, 60_000_000)).unwrap();
+        let reading = reader.latest().unwrap();
+        assert!(matches!(reading.freshness(), Freshness::Stale { age_ns } if age_ns >= 60_000_000));
+        assert!(reader.latest_valid().is_none());
+        assert!(reading.tracker_from_tool().is_none(), "no pose to act on");
+    }
+
+    #[test]
+    fn invalid_and_malformed_poses_are_never_returned_as_valid() {
+        let (_node, mut reader, mut publisher) = setup("invalid");
+        let now = clock::now_ns();
+        let mut never_seen = pose(now, 0);
+        never_seen.valid = 0;
+        never_seen.status = status::NOT_INITIALIZED;
+        publisher.publish(&mut never_seen).unwrap();
+        assert_eq!(
+            reader.latest().unwrap().freshness(),
+            Freshness::Invalid {
+                status: status::NOT_INITIALIZED
+            }
+        );
+
+        let mut nan = pose(now, 1_000_000);
+        nan.tracker_from_tool.position_mm[0] = f64::NAN;
+        publisher.publish(&mut nan).unwrap();
+        let reading = reader.latest().unwrap();
+        assert!(
+            !reading.is_new,
+            "the NaN pose was rejected; the previous one is returned again"
+        );
+        assert_eq!(reader.counters().rejected, 1);
+    }
+
+    #[test]
+    fn wait_next_returns_each_new_pose_once_and_times_out() {
+        let (_node, mut reader, mut publisher) = setup("wait");
+        assert!(
+            reader
+                .wait_next(Duration::from_millis(20))
+                .unwrap()
+                .is_none()
+        );
+        publisher
+            .publish(&mut pose(clock::now_ns(), 1_000_000))
+            .unwrap();
+        let first = reader
+            .wait_next(Duration::from_millis(100))
+            .unwrap()
+            .unwrap();
+        assert!(first.is_new && first.is_valid());
+        assert!(
+            reader
+                .wait_next(Duration::from_millis(20))
+                .unwrap()
+                .is_none(),
+            "no second pose"
+        );
+    }
+}

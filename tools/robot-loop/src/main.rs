@@ -1,0 +1,227 @@
+//! `posebus-robot-loop`: an example robot control loop.
+//!
+//! On its own fixed-rate deadlines (default 1 kHz) it reads the newest fused pose of one
+//! tool, and servoes a commanded position towards the tool while the pose is valid; the
+//! moment the pose is not valid (stale, never seen) it holds the command. It counts every
+//! kind of read and, on exit, prints a JSON summary with the receive-latency percentiles.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+use hdrhistogram::Histogram;
+use nalgebra::Vector3;
+use posebus_client::{Freshness, PoseReader};
+use posebus_config::{Deployment, RealtimeRequest};
+use posebus_rt::{DeadlineLoop, Shutdown, clock, realtime};
+use posebus_shm_schema::HealthState;
+use posebus_transport::HealthReporter;
+use tracing::{error, info};
+
+/// Example robot control loop reading a tool's fused pose at a fixed rate.
+#[derive(Parser)]
+#[command(version)]
+struct Args {
+    /// Deployment file (default: the embedded default deployment).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Which `[[robot_loops]]` entry to run (default: the first).
+    #[arg(long)]
+    name: Option<String>,
+    /// Tool to read (overrides the deployment).
+    #[arg(long)]
+    tool: Option<String>,
+    /// Loop rate in Hz (overrides the deployment).
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    duration: Option<f64>,
+}
+
+/// The resolved settings of this loop.
+struct Settings {
+    name: String,
+    tool: String,
+    period_ns: u64,
+    phase_ns: u64,
+    realtime: RealtimeRequest,
+}
+
+fn settings(args: &Args) -> Result<Settings, String> {
+    let deployment =
+        Deployment::load_or_default(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let entry = match &args.name {
+        Some(name) => Some(
+            deployment
+                .robot_loops
+                .iter()
+                .find(|r| &r.name == name)
+                .ok_or(format!(
+                    "no robot loop named {name:?} in {}",
+                    deployment.origin
+                ))?,
+        ),
+        None => deployment.robot_loops.first(),
+    };
+    let tool = args
+        .tool
+        .clone()
+        .or(entry.map(|e| e.tool.clone()))
+        .ok_or("no tool: give --tool or a [[robot_loops]] entry")?;
+    let rate = args.rate.or(entry.map(|e| e.rate_hz)).unwrap_or(1000.0);
+    if !(rate > 0.0 && rate <= 20_000.0) {
+        return Err(format!(
+            "--rate {rate} must be positive and at most 20000 Hz"
+        ));
+    }
+    Ok(Settings {
+        name: entry
+            .map(|e| e.name.clone())
+            .unwrap_or_else(|| "robot-loop".into()),
+        tool,
+        period_ns: (1e9 / rate).round() as u64,
+        phase_ns: entry.map(|e| e.phase_ns).unwrap_or(250_000),
+        realtime: entry.map(|e| e.realtime).unwrap_or_default(),
+    })
+}
+
+fn main() -> ExitCode {
+    posebus_rt::logging::init("robot-loop");
+    let args = Args::parse();
+    let settings = match settings(&args) {
+        Ok(s) => s,
+        Err(e) => {
+            error!("{e}");
+            return ExitCode::from(2);
+        }
+    };
+    match run(&settings, args.duration) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            error!("{e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+/// What the loop counted.
+struct Counts {
+    ticks: u64,
+    new_poses: u64,
+    valid: u64,
+    stale: u64,
+    invalid: u64,
+    no_data: u64,
+    receive_latency: Histogram<u64>,
+    end_to_end: Histogram<u64>,
+    lateness: Histogram<u64>,
+}
+
+fn histogram() -> Histogram<u64> {
+    // 1 ns .. 60 s at 3 significant digits, allocated once; recording never allocates.
+    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid histogram bounds")
+}
+
+fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
+    let shutdown = Shutdown::install()?;
+    let node = posebus_transport::create_node(&format!("posebus-{}", settings.name))?;
+    let mut health = HealthReporter::open(&node, &settings.name)?;
+    let mut reader = PoseReader::open(&node, &settings.tool)?;
+    let rt = realtime::apply(&settings.realtime);
+    let mut counts = Counts {
+        ticks: 0,
+        new_poses: 0,
+        valid: 0,
+        stale: 0,
+        invalid: 0,
+        no_data: 0,
+        receive_latency: histogram(),
+        end_to_end: histogram(),
+        lateness: histogram(),
+    };
+    let mut command_mm = Vector3::zeros();
+    const MAX_STEP_MM: f64 = 0.5; // per tick: 500 mm/s at 1 kHz
+
+    let mut ticks = DeadlineLoop::starting_now_with_phase(settings.period_ns, settings.phase_ns);
+    let until = duration_s.map(|s| clock::now_ns() + (s * 1e9) as u64);
+    info!(tool = settings.tool, period_ns = settings.period_ns, fifo = ?rt.fifo_priority, "robot loop running");
+    health.set_state(HealthState::Streaming, "reading poses");
+    while let Some(tick) = ticks.wait(shutdown.flag()) {
+        counts.ticks += 1;
+        counts.lateness.saturating_record(tick.lateness_ns().max(1));
+        match reader.latest() {
+            None => counts.no_data += 1,
+            Some(reading) => {
+                if reading.is_new {
+                    counts.new_poses += 1;
+                    counts
+                        .receive_latency
+                        .saturating_record(reading.receive_latency_ns().max(1));
+                    counts
+                        .end_to_end
+                        .saturating_record(reading.end_to_end_latency_ns().max(1));
+                }
+                match reading.freshness() {
+                    Freshness::Valid => {
+                        counts.valid += 1;
+                        // Servo the command towards the tool, rate-limited.
+                        let target = Vector3::from(reading.pose.tracker_from_tool.position_mm);
+                        let step = target - command_mm;
+                        command_mm += step * (MAX_STEP_MM / step.norm().max(MAX_STEP_MM));
+                    }
+                    // Never act on an old or unknown pose: hold the command.
+                    Freshness::Stale { .. } => counts.stale += 1,
+                    Freshness::Invalid { .. } => counts.invalid += 1,
+                }
+            }
+        }
+        health.counters().published = counts.valid;
+        health.counters().rejected = reader.counters().rejected;
+        health.tick(tick.woke_ns);
+        if until.is_some_and(|end| tick.deadline_ns >= end) {
+            break;
+        }
+    }
+    health.set_state(HealthState::Stopping, "shutting down");
+    println!(
+        "{}",
+        summary(settings, &counts, &ticks, &reader, &command_mm)
+    );
+    Ok(())
+}
+
+fn percentiles(h: &Histogram<u64>) -> serde_json::Value {
+    if h.is_empty() {
+        return serde_json::Value::Null;
+    }
+    serde_json::json!({
+        "p50": h.value_at_quantile(0.5), "p90": h.value_at_quantile(0.9),
+        "p99": h.value_at_quantile(0.99), "max": h.max(), "count": h.len(),
+    })
+}
+
+fn summary(
+    settings: &Settings,
+    c: &Counts,
+    ticks: &DeadlineLoop,
+    reader: &PoseReader,
+    command: &Vector3<f64>,
+) -> String {
+    let r = reader.counters();
+    serde_json::json!({
+        "process": settings.name,
+        "tool": settings.tool,
+        "period_ns": settings.period_ns,
+        "ticks": c.ticks,
+        "skipped_periods": ticks.skipped_periods(),
+        "new_poses": c.new_poses,
+        "reads": {"valid": c.valid, "stale": c.stale, "invalid": c.invalid, "no_data": c.no_data},
+        "poses": {"received": r.received, "rejected": r.rejected, "overwritten_unread": r.lost, "publisher_restarts": r.restarts},
+        "receive_latency_ns": percentiles(&c.receive_latency),
+        "end_to_end_latency_ns": percentiles(&c.end_to_end),
+        "lateness_ns": percentiles(&c.lateness),
+        "final_command_mm": [command.x, command.y, command.z],
+    })
+    .to_string()
+}

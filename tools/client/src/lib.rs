@@ -269,20 +269,29 @@ mod tests {
         pose
     }
 
-    fn setup(name: &str) -> (Node, PoseReader, Publisher<FusedPose>) {
-        let node = create_node_with_prefix(
-            name,
-            &format!("posebus_test_client_{name}_{}_", std::process::id()),
-        )
-        .unwrap();
+    /// Removes the test's namespace once everything in it is dropped (declare it first).
+    struct Namespace(String);
+
+    impl Drop for Namespace {
+        fn drop(&mut self) {
+            posebus_transport::remove_namespace_files(&self.0);
+        }
+    }
+
+    fn setup(name: &str) -> (Namespace, Node, PoseReader, Publisher<FusedPose>) {
+        let namespace = Namespace(format!(
+            "posebus_test_client_{name}_{}_",
+            std::process::id()
+        ));
+        let node = create_node_with_prefix(name, &namespace.0).unwrap();
         let reader = PoseReader::open(&node, "tool").unwrap();
         let publisher = Publisher::open(&node, "posebus/fused/tool").unwrap();
-        (node, reader, publisher)
+        (namespace, node, reader, publisher)
     }
 
     #[test]
     fn an_old_pose_is_stale_even_if_it_was_valid_when_published() {
-        let (_node, mut reader, mut publisher) = setup("stale");
+        let (_namespace, _node, mut reader, mut publisher) = setup("stale");
         let now = clock::now_ns();
         publisher.publish(&mut pose(now, 60_000_000)).unwrap();
         let reading = reader.latest().unwrap();
@@ -293,7 +302,7 @@ mod tests {
 
     #[test]
     fn invalid_and_malformed_poses_are_never_returned_as_valid() {
-        let (_node, mut reader, mut publisher) = setup("invalid");
+        let (_namespace, _node, mut reader, mut publisher) = setup("invalid");
         let now = clock::now_ns();
         let mut never_seen = pose(now, 0);
         never_seen.valid = 0;
@@ -319,7 +328,7 @@ mod tests {
 
     #[test]
     fn wait_next_returns_each_new_pose_once_and_times_out() {
-        let (_node, mut reader, mut publisher) = setup("wait");
+        let (_namespace, _node, mut reader, mut publisher) = setup("wait");
         assert!(
             reader
                 .wait_next(Duration::from_millis(20))

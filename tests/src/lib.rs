@@ -1,0 +1,312 @@
+//! Harness for posebus's cross-process tests: every test gets its own iceoryx2 namespace,
+//! starts the real binaries in it, and removes the namespace's files at the end.
+//!
+//! The binaries must be built first (`cargo build --workspace`; the project's test command
+//! does it): the tests find them next to the test executable's directory.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use posebus_rt::{DeadlineLoop, RealtimeRequest, realtime};
+use posebus_transport::Node;
+
+/// The directory holding the workspace's binaries (`target/<profile>`).
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> -> target/<profile>
+    exe.parent()
+        .and_then(|deps| deps.parent())
+        .expect("target directory")
+        .to_path_buf()
+}
+
+/// The path of a workspace binary; panics with instructions if it was not built.
+pub fn bin(name: &str) -> PathBuf {
+    let path = bin_dir().join(name);
+    assert!(
+        path.exists(),
+        "{} is not built: run `cargo build --workspace` before the tests (`./dev test` does)",
+        path.display()
+    );
+    path
+}
+
+/// A unique iceoryx2 namespace for one test. Its files are removed when it is dropped;
+/// drop every node and stop every process of the test first (declare it first).
+pub struct Namespace {
+    /// The iceoryx2 resource prefix (`POSEBUS_IPC_PREFIX` of the test's processes).
+    pub prefix: String,
+}
+
+impl Namespace {
+    /// A namespace named after the test and this process.
+    pub fn new(test: &str) -> Self {
+        let prefix = format!("pbt_{test}_{}_", std::process::id());
+        posebus_transport::remove_namespace_files(&prefix);
+        Self { prefix }
+    }
+
+    /// A node of the test process in this namespace.
+    pub fn node(&self, name: &str) -> Node {
+        posebus_transport::create_node_with_prefix(name, &self.prefix).expect("test node")
+    }
+
+    /// A command for a workspace binary running in this namespace.
+    pub fn command(&self, binary: &str) -> Command {
+        let mut command = Command::new(bin(binary));
+        command
+            .env(posebus_transport::PREFIX_ENV, &self.prefix)
+            .env("RUST_LOG", "info");
+        command
+    }
+
+    /// Starts a workspace binary in this namespace, capturing its output.
+    pub fn spawn(&self, binary: &str, args: &[&str]) -> Proc {
+        let mut command = self.command(binary);
+        command.args(args);
+        Proc::spawn(binary, command)
+    }
+
+    /// A file under the target directory for this test (deployment files and the like).
+    pub fn file(&self, name: &str, contents: &str) -> PathBuf {
+        let dir = bin_dir().join("test-files");
+        std::fs::create_dir_all(&dir).expect("test file directory");
+        let path = dir.join(format!("{}{name}", self.prefix));
+        std::fs::write(&path, contents).expect("test file");
+        path
+    }
+
+    /// The namespace's files currently in `/dev/shm`.
+    pub fn shm_files(&self) -> Vec<String> {
+        let mut files: Vec<String> = std::fs::read_dir("/dev/shm")
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with(&self.prefix))
+            .collect();
+        files.sort();
+        files
+    }
+}
+
+impl Drop for Namespace {
+    fn drop(&mut self) {
+        posebus_transport::remove_namespace_files(&self.prefix);
+    }
+}
+
+/// A child process with its output captured; killed (SIGKILL) when dropped.
+pub struct Proc {
+    name: String,
+    child: Child,
+    stdout: Arc<Mutex<String>>,
+    stderr: Arc<Mutex<String>>,
+    readers: Vec<JoinHandle<()>>,
+}
+
+fn capture(
+    mut pipe: impl std::io::Read + Send + 'static,
+    into: Arc<Mutex<String>>,
+) -> JoinHandle<()> {
+    std::thread::spawn(move || {
+        let mut buffer = [0u8; 4096];
+        while let Ok(n) = pipe.read(&mut buffer) {
+            if n == 0 {
+                break;
+            }
+            into.lock()
+                .unwrap()
+                .push_str(&String::from_utf8_lossy(&buffer[..n]));
+        }
+    })
+}
+
+impl Proc {
+    /// Starts `command`, capturing stdout and stderr.
+    pub fn spawn(name: &str, mut command: Command) -> Self {
+        command
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let mut child = command
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+        let stdout = Arc::new(Mutex::new(String::new()));
+        let stderr = Arc::new(Mutex::new(String::new()));
+        let readers = vec![
+            capture(child.stdout.take().unwrap(), Arc::clone(&stdout)),
+            capture(child.stderr.take().unwrap(), Arc::clone(&stderr)),
+        ];
+        Self {
+            name: name.to_string(),
+            child,
+            stdout,
+            stderr,
+            readers,
+        }
+    }
+
+    /// The process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// What it printed on stdout so far.
+    pub fn stdout(&self) -> String {
+        self.stdout.lock().unwrap().clone()
+    }
+
+    /// What it printed on stderr so far.
+    pub fn stderr(&self) -> String {
+        self.stderr.lock().unwrap().clone()
+    }
+
+    /// Sends a signal.
+    pub fn signal(&self, signal: libc::c_int) {
+        // SAFETY: kill with our child's pid.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, signal) };
+    }
+
+    /// Kills it with SIGKILL (no chance to clean up) and reaps it.
+    pub fn kill9(&mut self) {
+        self.signal(libc::SIGKILL);
+        let _ = self.child.wait();
+    }
+
+    /// Waits up to `timeout` for it to exit.
+    pub fn wait_timeout(&mut self, timeout: Duration) -> Option<ExitStatus> {
+        let start = Instant::now();
+        loop {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                // Let the readers collect the last output.
+                for reader in self.readers.drain(..) {
+                    let _ = reader.join();
+                }
+                return Some(status);
+            }
+            if start.elapsed() >= timeout {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Sends SIGTERM and waits up to 10 s for a clean exit; panics (with its stderr) if it
+    /// does not exit.
+    pub fn terminate(&mut self) -> ExitStatus {
+        self.signal(libc::SIGTERM);
+        match self.wait_timeout(Duration::from_secs(10)) {
+            Some(status) => status,
+            None => panic!(
+                "{} did not stop within 10 s of SIGTERM; stderr:\n{}",
+                self.name,
+                self.stderr()
+            ),
+        }
+    }
+
+    /// Whether it still runs.
+    pub fn running(&mut self) -> bool {
+        self.child.try_wait().expect("try_wait").is_none()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if self.running() {
+            self.kill9();
+        }
+    }
+}
+
+/// Aborts the whole test process if a test runs longer than its limit (a hung child or a
+/// deadlock must fail the run, not stall CI).
+pub struct Watchdog {
+    done: Option<mpsc::Sender<()>>,
+}
+
+impl Watchdog {
+    /// Starts a watchdog for `what` that fires after `limit`.
+    pub fn start(what: &str, limit: Duration) -> Self {
+        let (done, wait) = mpsc::channel::<()>();
+        let what = what.to_string();
+        std::thread::spawn(move || {
+            if let Err(mpsc::RecvTimeoutError::Timeout) = wait.recv_timeout(limit) {
+                eprintln!("watchdog: {what} ran longer than {limit:?}; aborting");
+                std::process::abort();
+            }
+        });
+        Self { done: Some(done) }
+    }
+}
+
+impl Drop for Watchdog {
+    fn drop(&mut self) {
+        self.done.take();
+    }
+}
+
+/// Polls `condition` every 10 ms until it holds or `timeout` passes.
+pub fn wait_until(timeout: Duration, mut condition: impl FnMut() -> bool) -> bool {
+    let start = Instant::now();
+    while start.elapsed() < timeout {
+        if condition() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    condition()
+}
+
+/// A bare 1 kHz deadline loop (`SCHED_FIFO` when permitted) running beside a test: the
+/// share of periods it manages to run is what this machine allows in the same window, the
+/// baseline rates are judged against (the hypervisor of a shared VM stalls every vCPU).
+pub struct ReferenceLoop {
+    stop: Arc<AtomicBool>,
+    ticks: Arc<AtomicU64>,
+    skipped: Arc<AtomicU64>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl ReferenceLoop {
+    /// Starts the loop on its own thread.
+    pub fn start() -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let ticks = Arc::new(AtomicU64::new(0));
+        let skipped = Arc::new(AtomicU64::new(0));
+        let (s, t, k) = (Arc::clone(&stop), Arc::clone(&ticks), Arc::clone(&skipped));
+        let thread = std::thread::spawn(move || {
+            realtime::apply(&RealtimeRequest {
+                fifo_priority: Some(80),
+                ..Default::default()
+            });
+            let mut lp = DeadlineLoop::starting_now(1_000_000);
+            while let Some(tick) = lp.wait(&s) {
+                t.fetch_add(1, Ordering::Relaxed);
+                k.fetch_add(tick.skipped, Ordering::Relaxed);
+            }
+        });
+        Self {
+            stop,
+            ticks,
+            skipped,
+            thread: Some(thread),
+        }
+    }
+
+    /// Stops the loop; returns the share of periods it ran (0..=1).
+    pub fn finish(mut self) -> f64 {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+        let ticks = self.ticks.load(Ordering::Relaxed) as f64;
+        ticks / (ticks + self.skipped.load(Ordering::Relaxed) as f64).max(1.0)
+    }
+}

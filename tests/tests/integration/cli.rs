@@ -1,0 +1,166 @@
+//! The `posebus` command line: up, echo, list, and configuration errors.
+
+use std::time::Duration;
+
+use posebus_tests::{Namespace, Proc, Watchdog, wait_until};
+
+#[test]
+fn up_runs_the_default_deployment_prints_status_and_exits_zero() {
+    let _watchdog = Watchdog::start("posebus up", Duration::from_secs(90));
+    let ns = Namespace::new("up");
+    let mut up = ns.spawn("posebus", &["up", "--duration", "5"]);
+    let status = up
+        .wait_timeout(Duration::from_secs(60))
+        .expect("posebus up ends by itself");
+    let stdout = up.stdout();
+    assert!(
+        status.success(),
+        "exit {status}; stdout:\n{stdout}\nstderr:\n{}",
+        up.stderr()
+    );
+    assert!(
+        stdout.starts_with("posebus up: <embedded default deployment>: started sim"),
+        "{stdout}"
+    );
+    let lines: Vec<&str> = stdout.lines().filter(|l| l.starts_with('[')).collect();
+    assert!(lines.len() >= 3, "status lines:\n{stdout}");
+    let last = lines.last().unwrap();
+    for part in [
+        "optical",
+        "em",
+        "pointer",
+        "Hz",
+        "fusion streaming",
+        "robot-loop streaming",
+    ] {
+        assert!(last.contains(part), "{part:?} missing in {last:?}");
+    }
+    // The children printed their summaries when they were stopped.
+    assert!(stdout.contains("\"process\":\"fusion\""), "{stdout}");
+    assert!(stdout.contains("\"process\":\"robot-loop\""), "{stdout}");
+}
+
+#[test]
+fn malformed_or_unknown_configuration_exits_2_naming_file_line_and_column() {
+    let ns = Namespace::new("badcfg");
+    let syntax = ns.file(
+        "syntax.toml",
+        "[engine]\nrate_hz = 1000\nvalid_for_ms = = 3\n",
+    );
+    let unknown = ns.file("unknown.toml", "[engine]\nrate_hz = 1000\nrat = 3\n");
+    for (binary, args) in [
+        ("posebus", vec!["up"]),
+        ("posebus", vec!["check"]),
+        ("posebus-fusion", vec![]),
+        ("posebus-sim", vec![]),
+        ("posebus-robot-loop", vec![]),
+    ] {
+        for (file, expected) in [(&syntax, ":3:16"), (&unknown, ":3:1: unknown field `rat`")] {
+            let mut command = ns.command(binary);
+            command.args(&args).arg("--config").arg(file);
+            let mut proc = Proc::spawn(binary, command);
+            let status = proc.wait_timeout(Duration::from_secs(20)).expect("exits");
+            assert_eq!(
+                status.code(),
+                Some(2),
+                "{binary} {args:?} with {}: {}",
+                file.display(),
+                proc.stderr()
+            );
+            let wanted = format!("{}{expected}", file.display());
+            assert!(
+                proc.stderr().contains(&wanted),
+                "{binary}: {wanted:?} not in {:?}",
+                proc.stderr()
+            );
+        }
+    }
+}
+
+#[test]
+fn echo_prints_fused_poses_as_json_lines_and_list_shows_services_and_dead_nodes() {
+    let _watchdog = Watchdog::start("echo and list", Duration::from_secs(90));
+    let ns = Namespace::new("echo");
+    let mut sim = ns.spawn("posebus-sim", &[]);
+    let mut fusion = ns.spawn("posebus-fusion", &[]);
+
+    let mut echo = ns.spawn(
+        "posebus",
+        &["echo", "posebus/fused/pointer", "--count", "5", "--json"],
+    );
+    let status = echo
+        .wait_timeout(Duration::from_secs(30))
+        .expect("echo --count ends");
+    assert!(status.success(), "{}", echo.stderr());
+    let lines: Vec<serde_json::Value> = echo
+        .stdout()
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("JSON line"))
+        .collect();
+    assert_eq!(lines.len(), 5);
+    for line in &lines {
+        assert_eq!(line["tool"], "pointer");
+        assert_eq!(line["position_mm"].as_array().unwrap().len(), 3);
+        assert_eq!(line["orientation_wxyz"].as_array().unwrap().len(), 4);
+        assert!(line["seq"].is_u64() && line["t_ns"].is_u64() && line["valid"].is_boolean());
+        assert!(line["status"].as_array().is_some());
+        assert!(line["age_ms"].is_number() || !line["valid"].as_bool().unwrap());
+    }
+    let seqs: Vec<u64> = lines.iter().map(|l| l["seq"].as_u64().unwrap()).collect();
+    assert!(seqs.windows(2).all(|w| w[1] > w[0]));
+
+    let mut echo_text = ns.spawn(
+        "posebus",
+        &["echo", "posebus/optical/frames", "--count", "2"],
+    );
+    assert!(
+        echo_text
+            .wait_timeout(Duration::from_secs(30))
+            .expect("ends")
+            .success()
+    );
+    assert_eq!(echo_text.stdout().lines().count(), 2);
+
+    let list = |ns: &Namespace| {
+        let mut p = ns.spawn("posebus", &["list"]);
+        assert!(
+            p.wait_timeout(Duration::from_secs(20))
+                .expect("list ends")
+                .success(),
+            "{}",
+            p.stderr()
+        );
+        p.stdout()
+    };
+    let listed = list(&ns);
+    for service in [
+        "posebus/optical/frames",
+        "posebus/em/frames",
+        "posebus/fused/pointer",
+        "posebus/engine/stats",
+        "posebus/health/sim",
+    ] {
+        assert!(listed.contains(service), "{service} not listed:\n{listed}");
+    }
+    assert!(listed.contains("posebus.FusedPose.v1"), "{listed}");
+    assert!(!listed.contains("DEAD"), "{listed}");
+
+    sim.kill9();
+    let listed = list(&ns);
+    assert!(
+        listed.contains("DEAD"),
+        "a killed process shows as dead:\n{listed}"
+    );
+    let mut cleanup = ns.spawn("posebus", &["list", "--cleanup"]);
+    assert!(
+        cleanup
+            .wait_timeout(Duration::from_secs(20))
+            .unwrap()
+            .success()
+    );
+    assert!(
+        wait_until(Duration::from_secs(5), || !list(&ns).contains("DEAD")),
+        "dead node not cleaned up"
+    );
+    assert!(fusion.terminate().success());
+}

@@ -1,0 +1,215 @@
+//! Faults: a simulator killed mid-stream, restarted; bad samples; bad configuration.
+
+use std::time::{Duration, Instant};
+
+use posebus_config::{Deployment, DeviceKind};
+use posebus_shm_schema::services::ENGINE_STATS;
+use posebus_shm_schema::{
+    EngineStats, FusedPose, Name, OpticalFrame, OpticalTool, Stamp, tool_flags,
+};
+use posebus_sim::scene::Scene;
+use posebus_tests::{Namespace, Watchdog, wait_until};
+use posebus_transport::iceoryx2::prelude::*;
+use posebus_transport::{Publisher, Subscriber};
+
+const K_NS: u64 = 50_000_000;
+
+fn drain(sub: &mut Subscriber<FusedPose>, into: &mut Vec<FusedPose>) {
+    while let Some(p) = sub.receive().unwrap() {
+        into.push(*p);
+    }
+}
+
+fn dead_nodes(ns: &Namespace) -> usize {
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(ns.prefix.as_bytes()).unwrap();
+    let mut dead = 0;
+    Node::<ipc::Service>::list(&config, |state| {
+        if matches!(state, NodeState::Dead(_)) {
+            dead += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .unwrap();
+    dead
+}
+
+#[test]
+fn a_killed_simulator_invalidates_the_pose_after_k_and_a_restart_recovers_it() {
+    let _watchdog = Watchdog::start("kill test", Duration::from_secs(120));
+    let ns = Namespace::new("kill");
+    {
+        let node = ns.node("test");
+        let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
+        let mut stats_sub = Subscriber::<EngineStats>::open(&node, ENGINE_STATS, 16).unwrap();
+        let mut sim = ns.spawn("posebus-sim", &[]);
+        let mut fusion = ns.spawn("posebus-fusion", &[]);
+        let mut poses = Vec::new();
+        assert!(
+            wait_until(Duration::from_secs(20), || {
+                drain(&mut fused, &mut poses);
+                poses.iter().any(|p| p.valid == 1)
+            }),
+            "never valid; fusion stderr:\n{}",
+            fusion.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(500));
+
+        sim.kill9();
+        let killed = Instant::now();
+        while killed.elapsed() < Duration::from_millis(1500) {
+            std::thread::sleep(Duration::from_millis(20));
+            drain(&mut fused, &mut poses);
+        }
+        // The newest measurement the engine ever fused came before the kill.
+        let last_meas = poses.iter().map(|p| p.t_meas_ns).max().unwrap();
+        let bound = last_meas + K_NS;
+        let after = poses
+            .iter()
+            .position(|p| p.t_tick_ns > bound)
+            .expect("poses after the bound");
+        let (before, first_late) = (poses[after - 1], poses[after]);
+        assert_eq!(
+            first_late.seq,
+            before.seq + 1,
+            "consecutive ticks around the bound"
+        );
+        assert_eq!(
+            before.valid, 1,
+            "still valid at the last tick within K of the last measurement"
+        );
+        assert_eq!(first_late.valid, 0, "invalid at the first tick past K");
+        assert!(
+            poses[after..]
+                .iter()
+                .all(|p| p.valid == 0 && p.t_meas_ns == last_meas),
+            "no valid pose after the source died"
+        );
+        assert!(
+            first_late.t_tick_ns - last_meas
+                <= K_NS + 1_000_000 * (1 + (first_late.t_tick_ns - before.t_tick_ns) / 1_000_000)
+        );
+
+        // A new simulator cleans up the dead one's resources and the pose turns valid again.
+        let mut sim2 = ns.spawn("posebus-sim", &[]);
+        let restarted = poses.len();
+        assert!(
+            wait_until(Duration::from_secs(10), || {
+                drain(&mut fused, &mut poses);
+                poses[restarted..].iter().any(|p| p.valid == 1)
+            }),
+            "not valid again after the restart; sim stderr:\n{}",
+            sim2.stderr()
+        );
+        assert_eq!(
+            dead_nodes(&ns),
+            0,
+            "the dead simulator's node was not cleaned up"
+        );
+        let mut restarts = 0;
+        assert!(wait_until(Duration::from_secs(3), || {
+            while let Some(s) = stats_sub.receive().unwrap() {
+                restarts = s.inputs()[0].restarts;
+            }
+            restarts >= 1
+        }));
+        assert!(fusion.terminate().success());
+        assert!(sim2.terminate().success());
+    }
+    // Everything stopped: nothing of the killed process is left in shared memory.
+    let left: Vec<String> = ns
+        .shm_files()
+        .into_iter()
+        .filter(|f| !f.ends_with(".global_mgmt"))
+        .collect();
+    assert!(left.is_empty(), "stale shared memory: {left:?}");
+}
+
+#[test]
+fn nan_and_out_of_range_frames_are_rejected_and_counted_by_the_fusion() {
+    let _watchdog = Watchdog::start("bad sample test", Duration::from_secs(60));
+    let ns = Namespace::new("nan");
+    let node = ns.node("driver");
+    // The test plays the optical driver.
+    let mut optical = Publisher::<OpticalFrame>::open(&node, "posebus/optical/frames").unwrap();
+    let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
+    let mut stats_sub = Subscriber::<EngineStats>::open(&node, ENGINE_STATS, 16).unwrap();
+    let mut fusion = ns.spawn("posebus-fusion", &[]);
+    assert!(
+        wait_until(Duration::from_secs(10), || optical.subscribers() >= 1),
+        "fusion never subscribed"
+    );
+
+    let deployment = Deployment::embedded_default();
+    let mut scene = Scene::new(&deployment).unwrap();
+    let device = scene
+        .devices
+        .iter()
+        .position(|d| d.kind == DeviceKind::Optical)
+        .unwrap();
+    let (mut good, mut bad) = (0u64, 0u64);
+    let start = posebus_rt::clock::now_ns();
+    for frame_index in 0..120u64 {
+        let now = posebus_rt::clock::now_ns();
+        let mut frame = OpticalFrame::EMPTY;
+        frame.stamp = Stamp {
+            seq: 0,
+            t_meas_ns: now - 2_000_000,
+            t_arrival_ns: now,
+            t_publish_ns: 0,
+            device_frame: frame_index,
+        };
+        frame.device = Name::new("optical").unwrap();
+        scene.measure_optical(device, (now - start) as f64 * 1e-9, |m| {
+            let mut tool = OpticalTool::EMPTY;
+            tool.name = Name::new("pointer").unwrap();
+            tool.marker_count = m.marker_count as u32;
+            tool.marker_visible = m.visible;
+            tool.flags = tool_flags::MISSING;
+            for (slot, p) in tool.markers_mm.iter_mut().zip(&m.markers_mm) {
+                *slot = (*p).into();
+            }
+            frame.tools[0] = tool;
+            frame.tool_count = 1;
+        });
+        match frame_index % 10 {
+            3 => {
+                frame.tools[0].markers_mm[1][2] = f64::NAN;
+                bad += 1;
+            }
+            7 => {
+                frame.tools[0].markers_mm[0][0] = 1e9;
+                bad += 1;
+            }
+            _ => good += 1,
+        }
+        optical.publish(&mut frame).unwrap();
+        std::thread::sleep(Duration::from_micros(16_667));
+    }
+    let mut optical_stats = None;
+    assert!(wait_until(Duration::from_secs(3), || {
+        while let Some(s) = stats_sub.receive().unwrap() {
+            optical_stats = Some(s.inputs()[0]);
+        }
+        optical_stats.is_some_and(|i| i.received + i.rejected == good + bad)
+    }));
+    let stats = optical_stats.unwrap();
+    assert_eq!(
+        (stats.received, stats.rejected),
+        (good, bad),
+        "rejections counted exactly"
+    );
+    let mut poses = Vec::new();
+    drain(&mut fused, &mut poses);
+    assert!(
+        poses.iter().any(|p| p.valid == 1),
+        "good frames still fused"
+    );
+    assert!(poses.iter().all(|p| {
+        p.tracker_from_tool
+            .position_mm
+            .iter()
+            .all(|v| v.is_finite())
+    }));
+    assert!(fusion.terminate().success());
+}

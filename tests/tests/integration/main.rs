@@ -1,0 +1,7 @@
+//! posebus's cross-process integration tests, in one test binary: each test starts the
+//! real binaries in its own iceoryx2 namespace. Build the binaries first
+//! (`cargo build --workspace`; `./dev test` does).
+
+mod cli;
+mod faults;
+mod pipeline;

@@ -1,0 +1,180 @@
+//! The live simulated pipeline: simulator -> fusion -> robot loop, as real processes.
+
+use std::time::{Duration, Instant};
+
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use posebus_shm_schema::services::{ENGINE_STATS, SIM_TRUTH};
+use posebus_shm_schema::{EngineStats, FusedPose, STATE_DIM, TruthFrame, status};
+use posebus_tests::{Namespace, ReferenceLoop, Watchdog, wait_until};
+use posebus_transport::Subscriber;
+
+const PERIOD_NS: u64 = 1_000_000;
+
+fn quaternion(q: &[f64; 4]) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]))
+}
+
+/// The true pose of the first tool at `t_ns`, interpolated between 1 kHz truth samples.
+fn truth_at(
+    truth: &[(u64, Vector3<f64>, UnitQuaternion<f64>)],
+    t_ns: u64,
+) -> Option<(Vector3<f64>, UnitQuaternion<f64>)> {
+    let after = truth.partition_point(|(t, _, _)| *t < t_ns);
+    if after == 0 || after >= truth.len() {
+        return None;
+    }
+    let (t0, p0, q0) = truth[after - 1];
+    let (t1, p1, q1) = truth[after];
+    let w = (t_ns - t0) as f64 / (t1 - t0) as f64;
+    Some((p0 + (p1 - p0) * w, q0.slerp(&q1, w)))
+}
+
+#[test]
+fn simulated_pipeline_delivers_fresh_accurate_poses_at_the_configured_rate() {
+    let _watchdog = Watchdog::start("pipeline test", Duration::from_secs(120));
+    let ns = Namespace::new("pipe");
+    let node = ns.node("test");
+    let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
+    let mut truth_sub = Subscriber::<TruthFrame>::open(&node, SIM_TRUTH, 1024).unwrap();
+    let mut stats_sub = Subscriber::<EngineStats>::open(&node, ENGINE_STATS, 16).unwrap();
+
+    let mut sim = ns.spawn("posebus-sim", &[]);
+    let mut fusion = ns.spawn("posebus-fusion", &[]);
+    let mut robot = ns.spawn("posebus-robot-loop", &[]);
+    let first_valid = wait_until(Duration::from_secs(20), || {
+        std::iter::from_fn(|| fused.receive().unwrap().map(|p| p.valid)).any(|v| v == 1)
+    });
+    assert!(
+        first_valid,
+        "no valid pose within 20 s; fusion stderr:\n{}",
+        fusion.stderr()
+    );
+    while truth_sub.receive().unwrap().is_some() {}
+
+    // Measure for 5 s while a bare reference loop shows what this machine allows.
+    let reference = ReferenceLoop::start();
+    let mut poses: Vec<FusedPose> = Vec::new();
+    let mut truth = Vec::new();
+    let lost_before = fused.counters().lost;
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+        while let Some(p) = fused.receive().unwrap() {
+            poses.push(*p);
+        }
+        while let Some(frame) = truth_sub.receive().unwrap() {
+            let tool = &frame.tools()[0];
+            truth.push((
+                frame.stamp.t_meas_ns,
+                Vector3::from(tool.tracker_from_tool.position_mm),
+                quaternion(&tool.tracker_from_tool.orientation_wxyz),
+            ));
+        }
+    }
+    let machine_share = reference.finish();
+    let mut stats = None;
+    assert!(wait_until(Duration::from_secs(2), || {
+        while let Some(s) = stats_sub.receive().unwrap() {
+            stats = Some(*s);
+        }
+        stats.is_some()
+    }));
+    let stats = stats.unwrap();
+
+    // Sequence continuity at the output: no pose lost between the engine and this reader.
+    assert_eq!(
+        fused.counters().lost,
+        lost_before,
+        "fused poses lost in transit"
+    );
+    for pair in poses.windows(2) {
+        assert_eq!(
+            pair[1].seq,
+            pair[0].seq + 1,
+            "sequence gap at the fusion output"
+        );
+        assert!(
+            pair[1].t_tick_ns > pair[0].t_tick_ns,
+            "two outputs with one stamp"
+        );
+        assert_eq!(
+            (pair[1].t_tick_ns - pair[0].t_tick_ns) % PERIOD_NS,
+            0,
+            "ticks off the period grid"
+        );
+    }
+
+    // Rate: every period of the window is a pose or a skipped period, and the engine runs as
+    // many periods as a bare deadline loop manages on this machine in the same window.
+    let span_periods = (poses.last().unwrap().t_tick_ns - poses[0].t_tick_ns) / PERIOD_NS + 1;
+    let rate_share = poses.len() as f64 / span_periods as f64;
+    assert!(
+        rate_share >= 0.9 * machine_share,
+        "fusion ran {:.1}% of its periods, a bare loop {:.1}% (stats: {} ticks, {} skipped)",
+        100.0 * rate_share,
+        100.0 * machine_share,
+        stats.ticks,
+        stats.skipped_periods
+    );
+    let rate_hz = poses.len() as f64 / (span_periods as f64 * PERIOD_NS as f64 * 1e-9);
+    assert!(rate_hz <= 1000.5, "more poses than ticks: {rate_hz} Hz");
+    eprintln!(
+        "fusion output: {rate_hz:.1} Hz ({:.1}% of periods; reference loop {:.1}%)",
+        100.0 * rate_share,
+        100.0 * machine_share
+    );
+
+    // Accuracy against the ground truth, judged against the pose's own covariance.
+    let (mut pos_sq, mut rot_sq, mut pos_var, mut rot_var, mut n) = (0.0, 0.0, 0.0, 0.0, 0usize);
+    for p in poses
+        .iter()
+        .filter(|p| p.status & status::FULL_OPTICAL != 0 && p.valid == 1)
+    {
+        let Some((true_p, true_q)) = truth_at(&truth, p.t_pose_ns) else {
+            continue;
+        };
+        pos_sq += (Vector3::from(p.tracker_from_tool.position_mm) - true_p).norm_squared();
+        rot_sq += true_q
+            .angle_to(&quaternion(&p.tracker_from_tool.orientation_wxyz))
+            .powi(2);
+        pos_var += (0..3).map(|i| p.covariance[i * STATE_DIM + i]).sum::<f64>();
+        rot_var += (6..9).map(|i| p.covariance[i * STATE_DIM + i]).sum::<f64>();
+        n += 1;
+    }
+    assert!(n > 1000, "only {n} full-optical poses to compare");
+    let (pos_rms, rot_rms) = ((pos_sq / n as f64).sqrt(), (rot_sq / n as f64).sqrt());
+    let (pos_pred, rot_pred) = ((pos_var / n as f64).sqrt(), (rot_var / n as f64).sqrt());
+    eprintln!(
+        "error vs truth: {pos_rms:.3} mm RMS (predicted {pos_pred:.3}), {:.3} deg (predicted {:.3})",
+        rot_rms.to_degrees(),
+        rot_pred.to_degrees()
+    );
+    assert!(pos_rms < 1.0, "position error {pos_rms} mm RMS");
+    assert!(
+        pos_rms < 2.0 * pos_pred && pos_rms > 0.5 * pos_pred,
+        "position error {pos_rms} inconsistent with predicted {pos_pred}"
+    );
+    assert!(
+        rot_rms < 2.0 * rot_pred && rot_rms > 0.5 * rot_pred,
+        "rotation error {rot_rms} inconsistent with predicted {rot_pred}"
+    );
+
+    // The robot loop read valid poses and reports its receive latency.
+    assert!(
+        robot.terminate().success(),
+        "robot loop stderr:\n{}",
+        robot.stderr()
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(robot.stdout().trim()).expect("robot loop JSON summary");
+    assert!(
+        summary["reads"]["valid"].as_u64().unwrap() > 1000,
+        "{summary}"
+    );
+    assert!(
+        summary["receive_latency_ns"]["p50"].as_u64().is_some(),
+        "{summary}"
+    );
+    assert!(fusion.terminate().success());
+    assert!(sim.terminate().success());
+}

@@ -149,6 +149,7 @@ impl Scene {
                 }
             })
             .collect();
+        #[allow(clippy::unnecessary_filter_map, reason = "devices of other drivers are not simulated")]
         let devices = deployment
             .devices
             .iter()

@@ -16,6 +16,38 @@ const DEFAULT_VALID_FOR_MS: f64 = 50.0;
 const DEFAULT_STATS_RATE_HZ: f64 = 10.0;
 const DEFAULT_MARKER_SIGMA_MM: f64 = 0.25;
 
+/// The accepted range of a number: `(min, max]`, or `[min, max]` when `min_inclusive`;
+/// `rule` says it in words for the error message.
+#[derive(Clone, Copy)]
+struct Bounds {
+    min: f64,
+    min_inclusive: bool,
+    max: f64,
+    rule: &'static str,
+}
+
+impl Bounds {
+    /// `(min, max]`.
+    const fn above(min: f64, max: f64, rule: &'static str) -> Self {
+        Self {
+            min,
+            min_inclusive: false,
+            max,
+            rule,
+        }
+    }
+
+    /// `[min, max]`.
+    const fn within(min: f64, max: f64, rule: &'static str) -> Self {
+        Self {
+            min,
+            min_inclusive: true,
+            max,
+            rule,
+        }
+    }
+}
+
 struct Checker<'a> {
     text: &'a str,
     origin: &'a str,
@@ -39,16 +71,14 @@ impl Checker<'_> {
         }
     }
 
-    /// A number within `(min, max]` (`min_inclusive` for `[min, max]`).
-    fn number(
-        &self,
-        value: &Spanned<f64>,
-        key: &str,
-        min: f64,
-        min_inclusive: bool,
-        max: f64,
-        rule: &str,
-    ) -> Result<f64, ConfigError> {
+    /// A number within `bounds`.
+    fn number(&self, value: &Spanned<f64>, key: &str, bounds: Bounds) -> Result<f64, ConfigError> {
+        let Bounds {
+            min,
+            min_inclusive,
+            max,
+            rule,
+        } = bounds;
         let v = *value.get_ref();
         let above = if min_inclusive { v >= min } else { v > min };
         if v.is_finite() && above && v <= max {
@@ -63,13 +93,10 @@ impl Checker<'_> {
         value: &Option<Spanned<f64>>,
         default: f64,
         key: &str,
-        min: f64,
-        min_inclusive: bool,
-        max: f64,
-        rule: &str,
+        bounds: Bounds,
     ) -> Result<f64, ConfigError> {
         match value {
-            Some(v) => self.number(v, key, min, min_inclusive, max, rule),
+            Some(v) => self.number(v, key, bounds),
             None => Ok(default),
         }
     }
@@ -210,19 +237,13 @@ pub(crate) fn resolve(
                 &raw_loop.rate_hz,
                 1000.0,
                 &format!("{key}.rate_hz"),
-                0.0,
-                false,
-                20_000.0,
-                "positive and at most 20000 Hz",
+                Bounds::above(0.0, 20_000.0, "positive and at most 20000 Hz"),
             )?,
             phase_ns: (c.optional(
                 &raw_loop.phase_us,
                 250.0,
                 &format!("{key}.phase_us"),
-                0.0,
-                true,
-                1e6,
-                "between 0 and 1e6 us",
+                Bounds::within(0.0, 1e6, "between 0 and 1e6 us"),
             )? * 1e3)
                 .round() as u64,
             realtime: c.realtime(&raw_loop.realtime, &format!("{key}.realtime"))?,
@@ -245,28 +266,19 @@ fn resolve_engine(c: &Checker, engine: Option<&raw::Engine>) -> Result<Engine, C
                 &e.rate_hz,
                 DEFAULT_RATE_HZ,
                 "engine.rate_hz",
-                0.0,
-                false,
-                20_000.0,
-                "positive and at most 20000 Hz",
+                Bounds::above(0.0, 20_000.0, "positive and at most 20000 Hz"),
             )?,
             c.optional(
                 &e.valid_for_ms,
                 DEFAULT_VALID_FOR_MS,
                 "engine.valid_for_ms",
-                0.0,
-                false,
-                60_000.0,
-                "positive and at most 60000 ms",
+                Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
             )?,
             c.optional(
                 &e.stats_rate_hz,
                 DEFAULT_STATS_RATE_HZ,
                 "engine.stats_rate_hz",
-                0.0,
-                false,
-                1000.0,
-                "positive and at most 1000 Hz",
+                Bounds::above(0.0, 1000.0, "positive and at most 1000 Hz"),
             )?,
             match &e.estimator {
                 None => EstimatorKind::ClosedForm,
@@ -325,19 +337,13 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             &d.rate_hz,
             default_rate,
             &format!("{key}.rate_hz"),
-            0.0,
-            false,
-            2_000.0,
-            "positive and at most 2000 Hz",
+            Bounds::above(0.0, 2_000.0, "positive and at most 2000 Hz"),
         )?;
         let latency_ms = c.optional(
             &d.latency_ms,
             0.0,
             &format!("{key}.latency_ms"),
-            0.0,
-            true,
-            10_000.0,
-            "between 0 and 10000 ms",
+            Bounds::within(0.0, 10_000.0, "between 0 and 10000 ms"),
         )?;
         let driver = match d.driver.get_ref().as_str() {
             "sim" => {
@@ -361,19 +367,13 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                     &sim.and_then(|s| s.noise_deg.clone()),
                     0.3,
                     &format!("{key}.sim.noise_deg"),
-                    0.0,
-                    true,
-                    90.0,
-                    "between 0 and 90 degrees",
+                    Bounds::within(0.0, 90.0, "between 0 and 90 degrees"),
                 )?;
                 let clock_drift_ppm = c.optional(
                     &sim.and_then(|s| s.clock_drift_ppm.clone()),
                     0.0,
                     &format!("{key}.sim.clock_drift_ppm"),
-                    -10_000.0,
-                    true,
-                    10_000.0,
-                    "between -10000 and 10000 ppm",
+                    Bounds::within(-10_000.0, 10_000.0, "between -10000 and 10000 ppm"),
                 )?;
                 Driver::Sim(SimDevice {
                     noise_mm,
@@ -439,10 +439,7 @@ fn resolve_tools(
             &t.marker_sigma_mm,
             DEFAULT_MARKER_SIGMA_MM,
             &format!("{key}.marker_sigma_mm"),
-            0.0,
-            false,
-            100.0,
-            "positive and at most 100 mm",
+            Bounds::above(0.0, 100.0, "positive and at most 100 mm"),
         )?;
         let em =
             match (&t.em_device, &t.em_sensor) {
@@ -592,10 +589,7 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
         &scene.truth_rate_hz,
         1000.0,
         "scene.truth_rate_hz",
-        0.0,
-        false,
-        10_000.0,
-        "positive and at most 10000 Hz",
+        Bounds::above(0.0, 10_000.0, "positive and at most 10000 Hz"),
     )?;
     let optical_from_em = match &scene.optical_from_em {
         Some(p) => c.pose(p, "scene.optical_from_em")?,
@@ -610,10 +604,7 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
             radius_mm: c.number(
                 &d.radius_mm,
                 "scene.distortion.radius_mm",
-                0.0,
-                false,
-                10_000.0,
-                "positive and at most 10000 mm",
+                Bounds::above(0.0, 10_000.0, "positive and at most 10000 mm"),
             )?,
             offset_mm: c.vector3(&d.offset_mm, "scene.distortion.offset_mm")?,
             rotation_rad: c
@@ -621,10 +612,7 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
                     &d.rotation_deg,
                     0.0,
                     "scene.distortion.rotation_deg",
-                    -90.0,
-                    true,
-                    90.0,
-                    "between -90 and 90 degrees",
+                    Bounds::within(-90.0, 90.0, "between -90 and 90 degrees"),
                 )?
                 .to_radians(),
         }),
@@ -664,19 +652,13 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
                 &s.period_s,
                 8.0,
                 &format!("{key}.period_s"),
-                0.0,
-                false,
-                3600.0,
-                "positive and at most 3600 s",
+                Bounds::above(0.0, 3600.0, "positive and at most 3600 s"),
             )?,
             amplitude_mm: c.optional(
                 &s.amplitude_mm,
                 100.0,
                 &format!("{key}.amplitude_mm"),
-                0.0,
-                true,
-                2000.0,
-                "between 0 and 2000 mm",
+                Bounds::within(0.0, 2000.0, "between 0 and 2000 mm"),
             )?,
             center_mm: match &s.center_mm {
                 Some(v) => c.vector3(v, &format!("{key}.center_mm"))?,
@@ -687,10 +669,7 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
                     &s.rotation_amplitude_deg,
                     15.0,
                     &format!("{key}.rotation_amplitude_deg"),
-                    0.0,
-                    true,
-                    90.0,
-                    "between 0 and 90 degrees",
+                    Bounds::within(0.0, 90.0, "between 0 and 90 degrees"),
                 )?
                 .to_radians(),
             tool_from_coil: match &s.tool_from_coil {
@@ -736,27 +715,18 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
         let start_s = c.number(
             &o.start_s,
             &format!("{key}.start_s"),
-            0.0,
-            true,
-            1e6,
-            "between 0 and 1e6 s",
+            Bounds::within(0.0, 1e6, "between 0 and 1e6 s"),
         )?;
         let duration_s = c.number(
             &o.duration_s,
             &format!("{key}.duration_s"),
-            0.0,
-            false,
-            1e6,
-            "positive",
+            Bounds::above(0.0, 1e6, "positive"),
         )?;
         let every_s = match &o.every_s {
             Some(e) => Some(c.number(
                 e,
                 &format!("{key}.every_s"),
-                duration_s,
-                false,
-                1e6,
-                "longer than duration_s",
+                Bounds::above(duration_s, 1e6, "longer than duration_s"),
             )?),
             None => None,
         };

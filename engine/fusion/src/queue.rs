@@ -32,6 +32,10 @@ pub struct Measurement {
     pub payload: Payload,
 }
 
+/// The queue was full: the measurement was dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct QueueFull;
+
 /// The queue; holds at most `N` measurements.
 pub struct MeasurementQueue<const N: usize> {
     items: [Option<Measurement>; N],
@@ -57,11 +61,13 @@ impl<const N: usize> MeasurementQueue<N> {
         self.len == 0
     }
 
-    /// Inserts in time order (after equal times, so arrival order breaks ties). Returns the
-    /// measurement back if the queue is full.
-    pub fn insert(&mut self, m: Measurement) -> Result<(), Measurement> {
+    /// Inserts in time order (after equal times, so arrival order breaks ties).
+    ///
+    /// # Errors
+    /// [`QueueFull`] if the queue holds `N` measurements; the measurement is dropped.
+    pub fn insert(&mut self, m: Measurement) -> Result<(), QueueFull> {
         if self.len == N {
-            return Err(m);
+            return Err(QueueFull);
         }
         let mut at = self.len;
         while at > 0 && self.items[at - 1].is_some_and(|prev| prev.t_meas_ns > m.t_meas_ns) {

@@ -43,7 +43,7 @@ pub fn run(args: &Args) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    if args.duration.is_some_and(|d| !(d > 0.0)) {
+    if args.duration.is_some_and(|d| d.is_nan() || d <= 0.0) {
         eprintln!("--duration must be positive");
         return ExitCode::from(2);
     }

@@ -70,7 +70,7 @@ fn settings(args: &Args) -> Result<Settings, String> {
         .or(entry.map(|e| e.tool.clone()))
         .ok_or("no tool: give --tool or a [[robot_loops]] entry")?;
     let rate = args.rate.or(entry.map(|e| e.rate_hz)).unwrap_or(1000.0);
-    if !(rate > 0.0 && rate <= 20_000.0) {
+    if rate.is_nan() || rate <= 0.0 || rate > 20_000.0 {
         return Err(format!(
             "--rate {rate} must be positive and at most 20000 Hz"
         ));

@@ -149,7 +149,10 @@ impl Scene {
                 }
             })
             .collect();
-        #[allow(clippy::unnecessary_filter_map, reason = "devices of other drivers are not simulated")]
+        #[allow(
+            clippy::unnecessary_filter_map,
+            reason = "devices of other drivers are not simulated"
+        )]
         let devices = deployment
             .devices
             .iter()

@@ -32,6 +32,7 @@ pub struct Realtime {
     pub cpu: Option<Spanned<i64>>,
     pub fifo_priority: Option<Spanned<i64>>,
     pub lock_memory: Option<bool>,
+    pub cpu_dma_latency_us: Option<Spanned<i64>>,
 }
 
 #[derive(Debug, Deserialize)]

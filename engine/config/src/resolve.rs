@@ -169,10 +169,21 @@ impl Checker<'_> {
             Some(p) => return Err(self.at(p.span(), format!("{key}.fifo_priority must be 1..=99"))),
             None => None,
         };
+        let cpu_dma_latency_us = match &rt.cpu_dma_latency_us {
+            Some(us) if (0..=1_000_000).contains(us.get_ref()) => Some(*us.get_ref() as u32),
+            Some(us) => {
+                return Err(self.at(
+                    us.span(),
+                    format!("{key}.cpu_dma_latency_us must be 0..=1000000"),
+                ));
+            }
+            None => None,
+        };
         Ok(RealtimeRequest {
             cpu,
             fifo_priority,
             lock_memory: rt.lock_memory.unwrap_or(false),
+            cpu_dma_latency_us,
         })
     }
 }

@@ -64,7 +64,7 @@ fn run(deployment: &Deployment, duration_s: Option<f64>) -> anyhow::Result<()> {
 
     let rt = realtime::apply(&deployment.engine.realtime);
     let mut ticks = DeadlineLoop::starting_now(deployment.engine.period_ns);
-    fusion.set_realtime(&rt, ticks.next_deadline_ns());
+    fusion.set_realtime(&rt.status, ticks.next_deadline_ns());
     let until = duration_s.map(|s| clock::now_ns() + (s * 1e9) as u64);
     info!(
         period_ns = deployment.engine.period_ns,

@@ -13,5 +13,5 @@ pub mod realtime;
 mod shutdown;
 
 pub use deadline::{DeadlineLoop, Tick};
-pub use realtime::{RealtimeRequest, RealtimeStatus};
+pub use realtime::{RealtimeRequest, RealtimeSetup, RealtimeStatus};
 pub use shutdown::Shutdown;

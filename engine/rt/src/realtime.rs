@@ -1,4 +1,7 @@
-//! Real-time setup of a loop thread: CPU pinning, `SCHED_FIFO`, `mlockall`.
+//! Real-time setup of a loop thread: CPU pinning, `SCHED_FIFO`, `mlockall`, and a PM QoS
+//! request that keeps CPUs out of idle states with a wake-up cost (`/dev/cpu_dma_latency`,
+//! what `cyclictest` does: on a KVM guest with the haltpoll idle driver it halves the median
+//! wake-up lateness, at the price of idle CPUs polling instead of halting).
 //!
 //! Each request is tried; what is refused is logged with the reason and what to change, and
 //! the status says exactly what was obtained. A process never silently runs without the
@@ -15,6 +18,9 @@ pub struct RealtimeRequest {
     pub fifo_priority: Option<i32>,
     /// Lock all current and future memory of the process (`mlockall`).
     pub lock_memory: bool,
+    /// Ask the kernel to use no idle state whose exit latency exceeds this (µs), for as
+    /// long as the process lives (`/dev/cpu_dma_latency`; 0: idle CPUs poll).
+    pub cpu_dma_latency_us: Option<u32>,
 }
 
 /// What a process obtained.
@@ -26,6 +32,8 @@ pub struct RealtimeStatus {
     pub fifo_priority: Option<i32>,
     /// Whether the process memory is locked.
     pub memory_locked: bool,
+    /// The idle-state exit latency bound in force, µs.
+    pub cpu_dma_latency_us: Option<u32>,
 }
 
 impl RealtimeStatus {
@@ -34,11 +42,22 @@ impl RealtimeStatus {
         (request.cpu.is_none() || self.pinned_cpu == request.cpu)
             && (request.fifo_priority.is_none() || self.fifo_priority == request.fifo_priority)
             && (!request.lock_memory || self.memory_locked)
+            && (request.cpu_dma_latency_us.is_none()
+                || self.cpu_dma_latency_us == request.cpu_dma_latency_us)
     }
 }
 
+/// The outcome of [`apply`]: what was obtained, and the PM QoS request, which lasts as long
+/// as this value (keep it for the process's lifetime).
+#[derive(Debug)]
+pub struct RealtimeSetup {
+    /// What was obtained.
+    pub status: RealtimeStatus,
+    _pm_qos: Option<std::fs::File>,
+}
+
 /// Applies `request` to the calling thread and process, logging each outcome.
-pub fn apply(request: &RealtimeRequest) -> RealtimeStatus {
+pub fn apply(request: &RealtimeRequest) -> RealtimeSetup {
     let mut status = RealtimeStatus::default();
     if let Some(cpu) = request.cpu {
         status.pinned_cpu = pin(cpu);
@@ -49,7 +68,42 @@ pub fn apply(request: &RealtimeRequest) -> RealtimeStatus {
     if let Some(priority) = request.fifo_priority {
         status.fifo_priority = fifo(priority);
     }
-    status
+    let pm_qos = request.cpu_dma_latency_us.and_then(|us| {
+        let file = cpu_dma_latency(us)?;
+        status.cpu_dma_latency_us = Some(us);
+        Some(file)
+    });
+    RealtimeSetup {
+        status,
+        _pm_qos: pm_qos,
+    }
+}
+
+fn cpu_dma_latency(us: u32) -> Option<std::fs::File> {
+    use std::io::Write as _;
+    let path = "/dev/cpu_dma_latency";
+    let result = std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .and_then(|mut f| {
+            f.write_all(&(us as i32).to_ne_bytes())?;
+            Ok(f)
+        });
+    match result {
+        Ok(file) => {
+            info!(
+                us,
+                "CPU idle states limited to {us} us exit latency while running ({path})"
+            );
+            Some(file)
+        }
+        Err(e) => {
+            warn!(
+                "idle states NOT limited: cannot write {path} ({e}); wake-ups from idle CPUs may be slower. Run as root or grant write access to {path}"
+            );
+            None
+        }
+    }
 }
 
 fn pin(cpu: usize) -> Option<usize> {
@@ -118,7 +172,7 @@ mod tests {
     #[test]
     fn an_empty_request_is_satisfied_by_nothing() {
         let request = RealtimeRequest::default();
-        assert_eq!(apply(&request), RealtimeStatus::default());
+        assert_eq!(apply(&request).status, RealtimeStatus::default());
         assert!(RealtimeStatus::default().satisfies(&request));
     }
 
@@ -127,7 +181,8 @@ mod tests {
         let status = apply(&RealtimeRequest {
             cpu: Some(100_000),
             ..Default::default()
-        });
+        })
+        .status;
         assert_eq!(status.pinned_cpu, None);
         assert!(!status.satisfies(&RealtimeRequest {
             cpu: Some(100_000),

@@ -145,7 +145,7 @@ fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
 
     let mut ticks = DeadlineLoop::starting_now_with_phase(settings.period_ns, settings.phase_ns);
     let until = duration_s.map(|s| clock::now_ns() + (s * 1e9) as u64);
-    info!(tool = settings.tool, period_ns = settings.period_ns, fifo = ?rt.fifo_priority, "robot loop running");
+    info!(tool = settings.tool, period_ns = settings.period_ns, fifo = ?rt.status.fifo_priority, "robot loop running");
     health.set_state(HealthState::Streaming, "reading poses");
     while let Some(tick) = ticks.wait(shutdown.flag()) {
         counts.ticks += 1;

@@ -265,7 +265,8 @@ impl DirectSim {
     }
 }
 
-fn optical_tool(name: Name, m: &ToolMarkers) -> OpticalTool {
+/// The schema slot of one tool's optical measurement, as a driver would fill it.
+pub fn optical_tool(name: Name, m: &ToolMarkers) -> OpticalTool {
     let mut tool = OpticalTool::EMPTY;
     tool.name = name;
     tool.port_handle = m.tool as u32 + 1;
@@ -294,7 +295,8 @@ fn optical_tool(name: Name, m: &ToolMarkers) -> OpticalTool {
     tool
 }
 
-fn em_sensor(name: Name, c: &CoilPose) -> EmSensor {
+/// The schema slot of one coil's EM measurement, as a driver would fill it.
+pub fn em_sensor(name: Name, c: &CoilPose) -> EmSensor {
     let (position_mm, orientation_wxyz) = parts_from_isometry(&c.tracker_from_sensor);
     EmSensor {
         tracker_from_sensor: Pose {

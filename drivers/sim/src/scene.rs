@@ -85,8 +85,12 @@ impl SimDeviceModel {
         1e9 / self.rate_hz / (1.0 + self.model.clock_drift_ppm * 1e-6)
     }
 
-    fn gaussian(&mut self) -> f64 {
-        StandardNormal.sample(&mut self.rng)
+    /// Independent zero-mean Gaussian noise with standard deviation `sigma[i]` on axis `i`.
+    fn noise(&mut self, sigma: [f64; 3]) -> Vector3<f64> {
+        Vector3::from_fn(|i, _| {
+            let unit: f64 = StandardNormal.sample(&mut self.rng);
+            sigma[i] * unit
+        })
     }
 }
 
@@ -220,12 +224,7 @@ impl Scene {
                 for (i, slot) in markers.iter_mut().enumerate().take(count) {
                     let exact =
                         truth.tracker_from_tool * Point3::from(self.tools[tool].markers_mm[i]);
-                    let noise = Vector3::new(
-                        sigma[0] * self.devices[device].gaussian(),
-                        sigma[1] * self.devices[device].gaussian(),
-                        sigma[2] * self.devices[device].gaussian(),
-                    );
-                    *slot = exact.coords + noise;
+                    *slot = exact.coords + self.devices[device].noise(sigma);
                 }
             }
             let device_pose = fit_rigid(&self.tools[tool].markers_mm, &markers[..count], visible)
@@ -257,13 +256,8 @@ impl Scene {
             let (distorted, extra_error) = self.distort(&exact);
             let dev = &mut self.devices[device];
             let sigma = dev.model.noise_mm;
-            let position_noise = Vector3::new(
-                sigma[0] * dev.gaussian(),
-                sigma[1] * dev.gaussian(),
-                sigma[2] * dev.gaussian(),
-            );
-            let rotation_noise =
-                Vector3::new(dev.gaussian(), dev.gaussian(), dev.gaussian()) * dev.model.noise_rad;
+            let position_noise = dev.noise(sigma);
+            let rotation_noise = dev.noise([dev.model.noise_rad; 3]);
             let measured = Isometry3::from_parts(
                 Translation3::from(distorted.translation.vector + position_noise),
                 distorted.rotation * UnitQuaternion::from_scaled_axis(rotation_noise),

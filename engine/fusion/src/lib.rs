@@ -56,7 +56,8 @@ struct Input {
     service: Name,
     out_of_order: u64,
     last_t_meas_ns: u64,
-    connected: bool,
+    /// Whether a publisher was connected at the previous tick (`None` before the first).
+    connected: Option<bool>,
 }
 
 impl Input {
@@ -165,7 +166,7 @@ impl Fusion {
                 service: truncated_name(&service),
                 out_of_order: 0,
                 last_t_meas_ns: 0,
-                connected: false,
+                connected: None,
             });
             input_devices.push(&spec.name);
             Ok(inputs.len() - 1)
@@ -284,8 +285,8 @@ impl Fusion {
     fn drain_inputs(&mut self) {
         for input_index in 0..self.inputs.len() {
             let connected = self.inputs[input_index].publishers() > 0;
-            if connected != self.inputs[input_index].connected {
-                self.inputs[input_index].connected = connected;
+            if Some(connected) != self.inputs[input_index].connected {
+                self.inputs[input_index].connected = Some(connected);
                 self.events.emit(if connected {
                     Event::InputConnected { input: input_index }
                 } else {
@@ -295,37 +296,24 @@ impl Fusion {
             loop {
                 let input = &mut self.inputs[input_index];
                 // A receive error (a broken connection) is retried on the next tick.
+                let (tracks, queue, events) = (&self.tracks, &mut self.queue, &self.events);
                 let received = match &mut input.port {
                     Port::Optical(s) => s.receive().ok().flatten().map(|frame| {
-                        let mut n = 0;
-                        for tool in frame.tools() {
-                            if let Some(m) =
-                                optical_measurement(&self.tracks, input_index, &frame, tool)
-                            {
-                                if self.queue.insert(m).is_err() {
-                                    self.events.emit(Event::QueueFull { input: input_index });
-                                }
-                                n += 1;
-                            }
-                        }
-                        (frame.stamp.t_meas_ns, n)
+                        let found = frame.tools().iter().filter_map(|tool| {
+                            optical_measurement(tracks, input_index, &frame, tool)
+                        });
+                        enqueue(queue, events, input_index, found);
+                        frame.stamp.t_meas_ns
                     }),
                     Port::Em(s) => s.receive().ok().flatten().map(|frame| {
-                        let mut n = 0;
-                        for sensor in frame.sensors() {
-                            if let Some(m) =
-                                em_measurement(&self.tracks, input_index, &frame, sensor)
-                            {
-                                if self.queue.insert(m).is_err() {
-                                    self.events.emit(Event::QueueFull { input: input_index });
-                                }
-                                n += 1;
-                            }
-                        }
-                        (frame.stamp.t_meas_ns, n)
+                        let found = frame.sensors().iter().filter_map(|sensor| {
+                            em_measurement(tracks, input_index, &frame, sensor)
+                        });
+                        enqueue(queue, events, input_index, found);
+                        frame.stamp.t_meas_ns
                     }),
                 };
-                let Some((t_meas, _)) = received else {
+                let Some(t_meas) = received else {
                     break;
                 };
                 input.last_t_meas_ns = input.last_t_meas_ns.max(t_meas);
@@ -451,6 +439,20 @@ impl Fusion {
             }).collect::<Vec<_>>(),
         })
         .to_string()
+    }
+}
+
+/// Queues the measurements of one frame; a full queue drops them and reports it.
+fn enqueue(
+    queue: &mut MeasurementQueue<QUEUE_CAPACITY>,
+    events: &EventSink,
+    input: usize,
+    found: impl Iterator<Item = Measurement>,
+) {
+    for m in found {
+        if queue.insert(m).is_err() {
+            events.emit(Event::QueueFull { input });
+        }
     }
 }
 

@@ -12,13 +12,11 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use posebus_config::{Deployment, DeviceKind};
-use posebus_engine::geometry::parts_from_isometry;
 use posebus_fusion::Fusion;
 use posebus_fusion::events::EventSink;
 use posebus_rt::{DeadlineLoop, clock};
-use posebus_shm_schema::{
-    EmFrame, FusedPose, Name, OpticalFrame, OpticalTool, Pose, Stamp, em_flags, status, tool_flags,
-};
+use posebus_shm_schema::{EmFrame, FusedPose, Name, OpticalFrame, Stamp, status};
+use posebus_sim::direct::{em_sensor, optical_tool};
 use posebus_sim::scene::Scene;
 use posebus_transport::{Publisher, Subscriber, create_node_with_prefix, remove_namespace_files};
 
@@ -110,15 +108,7 @@ fn fuse_and_count(prefix: &str) {
             };
             optical.device = Name::new("optical").unwrap();
             scene.measure_optical(optical_index, t_s, |m| {
-                let mut tool = OpticalTool::EMPTY;
-                tool.name = Name::new("pointer").unwrap();
-                tool.marker_count = m.marker_count as u32;
-                tool.marker_visible = m.visible;
-                tool.flags = tool_flags::MISSING;
-                for (slot, p) in tool.markers_mm.iter_mut().zip(&m.markers_mm) {
-                    *slot = (*p).into();
-                }
-                optical.tools[0] = tool;
+                optical.tools[0] = optical_tool(Name::new("pointer").unwrap(), &m);
                 optical.tool_count = 1;
             });
             optical_pub.publish(&mut optical).unwrap();
@@ -135,13 +125,7 @@ fn fuse_and_count(prefix: &str) {
             };
             em.device = Name::new("em").unwrap();
             scene.measure_em(em_index, t_s, |c| {
-                let (position_mm, orientation_wxyz) = parts_from_isometry(&c.tracker_from_sensor);
-                em.sensors[0].tracker_from_sensor = Pose {
-                    position_mm,
-                    orientation_wxyz,
-                };
-                em.sensors[0].name = Name::new("pointer-coil").unwrap();
-                em.sensors[0].flags = em_flags::POSE_VALID;
+                em.sensors[0] = em_sensor(Name::new("pointer-coil").unwrap(), &c);
                 em.sensor_count = 1;
             });
             em_pub.publish(&mut em).unwrap();

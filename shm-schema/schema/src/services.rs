@@ -120,125 +120,84 @@ pub trait Topic: ZeroCopySend + Copy + Debug + Send + 'static {
     }
 }
 
-impl Topic for OpticalFrame {
-    /// 2 s of buffer at 60 Hz for recorders and monitors.
-    const QOS: PubSubQos = STREAM_QOS;
-    fn validate(&self) -> Result<(), InvalidSample> {
-        OpticalFrame::validate(self)
-    }
-    fn seq(&self) -> u64 {
-        self.stamp.seq
-    }
-    fn t_meas_ns(&self) -> u64 {
-        self.stamp.t_meas_ns
-    }
-    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
-        self.stamp.seq = seq;
-        self.stamp.t_publish_ns = t_publish_ns;
-    }
-}
-
-impl Topic for EmFrame {
-    const QOS: PubSubQos = STREAM_QOS;
-    fn validate(&self) -> Result<(), InvalidSample> {
-        EmFrame::validate(self)
-    }
-    fn seq(&self) -> u64 {
-        self.stamp.seq
-    }
-    fn t_meas_ns(&self) -> u64 {
-        self.stamp.t_meas_ns
-    }
-    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
-        self.stamp.seq = seq;
-        self.stamp.t_publish_ns = t_publish_ns;
-    }
-}
-
-impl Topic for FusedPose {
-    /// Half a second of buffer at 1 kHz; latest-value readers ask for a queue of 1.
-    const QOS: PubSubQos = PubSubQos {
-        subscriber_max_buffer_size: 512,
-        ..STREAM_QOS
+/// Implements [`Topic`] for a sample type: its QoS and where its counters live (in a
+/// [`Stamp`](crate::Stamp) named `stamp`, or in `seq` / `t_publish_ns` fields of its own, with
+/// an optional measurement-time field).
+macro_rules! topic {
+    ($ty:ty, $qos:expr, stamped) => {
+        impl Topic for $ty {
+            const QOS: PubSubQos = $qos;
+            fn validate(&self) -> Result<(), InvalidSample> {
+                <$ty>::validate(self)
+            }
+            fn seq(&self) -> u64 {
+                self.stamp.seq
+            }
+            fn t_meas_ns(&self) -> u64 {
+                self.stamp.t_meas_ns
+            }
+            fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
+                self.stamp.seq = seq;
+                self.stamp.t_publish_ns = t_publish_ns;
+            }
+        }
     };
-    fn validate(&self) -> Result<(), InvalidSample> {
-        FusedPose::validate(self)
-    }
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn t_meas_ns(&self) -> u64 {
-        self.t_meas_ns
-    }
-    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
-        self.seq = seq;
-        self.t_publish_ns = t_publish_ns;
-    }
+    ($ty:ty, $qos:expr, own $(, $t_meas:ident)?) => {
+        impl Topic for $ty {
+            const QOS: PubSubQos = $qos;
+            fn validate(&self) -> Result<(), InvalidSample> {
+                <$ty>::validate(self)
+            }
+            fn seq(&self) -> u64 {
+                self.seq
+            }
+            fn t_meas_ns(&self) -> u64 {
+                0 $(+ self.$t_meas)?
+            }
+            fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
+                self.seq = seq;
+                self.t_publish_ns = t_publish_ns;
+            }
+        }
+    };
 }
 
-impl Topic for TruthFrame {
-    /// A second of buffer at the simulator's 1 kHz truth rate.
-    const QOS: PubSubQos = PubSubQos {
+// 2 s of buffer at 60 Hz for recorders and monitors.
+topic!(OpticalFrame, STREAM_QOS, stamped);
+topic!(EmFrame, STREAM_QOS, stamped);
+// A second of buffer at the simulator's 1 kHz truth rate.
+topic!(
+    TruthFrame,
+    PubSubQos {
         max_subscribers: 4,
         subscriber_max_buffer_size: 1024,
         ..STREAM_QOS
-    };
-    fn validate(&self) -> Result<(), InvalidSample> {
-        TruthFrame::validate(self)
-    }
-    fn seq(&self) -> u64 {
-        self.stamp.seq
-    }
-    fn t_meas_ns(&self) -> u64 {
-        self.stamp.t_meas_ns
-    }
-    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
-        self.stamp.seq = seq;
-        self.stamp.t_publish_ns = t_publish_ns;
-    }
-}
-
-impl Topic for EngineStats {
-    const QOS: PubSubQos = PubSubQos {
+    },
+    stamped
+);
+// Half a second of buffer at 1 kHz; latest-value readers ask for a queue of 1.
+topic!(
+    FusedPose,
+    PubSubQos {
+        subscriber_max_buffer_size: 512,
+        ..STREAM_QOS
+    },
+    own,
+    t_meas_ns
+);
+topic!(
+    EngineStats,
+    PubSubQos {
         subscriber_max_buffer_size: 16,
         ..STREAM_QOS
-    };
-    fn validate(&self) -> Result<(), InvalidSample> {
-        if self.input_count as usize > crate::MAX_INPUTS {
-            return Err(InvalidSample::CountTooLarge {
-                field: "input_count",
-            });
-        }
-        Ok(())
-    }
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn t_meas_ns(&self) -> u64 {
-        0
-    }
-    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
-        self.seq = seq;
-        self.t_publish_ns = t_publish_ns;
-    }
-}
-
-impl Topic for Health {
-    const QOS: PubSubQos = PubSubQos {
+    },
+    own
+);
+topic!(
+    Health,
+    PubSubQos {
         subscriber_max_buffer_size: 16,
         ..STREAM_QOS
-    };
-    fn validate(&self) -> Result<(), InvalidSample> {
-        Health::validate(self)
-    }
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn t_meas_ns(&self) -> u64 {
-        0
-    }
-    fn set_published(&mut self, seq: u64, t_publish_ns: u64) {
-        self.seq = seq;
-        self.t_publish_ns = t_publish_ns;
-    }
-}
+    },
+    own
+);

@@ -3,6 +3,7 @@
 
 use iceoryx2::prelude::*;
 
+use crate::validate::{InvalidSample, check_count};
 use crate::{LatencyHistogram, MAX_INPUTS, Name};
 
 /// Bits of [`EngineStats::rt_flags`]: the real-time setup the engine obtained.
@@ -142,5 +143,13 @@ impl EngineStats {
     /// The input slots in use.
     pub fn inputs(&self) -> &[InputStats] {
         &self.inputs[..(self.input_count as usize).min(MAX_INPUTS)]
+    }
+
+    /// Checks the input count.
+    ///
+    /// # Errors
+    /// [`InvalidSample::CountTooLarge`].
+    pub fn validate(&self) -> Result<(), InvalidSample> {
+        check_count(self.input_count, MAX_INPUTS, "input_count")
     }
 }

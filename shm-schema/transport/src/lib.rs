@@ -230,6 +230,21 @@ fn open_event(
         })
 }
 
+/// A notifier or listener that could not be created: usually a port of a process that is
+/// exiting, so worth retrying.
+fn event_port_error(
+    port: &'static str,
+    service: &str,
+    error: impl core::fmt::Debug,
+) -> TransportError {
+    TransportError::Port {
+        port,
+        service: service.to_string(),
+        reason: format!("{error:?}"),
+        transient: true,
+    }
+}
+
 /// Why a sample could not be published. `Copy` and string-free: counted on a hot path.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum PublishError {
@@ -273,12 +288,7 @@ impl<T: Topic> Publisher<T> {
         let notifier = open_event(node, name)?
             .notifier_builder()
             .create()
-            .map_err(|e| TransportError::Port {
-                port: "notifier",
-                service: name.to_string(),
-                reason: format!("{e:?}"),
-                transient: true,
-            })?;
+            .map_err(|e| event_port_error("notifier", name, e))?;
         Ok(Self {
             service,
             publisher,
@@ -369,12 +379,7 @@ impl<T: Topic> Subscriber<T> {
         let listener = open_event(node, name)?
             .listener_builder()
             .create()
-            .map_err(|e| TransportError::Port {
-                port: "listener",
-                service: name.to_string(),
-                reason: format!("{e:?}"),
-                transient: true,
-            })?;
+            .map_err(|e| event_port_error("listener", name, e))?;
         Ok(Self {
             service,
             subscriber,

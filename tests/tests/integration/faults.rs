@@ -4,9 +4,8 @@ use std::time::{Duration, Instant};
 
 use posebus_config::{Deployment, DeviceKind};
 use posebus_shm_schema::services::ENGINE_STATS;
-use posebus_shm_schema::{
-    EngineStats, FusedPose, Name, OpticalFrame, OpticalTool, Stamp, tool_flags,
-};
+use posebus_shm_schema::{EngineStats, FusedPose, Name, OpticalFrame, Stamp};
+use posebus_sim::direct::optical_tool;
 use posebus_sim::scene::Scene;
 use posebus_tests::{Namespace, Watchdog, wait_until};
 use posebus_transport::iceoryx2::prelude::*;
@@ -161,15 +160,7 @@ fn nan_and_out_of_range_frames_are_rejected_and_counted_by_the_fusion() {
         };
         frame.device = Name::new("optical").unwrap();
         scene.measure_optical(device, (now - start) as f64 * 1e-9, |m| {
-            let mut tool = OpticalTool::EMPTY;
-            tool.name = Name::new("pointer").unwrap();
-            tool.marker_count = m.marker_count as u32;
-            tool.marker_visible = m.visible;
-            tool.flags = tool_flags::MISSING;
-            for (slot, p) in tool.markers_mm.iter_mut().zip(&m.markers_mm) {
-                *slot = (*p).into();
-            }
-            frame.tools[0] = tool;
+            frame.tools[0] = optical_tool(Name::new("pointer").unwrap(), &m);
             frame.tool_count = 1;
         });
         match frame_index % 10 {
@@ -212,4 +203,12 @@ fn nan_and_out_of_range_frames_are_rejected_and_counted_by_the_fusion() {
             .all(|v| v.is_finite())
     }));
     assert!(fusion.terminate().success());
+    // The EM device never appeared: reported, waited for, not a crash.
+    assert!(
+        fusion
+            .stderr()
+            .contains("input posebus/em/frames has no publisher: waiting for it"),
+        "{}",
+        fusion.stderr()
+    );
 }

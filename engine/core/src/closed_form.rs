@@ -180,6 +180,7 @@ impl PoseEstimator for ClosedForm {
             source,
             markers_used,
             outlier_rejected: false,
+            reset: false,
             em_discrepancy: (0.0, 0.0),
         })
     }

@@ -67,6 +67,9 @@ pub struct Estimate {
     pub markers_used: u32,
     /// Whether the newest update rejected a measurement as an outlier.
     pub outlier_rejected: bool,
+    /// Whether the estimator re-initialized itself (after diverging) since the previous
+    /// estimate.
+    pub reset: bool,
     /// Online optical-EM discrepancy (mm, rad), zero when no EM data is fused.
     pub em_discrepancy: (f64, f64),
 }

@@ -9,11 +9,21 @@
 //! - [`estimator`]: the interface every per-tool estimator implements, and the inputs and
 //!   outputs it works on.
 //! - [`closed_form`]: the estimator that fits each optical frame on its own (no filter).
+//! - [`state`]: the thesis' tool state `(p, v, q, w)` and its manifold operations.
+//! - [`ukf`]: the error-state unscented Kalman filter over that state.
+//! - [`tool_filter`]: the per-tool estimator on the filter: NSF and SF (EM aiding with the
+//!   OTS-EM discrepancy), fusing late measurements by rewind and replay.
 #![deny(missing_docs)]
 
 pub mod closed_form;
 pub mod estimator;
 pub mod geometry;
+pub mod state;
+pub mod tool_filter;
+pub mod ukf;
+
+#[cfg(test)]
+mod test_support;
 
 /// Maximum number of markers of one tool (equal to the schema's `MAX_MARKERS_PER_TOOL`;
 /// the fusion process checks the two agree at compile time).

@@ -357,13 +357,11 @@ impl Fusion {
                 out.measurement_age_ns = t.saturating_sub(e.t_meas_ns);
                 let fresh = out.measurement_age_ns <= valid_for;
                 out.valid = fresh as u32;
+                let flag = |on: bool, bit: u32| if on { bit } else { 0 };
                 out.status = source_bit(e.source)
-                    | if fresh { 0 } else { status::STALE }
-                    | if e.outlier_rejected {
-                        status::OUTLIER_REJECTED
-                    } else {
-                        0
-                    };
+                    | flag(!fresh, status::STALE)
+                    | flag(e.outlier_rejected, status::OUTLIER_REJECTED)
+                    | flag(e.reset, status::FILTER_RESET);
             }
         }
         out.markers_total = track.markers_total;

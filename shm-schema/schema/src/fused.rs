@@ -14,8 +14,8 @@ use crate::{MAX_MARKERS_PER_TOOL, Name, Pose};
 /// Bits of [`FusedPose::status`]: how the pose was obtained.
 ///
 /// Exactly one of the source bits (`FULL_OPTICAL`, `PARTIAL_OPTICAL`, `EM_AIDED`,
-/// `PREDICTED_ONLY`, `NOT_INITIALIZED`) is set, possibly with `IMU_AIDED`, `STALE` and
-/// `OUTLIER_REJECTED`.
+/// `PREDICTED_ONLY`, `NOT_INITIALIZED`) is set, possibly with `IMU_AIDED`, `STALE`,
+/// `OUTLIER_REJECTED` and `FILTER_RESET`.
 pub mod status {
     /// Updated from an optical frame in which every marker of the tool was visible.
     pub const FULL_OPTICAL: u32 = 1 << 0;
@@ -33,14 +33,17 @@ pub mod status {
     pub const STALE: u32 = 1 << 6;
     /// At least one measurement was rejected as an outlier in the newest update.
     pub const OUTLIER_REJECTED: u32 = 1 << 7;
+    /// The filter had diverged and re-initialized itself from a closed-form fit of the
+    /// newest optical frame (reported on the first pose after the reset).
+    pub const FILTER_RESET: u32 = 1 << 8;
     /// Every bit defined in this version.
-    pub const ALL: u32 = (1 << 8) - 1;
+    pub const ALL: u32 = (1 << 9) - 1;
     /// The bits of which exactly one is set.
     pub const SOURCE_MASK: u32 =
         FULL_OPTICAL | PARTIAL_OPTICAL | EM_AIDED | PREDICTED_ONLY | NOT_INITIALIZED;
 
     /// The name of each bit, lowest bit first, as used in JSON and logs.
-    pub const NAMES: [(u32, &str); 8] = [
+    pub const NAMES: [(u32, &str); 9] = [
         (FULL_OPTICAL, "full_optical"),
         (PARTIAL_OPTICAL, "partial_optical"),
         (EM_AIDED, "em_aided"),
@@ -49,6 +52,7 @@ pub mod status {
         (NOT_INITIALIZED, "not_initialized"),
         (STALE, "stale"),
         (OUTLIER_REJECTED, "outlier_rejected"),
+        (FILTER_RESET, "filter_reset"),
     ];
 
     /// The names of the bits set in `bits`, lowest bit first.

@@ -309,7 +309,8 @@ fn flag_defines() -> Vec<(&'static str, u32)> {
             PREDICTED_ONLY,
             NOT_INITIALIZED,
             STALE,
-            OUTLIER_REJECTED
+            OUTLIER_REJECTED,
+            FILTER_RESET
         ]
     ));
     all.extend(flags!(

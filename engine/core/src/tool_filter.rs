@@ -1,0 +1,914 @@
+//! The per-tool fusion estimator: the thesis' NSF (optical only) and SF (optical with EM
+//! aiding), built on the [`Ukf`], fusing measurements at their measurement time.
+//!
+//! - Initialization from the closed-form fit of the first frame with three or more visible
+//!   markers; re-initialization (a reset, reported) when the filter diverges: its position
+//!   uncertainty blows up, or every visible marker of several consecutive frames fails its
+//!   gate.
+//! - NSF: each optical frame updates with its visible markers; with none visible the filter
+//!   only predicts.
+//! - SF: while the newest optical frame saw every marker, each EM pose of the tool's coil
+//!   only updates the OTS-EM discrepancy `E = A^-1 Y B X^-1` (low-pass filtered; its magnitude
+//!   is a live distortion indicator). While markers are hidden, the EM pose corrected by the
+//!   discrepancy, `A_hat = Y B X^-1 E^-1`, is fused as one 6-DoF measurement. Its covariance
+//!   is propagated from the EM noise through the calibration chain to first order (so the
+//!   coherent errors of one EM pose are never treated as independent markers), plus the
+//!   calibration uncertainty and a distortion term growing with `|log E|`.
+//! - Out-of-order arrival: optical and EM frames arrive with different latencies. Every
+//!   fused measurement is kept in a bounded history with the filter state after it. A
+//!   measurement older than the newest fused one rewinds to the state before it, is fused,
+//!   and the later measurements are fused again (rewind and replay, as robot_localization
+//!   does). A measurement older than the whole history is rejected and counted. The
+//!   estimate for a tick is the newest state predicted to the tick time (the output
+//!   predictor), which leaves the filter itself untouched.
+
+use nalgebra::{Isometry3, Matrix3, Matrix6, Point3, Vector3, Vector6};
+
+use crate::estimator::{EmObservation, Estimate, OpticalObservation, PoseEstimator, Source};
+use crate::geometry::{fit_covariance, fit_rigid, skew};
+use crate::state::{P, THETA, ToolState, V, W};
+use crate::ukf::{GATE_MARKER_P999, GATE_POSE_P999, ProcessNoise, Ukf};
+use crate::{MAX_MARKERS, Matrix12};
+
+/// How the EM coil on the tool is tied to the optical frames (the OTS-EM calibration) and
+/// how noisy it is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EmAiding {
+    /// X: tool (marker frame) <- coil.
+    pub tool_from_coil: Isometry3<f64>,
+    /// Y: optical tracker <- EM field generator.
+    pub optical_from_em: Isometry3<f64>,
+    /// EM position noise (per axis, standard deviation), mm.
+    pub sigma_mm: f64,
+    /// EM rotation noise (per axis, standard deviation), rad.
+    pub sigma_rad: f64,
+    /// Calibration uncertainty of the chain (per axis), mm.
+    pub calibration_sigma_mm: f64,
+    /// Calibration uncertainty of the chain (per axis), rad.
+    pub calibration_sigma_rad: f64,
+    /// Time constant of the discrepancy's low-pass filter, s.
+    pub discrepancy_tau_s: f64,
+    /// Extra EM noise per unit of discrepancy (a distortion that made `E` large makes the EM
+    /// pose less trustworthy): standard deviation added = `gain * |log E|`.
+    pub distortion_gain: f64,
+}
+
+/// Settings of a tool's filter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterSettings {
+    /// Marker noise (per axis, standard deviation), mm.
+    pub marker_sigma_mm: f64,
+    /// Process noise of the constant-velocity model.
+    pub process: ProcessNoise,
+    /// Gate of one marker (squared Mahalanobis distance, 3 degrees of freedom).
+    pub marker_gate: f64,
+    /// Gate of an EM pose (squared Mahalanobis distance, 6 degrees of freedom).
+    pub pose_gate: f64,
+    /// EM aiding (SF); `None` runs NSF.
+    pub em: Option<EmAiding>,
+    /// Initial velocity uncertainty (standard deviation), mm/s.
+    pub initial_velocity_sigma_mm_s: f64,
+    /// Initial angular velocity uncertainty (standard deviation), rad/s.
+    pub initial_angular_velocity_sigma_rad_s: f64,
+    /// Position uncertainty (standard deviation) beyond which the filter re-initializes at
+    /// the next fit, mm.
+    pub reset_position_sigma_mm: f64,
+    /// Consecutive frames with three or more visible markers all rejected before a reset.
+    pub reset_after_rejected_frames: u32,
+    /// An optical frame older than this no longer counts as "the newest frame saw every
+    /// marker" (EM takes over when the tool vanishes without the tracker reporting it), ns.
+    pub optical_timeout_ns: u64,
+}
+
+impl FilterSettings {
+    /// Defaults for a Polaris-class optical tracker and an Aurora-class EM tracker, with
+    /// freehand-motion process noise.
+    pub fn new(marker_sigma_mm: f64, em: Option<EmAiding>) -> Self {
+        Self {
+            marker_sigma_mm,
+            process: ProcessNoise {
+                accel_mm_s2: 2_000.0,
+                angular_accel_rad_s2: 20.0,
+            },
+            marker_gate: GATE_MARKER_P999,
+            pose_gate: GATE_POSE_P999,
+            em,
+            initial_velocity_sigma_mm_s: 300.0,
+            initial_angular_velocity_sigma_rad_s: 3.0,
+            reset_position_sigma_mm: 100.0,
+            reset_after_rejected_frames: 5,
+            optical_timeout_ns: 150_000_000,
+        }
+    }
+}
+
+/// A measurement the filter fuses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Observation {
+    Optical(OpticalObservation),
+    Em(EmObservation),
+}
+
+impl Observation {
+    fn t_ns(&self) -> u64 {
+        match self {
+            Observation::Optical(o) => o.t_meas_ns,
+            Observation::Em(e) => e.t_meas_ns,
+        }
+    }
+}
+
+/// Everything that changes when a measurement is fused: what a history entry restores.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Core {
+    ukf: Option<Ukf>,
+    /// Time of the newest measurement fused into the state (0: none).
+    t_fused_ns: u64,
+    /// The newest optical frame: time, markers visible, markers used.
+    optical_t_ns: u64,
+    optical_visible: u32,
+    optical_used: u32,
+    /// Whether an EM pose was fused after the newest optical frame.
+    em_since_optical: bool,
+    /// Whether the newest update rejected a measurement.
+    outlier: bool,
+    /// Consecutive frames whose visible markers were all rejected.
+    rejected_frames: u32,
+    /// Low-pass filtered discrepancy `log E` (translation, rotation) and its time.
+    discrepancy: Vector6<f64>,
+    discrepancy_t_ns: u64,
+    discrepancy_valid: bool,
+}
+
+impl Core {
+    const EMPTY: Self = Self {
+        ukf: None,
+        t_fused_ns: 0,
+        optical_t_ns: 0,
+        optical_visible: 0,
+        optical_used: 0,
+        em_since_optical: false,
+        outlier: false,
+        rejected_frames: 0,
+        discrepancy: Vector6::new(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        discrepancy_t_ns: 0,
+        discrepancy_valid: false,
+    };
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Entry {
+    observation: Observation,
+    after: Core,
+}
+
+/// Counters of a tool filter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FilterCounters {
+    /// Measurements fused (optical frames and EM poses).
+    pub fused: u64,
+    /// Visible markers rejected by their gate.
+    pub markers_rejected: u64,
+    /// EM poses rejected by their gate.
+    pub em_rejected: u64,
+    /// Measurements older than the history, rejected.
+    pub too_old: u64,
+    /// Measurements fused late, by rewinding and replaying.
+    pub replays: u64,
+    /// Re-initializations after divergence.
+    pub resets: u64,
+}
+
+/// Number of fused measurements kept for rewind and replay.
+pub const HISTORY: usize = 64;
+
+/// The per-tool estimator (see the module documentation).
+pub struct ToolFilter {
+    geometry: [Vector3<f64>; MAX_MARKERS],
+    marker_count: usize,
+    settings: FilterSettings,
+    core: Core,
+    /// The state before the oldest history entry, and the time it describes.
+    base: Core,
+    base_t_ns: u64,
+    ring: Box<[Entry]>,
+    head: usize,
+    len: usize,
+    counters: FilterCounters,
+    /// Set by a reset; reported once through the estimate.
+    reset_pending: bool,
+}
+
+impl ToolFilter {
+    /// A filter for a tool with this marker geometry (tool frame, mm; at most
+    /// [`MAX_MARKERS`]). Allocates its history here, never afterwards.
+    ///
+    /// # Panics
+    /// If the geometry has more than [`MAX_MARKERS`] markers (checked when the deployment is
+    /// resolved).
+    pub fn new(geometry: &[Vector3<f64>], settings: FilterSettings) -> Self {
+        assert!(
+            geometry.len() <= MAX_MARKERS,
+            "a tool has at most {MAX_MARKERS} markers"
+        );
+        let mut padded = [Vector3::zeros(); MAX_MARKERS];
+        padded[..geometry.len()].copy_from_slice(geometry);
+        let empty = Entry {
+            observation: Observation::Em(EmObservation {
+                t_meas_ns: 0,
+                tracker_from_sensor: Isometry3::identity(),
+                error_rms_mm: 0.0,
+            }),
+            after: Core::EMPTY,
+        };
+        Self {
+            geometry: padded,
+            marker_count: geometry.len(),
+            settings,
+            core: Core::EMPTY,
+            base: Core::EMPTY,
+            base_t_ns: 0,
+            ring: vec![empty; HISTORY].into_boxed_slice(),
+            head: 0,
+            len: 0,
+            counters: FilterCounters::default(),
+            reset_pending: false,
+        }
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> &FilterCounters {
+        &self.counters
+    }
+
+    /// The filter itself (mean and covariance at the newest fused measurement).
+    pub fn ukf(&self) -> Option<&Ukf> {
+        self.core.ukf.as_ref()
+    }
+
+    fn all_markers(&self) -> u32 {
+        (1u32 << self.marker_count) - 1
+    }
+
+    fn entry(&self, k: usize) -> &Entry {
+        &self.ring[(self.head + k) % HISTORY]
+    }
+
+    fn entry_mut(&mut self, k: usize) -> &mut Entry {
+        &mut self.ring[(self.head + k) % HISTORY]
+    }
+
+    /// Fuses `observation` in time order, rewinding and replaying if it is late.
+    fn ingest(&mut self, observation: Observation) {
+        let t = observation.t_ns();
+        let newest = if self.len == 0 {
+            self.base_t_ns
+        } else {
+            self.entry(self.len - 1).observation.t_ns()
+        };
+        if t >= newest {
+            let mut core = self.core;
+            self.fuse(&mut core, &observation);
+            self.core = core;
+            self.push(Entry {
+                observation,
+                after: core,
+            });
+            return;
+        }
+        if t < self.base_t_ns {
+            self.counters.too_old += 1;
+            return;
+        }
+        // Rewind to the state before the first entry later than `t`.
+        let at = (0..self.len)
+            .find(|&k| self.entry(k).observation.t_ns() > t)
+            .unwrap_or(self.len);
+        let mut core = if at == 0 {
+            self.base
+        } else {
+            self.entry(at - 1).after
+        };
+        self.fuse(&mut core, &observation);
+        let at = self.insert(
+            at,
+            Entry {
+                observation,
+                after: core,
+            },
+        );
+        for k in at + 1..self.len {
+            let later = self.entry(k).observation;
+            self.fuse(&mut core, &later);
+            self.entry_mut(k).after = core;
+        }
+        self.core = core;
+        self.counters.replays += 1;
+    }
+
+    fn push(&mut self, entry: Entry) {
+        if self.len == HISTORY {
+            self.evict_oldest();
+        }
+        let slot = (self.head + self.len) % HISTORY;
+        self.ring[slot] = entry;
+        self.len += 1;
+    }
+
+    fn evict_oldest(&mut self) {
+        let oldest = self.ring[self.head];
+        self.base = oldest.after;
+        self.base_t_ns = oldest.observation.t_ns();
+        self.head = (self.head + 1) % HISTORY;
+        self.len -= 1;
+    }
+
+    /// Inserts at logical position `at`; returns where the entry ended up.
+    fn insert(&mut self, mut at: usize, entry: Entry) -> usize {
+        if self.len == HISTORY {
+            self.evict_oldest();
+            at = at.saturating_sub(1);
+        }
+        for k in (at..self.len).rev() {
+            *self.entry_mut(k + 1) = *self.entry(k);
+        }
+        *self.entry_mut(at) = entry;
+        self.len += 1;
+        at
+    }
+
+    fn fuse(&mut self, core: &mut Core, observation: &Observation) {
+        match observation {
+            Observation::Optical(o) => self.fuse_optical(core, o),
+            Observation::Em(e) => self.fuse_em(core, e),
+        }
+    }
+
+    fn initial_covariance(&self, pose: &Isometry3<f64>, visible: u32) -> Matrix12 {
+        let s = &self.settings;
+        let mut p = Matrix12::zeros();
+        match fit_covariance(
+            &self.geometry[..self.marker_count],
+            visible,
+            pose,
+            s.marker_sigma_mm,
+        ) {
+            Some(fit) => {
+                p.fixed_view_mut::<3, 3>(P, P).copy_from(&fit.position);
+                p.fixed_view_mut::<3, 3>(THETA, THETA)
+                    .copy_from(&fit.rotation_body);
+                p.fixed_view_mut::<3, 3>(P, THETA)
+                    .copy_from(&fit.position_rotation);
+                p.fixed_view_mut::<3, 3>(THETA, P)
+                    .copy_from(&fit.position_rotation.transpose());
+            }
+            None => {
+                p.fixed_view_mut::<3, 3>(P, P)
+                    .copy_from(&(Matrix3::identity() * s.marker_sigma_mm.powi(2)));
+                p.fixed_view_mut::<3, 3>(THETA, THETA)
+                    .copy_from(&(Matrix3::identity() * 1e-4));
+            }
+        }
+        p.fixed_view_mut::<3, 3>(V, V)
+            .copy_from(&(Matrix3::identity() * s.initial_velocity_sigma_mm_s.powi(2)));
+        p.fixed_view_mut::<3, 3>(W, W)
+            .copy_from(&(Matrix3::identity() * s.initial_angular_velocity_sigma_rad_s.powi(2)));
+        p
+    }
+
+    /// (Re-)initializes from the closed-form fit of the frame, if it has enough markers.
+    fn initialize(&self, core: &mut Core, o: &OpticalObservation, visible: u32) -> bool {
+        let Ok(fit) = fit_rigid(
+            &self.geometry[..self.marker_count],
+            &o.markers_mm[..self.marker_count],
+            visible,
+        ) else {
+            return false;
+        };
+        let state = ToolState::at_rest(
+            fit.tracker_from_tool.translation.vector,
+            fit.tracker_from_tool.rotation,
+        );
+        core.ukf = Some(Ukf::new(
+            state,
+            self.initial_covariance(&fit.tracker_from_tool, visible),
+            o.t_meas_ns,
+        ));
+        core.t_fused_ns = o.t_meas_ns;
+        core.optical_used = visible;
+        core.rejected_frames = 0;
+        true
+    }
+
+    fn fuse_optical(&mut self, core: &mut Core, o: &OpticalObservation) {
+        let visible = o.visible & self.all_markers();
+        core.optical_t_ns = o.t_meas_ns;
+        core.optical_visible = visible;
+        core.optical_used = 0;
+        core.em_since_optical = false;
+        core.outlier = false;
+        let diverged = core.ukf.is_some_and(|u| {
+            let variance = u.covariance.fixed_view::<3, 3>(P, P).trace() / 3.0;
+            variance > self.settings.reset_position_sigma_mm.powi(2)
+        });
+        let Some(mut ukf) = core.ukf.filter(|_| !diverged) else {
+            if self.initialize(core, o, visible) {
+                self.counters.fused += 1;
+                if diverged {
+                    self.counters.resets += 1;
+                    self.reset_pending = true;
+                }
+            }
+            return;
+        };
+        ukf.predict(o.t_meas_ns, &self.settings.process);
+        let update = ukf.update_markers(
+            &self.geometry[..self.marker_count],
+            &o.markers_mm,
+            visible,
+            self.settings.marker_sigma_mm,
+            self.settings.marker_gate,
+        );
+        self.counters.markers_rejected += u64::from(update.rejected.count_ones());
+        core.outlier = update.rejected != 0;
+        core.optical_used = update.used;
+        if update.used != 0 {
+            core.t_fused_ns = o.t_meas_ns;
+            self.counters.fused += 1;
+        }
+        core.ukf = Some(ukf);
+        if visible.count_ones() >= 3 && update.used == 0 {
+            core.rejected_frames += 1;
+            if core.rejected_frames >= self.settings.reset_after_rejected_frames
+                && self.initialize(core, o, visible)
+            {
+                self.counters.resets += 1;
+                self.reset_pending = true;
+            }
+        } else if update.used != 0 {
+            core.rejected_frames = 0;
+        }
+    }
+
+    fn fuse_em(&mut self, core: &mut Core, e: &EmObservation) {
+        let Some(aiding) = self.settings.em else {
+            return;
+        };
+        let Some(mut ukf) = core.ukf else {
+            return;
+        };
+        let from_em =
+            aiding.optical_from_em * e.tracker_from_sensor * aiding.tool_from_coil.inverse();
+        let optical_complete = self.marker_count > 0
+            && core.optical_visible == self.all_markers()
+            && core.optical_used == self.all_markers()
+            && e.t_meas_ns.saturating_sub(core.optical_t_ns) <= self.settings.optical_timeout_ns;
+        ukf.predict(e.t_meas_ns, &self.settings.process);
+        if optical_complete {
+            // Optical data is complete: learn the discrepancy E = A^-1 (Y B X^-1).
+            let measured = log_se3(&(ukf.state.pose().inverse() * from_em));
+            let alpha = if core.discrepancy_valid {
+                let dt = e.t_meas_ns.saturating_sub(core.discrepancy_t_ns) as f64 * 1e-9;
+                (dt / aiding.discrepancy_tau_s).min(1.0)
+            } else {
+                1.0
+            };
+            core.discrepancy += (measured - core.discrepancy) * alpha;
+            core.discrepancy_t_ns = e.t_meas_ns;
+            core.discrepancy_valid = true;
+            return;
+        }
+        // Markers hidden: fuse A_hat = Y B X^-1 E^-1 with its propagated covariance.
+        let correction = if core.discrepancy_valid {
+            exp_se3(&core.discrepancy)
+        } else {
+            Isometry3::identity()
+        };
+        let estimate = from_em * correction.inverse();
+        let covariance = em_pose_covariance(&aiding, e, &core.discrepancy);
+        let update = ukf.update_pose(&estimate, &covariance, self.settings.pose_gate);
+        core.ukf = Some(ukf);
+        if update.accepted {
+            core.t_fused_ns = e.t_meas_ns;
+            core.em_since_optical = true;
+            self.counters.fused += 1;
+        } else {
+            core.outlier = true;
+            self.counters.em_rejected += 1;
+        }
+    }
+
+    fn source(&self) -> Source {
+        let core = &self.core;
+        if core.optical_used == self.all_markers() && !core.em_since_optical {
+            Source::FullOptical
+        } else if core.em_since_optical {
+            Source::EmAided
+        } else if core.optical_used != 0 {
+            Source::PartialOptical
+        } else {
+            Source::PredictedOnly
+        }
+    }
+}
+
+/// `log` of a rigid transform as (translation, rotation vector): a small-discrepancy chart,
+/// exact enough for the near-identity `E`.
+fn log_se3(t: &Isometry3<f64>) -> Vector6<f64> {
+    let mut v = Vector6::zeros();
+    v.fixed_rows_mut::<3>(0).copy_from(&t.translation.vector);
+    v.fixed_rows_mut::<3>(3)
+        .copy_from(&t.rotation.scaled_axis());
+    v
+}
+
+fn exp_se3(v: &Vector6<f64>) -> Isometry3<f64> {
+    Isometry3::new(
+        v.fixed_rows::<3>(0).into_owned(),
+        v.fixed_rows::<3>(3).into_owned(),
+    )
+}
+
+/// First-order covariance of `A = Y B X^-1` over `[position, rotation (tool frame)]` for
+/// EM noise on `B`: position noise `sigma_mm` (EM frame) and rotation noise `sigma_rad` (coil
+/// frame), plus the calibration's uncertainty and a distortion term.
+fn em_pose_covariance(
+    aiding: &EmAiding,
+    e: &EmObservation,
+    discrepancy: &Vector6<f64>,
+) -> Matrix6<f64> {
+    let r_y = aiding
+        .optical_from_em
+        .rotation
+        .to_rotation_matrix()
+        .into_inner();
+    let r_b = e
+        .tracker_from_sensor
+        .rotation
+        .to_rotation_matrix()
+        .into_inner();
+    let r_x = aiding
+        .tool_from_coil
+        .rotation
+        .to_rotation_matrix()
+        .into_inner();
+    // The tool origin in the coil frame: the lever through which a coil rotation error moves it.
+    let lever = aiding.tool_from_coil.inverse() * Point3::origin();
+    let distortion_mm = aiding.distortion_gain * discrepancy.fixed_rows::<3>(0).norm();
+    let distortion_rad = aiding.distortion_gain * discrepancy.fixed_rows::<3>(3).norm();
+    // The device's own quality value (RMS error) raises the noise when it exceeds the model.
+    let sigma_p = aiding.sigma_mm.max(e.error_rms_mm / 3f64.sqrt());
+    let var_p = sigma_p.powi(2) + aiding.calibration_sigma_mm.powi(2) + distortion_mm.powi(2);
+    let var_r =
+        aiding.sigma_rad.powi(2) + aiding.calibration_sigma_rad.powi(2) + distortion_rad.powi(2);
+    // dA_p = R_Y dp - R_Y R_B [lever]x dphi ;  dA_theta = R_X dphi.
+    let coupling = -(r_y * r_b * skew(&lever.coords));
+    let mut cov = Matrix6::zeros();
+    let rotation_noise = aiding.sigma_rad.powi(2);
+    cov.fixed_view_mut::<3, 3>(0, 0).copy_from(
+        &(Matrix3::identity() * var_p + coupling * coupling.transpose() * rotation_noise),
+    );
+    let cross = coupling * r_x.transpose() * rotation_noise;
+    cov.fixed_view_mut::<3, 3>(0, 3).copy_from(&cross);
+    cov.fixed_view_mut::<3, 3>(3, 0)
+        .copy_from(&cross.transpose());
+    cov.fixed_view_mut::<3, 3>(3, 3)
+        .copy_from(&(Matrix3::identity() * var_r));
+    cov
+}
+
+impl PoseEstimator for ToolFilter {
+    fn optical(&mut self, observation: &OpticalObservation) {
+        self.ingest(Observation::Optical(*observation));
+    }
+
+    fn em(&mut self, observation: &EmObservation) {
+        if self.settings.em.is_some() {
+            self.ingest(Observation::Em(*observation));
+        }
+    }
+
+    fn estimate(&mut self, t_ns: u64) -> Option<Estimate> {
+        let ukf = self.core.ukf?.predicted(t_ns, &self.settings.process);
+        let d = &self.core.discrepancy;
+        let reset = std::mem::take(&mut self.reset_pending);
+        Some(Estimate {
+            t_pose_ns: ukf.t_ns.max(t_ns),
+            t_meas_ns: self.core.t_fused_ns,
+            tracker_from_tool: ukf.state.pose(),
+            velocity_mm_s: ukf.state.velocity_mm_s,
+            angular_velocity_rad_s: ukf.state.angular_velocity_rad_s,
+            covariance: ukf.covariance,
+            source: self.source(),
+            markers_used: self.core.optical_used.count_ones(),
+            outlier_rejected: self.core.outlier,
+            reset,
+            em_discrepancy: if self.core.discrepancy_valid {
+                (d.fixed_rows::<3>(0).norm(), d.fixed_rows::<3>(3).norm())
+            } else {
+                (0.0, 0.0)
+            },
+        })
+    }
+
+    fn reset(&mut self) {
+        self.core = Core::EMPTY;
+        self.base = Core::EMPTY;
+        self.base_t_ns = 0;
+        self.len = 0;
+        self.head = 0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::closed_form::ClosedForm;
+    use crate::test_support::{Noise, observe, pointer, smooth_pose};
+
+    const MS: u64 = 1_000_000;
+
+    fn aiding() -> EmAiding {
+        EmAiding {
+            tool_from_coil: Isometry3::new(
+                Vector3::new(0.0, 20.0, -10.0),
+                Vector3::new(0.0, 0.0, 0.3),
+            ),
+            optical_from_em: Isometry3::new(
+                Vector3::new(0.0, 0.0, -1200.0),
+                Vector3::new(0.1, 0.0, 0.0),
+            ),
+            sigma_mm: 0.4,
+            sigma_rad: 0.005,
+            calibration_sigma_mm: 0.2,
+            calibration_sigma_rad: 0.002,
+            discrepancy_tau_s: 1.0,
+            distortion_gain: 0.5,
+        }
+    }
+
+    fn em_at(a: &EmAiding, pose: &Isometry3<f64>, t: u64, noise: &mut Noise) -> EmObservation {
+        let coil = a.optical_from_em.inverse() * pose * a.tool_from_coil;
+        let noisy = Isometry3::from_parts(
+            nalgebra::Translation3::from(coil.translation.vector + noise.vector(a.sigma_mm)),
+            coil.rotation * nalgebra::UnitQuaternion::from_scaled_axis(noise.vector(a.sigma_rad)),
+        );
+        EmObservation {
+            t_meas_ns: t,
+            tracker_from_sensor: noisy,
+            error_rms_mm: 0.0,
+        }
+    }
+
+    #[test]
+    fn filtered_error_is_below_the_raw_marker_noise() {
+        let geometry = pointer();
+        let sigma = 0.3;
+        let mut settings = FilterSettings::new(sigma, None);
+        settings.process = ProcessNoise {
+            accel_mm_s2: 300.0,
+            angular_accel_rad_s2: 3.0,
+        };
+        let mut filter = ToolFilter::new(&geometry, settings);
+        let mut fit = ClosedForm::new(&geometry, sigma);
+        let mut noise = Noise::new(3);
+        let (mut filtered, mut raw, mut n) = (0.0, 0.0, 0);
+        for k in 0..1200u64 {
+            let t = k * 16_666_667;
+            let truth = smooth_pose(t as f64 * 1e-9);
+            let o = observe(&geometry, &truth, t, 0b1111, sigma, &mut noise);
+            filter.optical(&o);
+            fit.optical(&o);
+            if k > 60 {
+                filtered += (filter
+                    .estimate(t)
+                    .unwrap()
+                    .tracker_from_tool
+                    .translation
+                    .vector
+                    - truth.translation.vector)
+                    .norm_squared();
+                raw += (fit
+                    .estimate(t)
+                    .unwrap()
+                    .tracker_from_tool
+                    .translation
+                    .vector
+                    - truth.translation.vector)
+                    .norm_squared();
+                n += 1;
+            }
+        }
+        let (filtered, raw) = ((filtered / n as f64).sqrt(), (raw / n as f64).sqrt());
+        let marker_noise = sigma * 3f64.sqrt();
+        assert!(
+            filtered < marker_noise && filtered < raw,
+            "filtered {filtered} mm, closed form {raw} mm, marker noise {marker_noise} mm"
+        );
+    }
+
+    /// RMS position error over a full occlusion of `window` samples at 10 Hz, per lag.
+    fn occlusion_errors(em: Option<EmAiding>, window: u64) -> Vec<f64> {
+        let geometry = pointer();
+        let mut filter = ToolFilter::new(&geometry, FilterSettings::new(0.3, em));
+        let a = aiding();
+        let mut noise = Noise::new(21);
+        let mut sums = vec![0.0; window as usize];
+        let runs = 20;
+        for run in 0..runs {
+            filter.reset();
+            let offset = run * 1_000 * MS;
+            for k in 0..(60 + window) {
+                let t = offset + k * 100 * MS;
+                let truth = smooth_pose(t as f64 * 1e-9);
+                let hidden = k >= 60;
+                filter.optical(&observe(
+                    &geometry,
+                    &truth,
+                    t,
+                    if hidden { 0 } else { 0b1111 },
+                    0.3,
+                    &mut noise,
+                ));
+                filter.em(&em_at(&a, &truth, t, &mut noise));
+                if hidden {
+                    let e = filter.estimate(t).unwrap();
+                    sums[(k - 60) as usize] += (e.tracker_from_tool.translation.vector
+                        - truth.translation.vector)
+                        .norm_squared();
+                }
+            }
+        }
+        sums.iter().map(|s| (s / runs as f64).sqrt()).collect()
+    }
+
+    #[test]
+    fn through_a_full_occlusion_sf_stays_bounded_by_the_em_noise_while_nsf_grows() {
+        let sf = occlusion_errors(Some(aiding()), 9);
+        let nsf = occlusion_errors(None, 9);
+        let em_noise =
+            3f64.sqrt() * (0.4f64.powi(2) + 0.2f64.powi(2)).sqrt() + 20.0 * 0.005 * 3f64.sqrt();
+        assert!(
+            sf.iter().all(|e| *e < em_noise),
+            "SF errors {sf:?} exceed the EM noise {em_noise}"
+        );
+        assert!(
+            nsf[8] > 3.0 * nsf[0] && nsf[8] > sf[8] * 3.0,
+            "NSF {nsf:?} should grow past SF {sf:?}"
+        );
+    }
+
+    #[test]
+    fn sf_reports_em_aided_and_stays_fresh_during_occlusion() {
+        let geometry = pointer();
+        let a = aiding();
+        let mut filter = ToolFilter::new(&geometry, FilterSettings::new(0.3, Some(a)));
+        let mut noise = Noise::new(2);
+        for k in 0..40u64 {
+            let t = k * 25 * MS;
+            let truth = smooth_pose(t as f64 * 1e-9);
+            let visible = if k >= 30 { 0b0011 } else { 0b1111 };
+            filter.optical(&observe(&geometry, &truth, t, visible, 0.3, &mut noise));
+            filter.em(&em_at(&a, &truth, t + 5 * MS, &mut noise));
+            let e = filter.estimate(t + 5 * MS).unwrap();
+            if k < 30 {
+                assert_eq!(e.source, Source::FullOptical, "step {k}");
+            } else {
+                assert_eq!(
+                    (e.source, e.t_meas_ns),
+                    (Source::EmAided, t + 5 * MS),
+                    "step {k}"
+                );
+            }
+        }
+        assert!(filter.estimate(40 * 25 * MS).unwrap().em_discrepancy.0 < 2.0);
+    }
+
+    #[test]
+    fn late_measurements_replay_to_the_same_state_as_in_order_ones() {
+        let geometry = pointer();
+        let a = aiding();
+        let settings = FilterSettings::new(0.3, Some(a));
+        let mut in_order = ToolFilter::new(&geometry, settings);
+        let mut late = ToolFilter::new(&geometry, settings);
+        let mut noise = Noise::new(4);
+        let mut observations = Vec::new();
+        for k in 0..60u64 {
+            let t = k * 16_666_667;
+            let truth = smooth_pose(t as f64 * 1e-9);
+            let visible = if (20..40).contains(&k) {
+                0b0001
+            } else {
+                0b1111
+            };
+            observations.push(Observation::Optical(observe(
+                &geometry, &truth, t, visible, 0.3, &mut noise,
+            )));
+            if k % 2 == 0 {
+                observations.push(Observation::Em(em_at(&a, &truth, t + 7 * MS, &mut noise)));
+            }
+        }
+        observations.sort_by_key(Observation::t_ns);
+        for o in &observations {
+            in_order.ingest(*o);
+        }
+        // EM frames arrive two optical frames late (a longer transport latency).
+        let mut pending: Vec<Observation> = Vec::new();
+        for o in &observations {
+            match o {
+                Observation::Em(_) => pending.push(*o),
+                Observation::Optical(opt) => {
+                    late.ingest(*o);
+                    let (due, keep): (Vec<_>, Vec<_>) = pending
+                        .iter()
+                        .partition(|p| p.t_ns() + 30 * MS <= opt.t_meas_ns);
+                    for p in due {
+                        late.ingest(p);
+                    }
+                    pending = keep;
+                }
+            }
+        }
+        for p in pending {
+            late.ingest(p);
+        }
+        assert!(late.counters().replays > 10);
+        let t = 61 * 16_666_667;
+        assert_eq!(
+            in_order.estimate(t),
+            late.estimate(t),
+            "replay gives the in-order result exactly"
+        );
+    }
+
+    #[test]
+    fn measurements_older_than_the_history_are_rejected() {
+        let geometry = pointer();
+        let mut filter = ToolFilter::new(&geometry, FilterSettings::new(0.3, None));
+        let mut noise = Noise::new(6);
+        for k in 0..(HISTORY as u64 + 10) {
+            let t = 1_000 * MS + k * 16 * MS;
+            filter.optical(&observe(
+                &geometry,
+                &smooth_pose(t as f64 * 1e-9),
+                t,
+                0b1111,
+                0.3,
+                &mut noise,
+            ));
+        }
+        let before = filter.estimate(3_000 * MS);
+        filter.optical(&observe(
+            &geometry,
+            &smooth_pose(1.0),
+            1_000 * MS,
+            0b1111,
+            0.3,
+            &mut noise,
+        ));
+        assert_eq!(filter.counters().too_old, 1);
+        assert_eq!(
+            filter.estimate(3_000 * MS),
+            before,
+            "the state is untouched"
+        );
+    }
+
+    #[test]
+    fn a_diverged_filter_resets_from_the_closed_form_fit_and_says_so() {
+        let geometry = pointer();
+        let mut filter = ToolFilter::new(&geometry, FilterSettings::new(0.3, None));
+        let mut noise = Noise::new(8);
+        let still = Isometry3::translation(0.0, 0.0, -1500.0);
+        for k in 0..30u64 {
+            filter.optical(&observe(
+                &geometry,
+                &still,
+                k * 16 * MS,
+                0b1111,
+                0.3,
+                &mut noise,
+            ));
+        }
+        // The tool (or the tracker's tool assignment) jumps 300 mm: every marker fails its gate.
+        let moved = Isometry3::translation(300.0, 0.0, -1500.0);
+        let mut resets = 0;
+        for k in 30..40u64 {
+            filter.optical(&observe(
+                &geometry,
+                &moved,
+                k * 16 * MS,
+                0b1111,
+                0.3,
+                &mut noise,
+            ));
+            if filter.estimate(k * 16 * MS).unwrap().reset {
+                resets += 1;
+            }
+        }
+        assert_eq!(resets, 1, "reported once");
+        assert_eq!(filter.counters().resets, 1);
+        let e = filter.estimate(40 * 16 * MS).unwrap();
+        assert!((e.tracker_from_tool.translation.vector - moved.translation.vector).norm() < 1.0);
+    }
+}

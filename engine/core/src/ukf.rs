@@ -1,0 +1,564 @@
+//! The error-state (manifold) unscented Kalman filter of one tool.
+//!
+//! The state is a [`ToolState`]; its uncertainty is a 12 x 12 covariance over the tangent
+//! error `[dp, dv, dtheta, dw]` at the mean (rotation error in the tool frame). Sigma points
+//! are `X0 = x`, `Xi = x [+] Si`, `Xi+n = x [+] (-Si)` with `S = chol((n + lambda) P)` and
+//! Merwe weights for `alpha = 1, beta = 2, kappa = 0`: `lambda = 0`, `Wm0 = 0`, `Wc0 = 2`,
+//! `Wi = 1/24`, all non-negative.
+//!
+//! - [`Ukf::predict`]: the constant-velocity model through the unscented transform, the mean
+//!   found by iterating `mu = mu [+] sum Wm (Yi [-] mu)`, plus the white-acceleration process
+//!   noise `Q = s^2 B(dt) (x) I3` with `B = [[dt^3/3, dt^2/2], [dt^2/2, dt]]` for position /
+//!   velocity and for rotation / angular velocity.
+//! - [`Ukf::update_markers`]: the marker model `m_j = p + R(q) m_j(tool)` for any subset of
+//!   markers. Each marker is gated on its own Mahalanobis distance first (a swapped or
+//!   reflected marker is dropped, not the frame), then the accepted ones update together.
+//! - [`Ukf::update_pose`]: a 6-DoF pose measurement (position and body-frame rotation
+//!   residual `Log(q^-1 q_z)`). This measurement is linear in the error state, so the
+//!   unscented update reduces exactly to the Kalman update used here.
+//!
+//! After each update the covariance is moved to the tangent space of the new mean (the
+//! attitude reset `J = I - [dtheta]x / 2`), symmetrized, and repaired if it lost positive
+//! definiteness. No step allocates; all sizes are compile-time constants.
+
+use nalgebra::{
+    Cholesky, Isometry3, Matrix3, Matrix6, SMatrix, SVector, SymmetricEigen, Vector3, Vector6,
+};
+
+use crate::MAX_MARKERS;
+use crate::Matrix12;
+use crate::geometry::skew;
+use crate::state::{P, THETA, Tangent, ToolState, V, W};
+
+/// Dimension of the tangent state.
+pub const N: usize = 12;
+const SIGMA: usize = 2 * N + 1;
+const WM0: f64 = 0.0;
+const WC0: f64 = 2.0;
+const WI: f64 = 1.0 / (2.0 * N as f64);
+/// `n + lambda` with `lambda = 0`.
+const SCALE: f64 = N as f64;
+
+fn wm(i: usize) -> f64 {
+    if i == 0 { WM0 } else { WI }
+}
+
+fn wc(i: usize) -> f64 {
+    if i == 0 { WC0 } else { WI }
+}
+
+/// Chi-square quantiles for gating: 3 degrees of freedom (one marker), p = 0.999.
+pub const GATE_MARKER_P999: f64 = 16.27;
+/// Chi-square quantile for gating a 6-DoF pose, p = 0.999.
+pub const GATE_POSE_P999: f64 = 22.46;
+
+/// White-noise acceleration densities of the constant-velocity model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProcessNoise {
+    /// Linear acceleration, mm/s^2 per sqrt(Hz).
+    pub accel_mm_s2: f64,
+    /// Angular acceleration, rad/s^2 per sqrt(Hz).
+    pub angular_accel_rad_s2: f64,
+}
+
+/// What a marker update did.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MarkerUpdate {
+    /// Bit `i`: marker `i` updated the state.
+    pub used: u32,
+    /// Bit `i`: marker `i` was visible but rejected by its gate.
+    pub rejected: u32,
+    /// Normalized innovation squared of the accepted markers (chi-square with `3 * used`
+    /// degrees of freedom when the filter is consistent).
+    pub nis: f64,
+}
+
+/// What a pose update did.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PoseUpdate {
+    /// Whether the pose passed its gate and updated the state.
+    pub accepted: bool,
+    /// Normalized innovation squared (chi-square, 6 degrees of freedom).
+    pub nis: f64,
+}
+
+/// The filter of one tool: state, covariance and the time they describe.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ukf {
+    /// The mean.
+    pub state: ToolState,
+    /// The covariance of the tangent error at the mean.
+    pub covariance: Matrix12,
+    /// The time the state describes, ns.
+    pub t_ns: u64,
+    /// How many times the covariance had to be repaired to stay positive definite.
+    pub repairs: u32,
+}
+
+/// The process noise covariance over `dt_s` seconds.
+pub fn process_noise(noise: &ProcessNoise, dt_s: f64) -> Matrix12 {
+    let mut q = Matrix12::zeros();
+    let (b11, b12, b22) = (dt_s.powi(3) / 3.0, dt_s.powi(2) / 2.0, dt_s);
+    for (first, second, density) in [
+        (P, V, noise.accel_mm_s2),
+        (THETA, W, noise.angular_accel_rad_s2),
+    ] {
+        let s2 = density * density;
+        for k in 0..3 {
+            q[(first + k, first + k)] = s2 * b11;
+            q[(first + k, second + k)] = s2 * b12;
+            q[(second + k, first + k)] = s2 * b12;
+            q[(second + k, second + k)] = s2 * b22;
+        }
+    }
+    q
+}
+
+impl Ukf {
+    /// A filter at `state` with `covariance` at time `t_ns`.
+    pub fn new(state: ToolState, covariance: Matrix12, t_ns: u64) -> Self {
+        let mut ukf = Self {
+            state,
+            covariance,
+            t_ns,
+            repairs: 0,
+        };
+        ukf.condition();
+        ukf
+    }
+
+    /// The sigma-point offsets `[0, S1..Sn, -S1..-Sn]` of the current covariance.
+    fn sigma_offsets(&mut self) -> [Tangent; SIGMA] {
+        let factor = match Cholesky::new(self.covariance * SCALE) {
+            Some(c) => c,
+            None => {
+                self.repair();
+                Cholesky::new(self.covariance * SCALE)
+                    .expect("a repaired covariance is positive definite")
+            }
+        };
+        let l = factor.l();
+        let mut offsets = [Tangent::zeros(); SIGMA];
+        for k in 0..N {
+            let column: Tangent = l.column(k).into_owned();
+            offsets[1 + k] = column;
+            offsets[1 + N + k] = -column;
+        }
+        offsets
+    }
+
+    /// Propagates the filter to `t_ns` (no-op if `t_ns` is not later than its time).
+    pub fn predict(&mut self, t_ns: u64, noise: &ProcessNoise) {
+        if t_ns <= self.t_ns {
+            return;
+        }
+        let dt = (t_ns - self.t_ns) as f64 * 1e-9;
+        let offsets = self.sigma_offsets();
+        let mut points = [self.state; SIGMA];
+        for (point, offset) in points.iter_mut().zip(&offsets) {
+            *point = self.state.boxplus(offset).predict(dt);
+        }
+        let mut mean = points[0];
+        let mut errors = [Tangent::zeros(); SIGMA];
+        let mut mean_error = Tangent::zeros();
+        for iteration in 0..3 {
+            mean_error = Tangent::zeros();
+            for (i, (error, point)) in errors.iter_mut().zip(&points).enumerate() {
+                *error = point.boxminus(&mean);
+                mean_error += *error * wm(i);
+            }
+            if iteration == 2 || mean_error.norm() < 1e-12 {
+                break;
+            }
+            mean = mean.boxplus(&mean_error);
+        }
+        let mut covariance = process_noise(noise, dt);
+        for (i, error) in errors.iter().enumerate() {
+            let centred = error - mean_error;
+            covariance += centred * centred.transpose() * wc(i);
+        }
+        self.state = mean.boxplus(&mean_error);
+        self.covariance = covariance;
+        self.t_ns = t_ns;
+        self.condition();
+    }
+
+    /// Updates with the visible markers (bit `i` of `visible`: `measured_mm[i]` is marker
+    /// `i` of `geometry_mm`), each with isotropic noise `sigma_mm` and gated at
+    /// `gate` (squared Mahalanobis distance, 3 degrees of freedom).
+    pub fn update_markers(
+        &mut self,
+        geometry_mm: &[Vector3<f64>],
+        measured_mm: &[Vector3<f64>; MAX_MARKERS],
+        visible: u32,
+        sigma_mm: f64,
+        gate: f64,
+    ) -> MarkerUpdate {
+        let count = geometry_mm.len().min(MAX_MARKERS);
+        let r = sigma_mm * sigma_mm;
+        let offsets = self.sigma_offsets();
+        let mut predicted = [[Vector3::zeros(); MAX_MARKERS]; SIGMA];
+        for (point_markers, offset) in predicted.iter_mut().zip(&offsets) {
+            let point = self.state.boxplus(offset);
+            for (slot, m) in point_markers.iter_mut().zip(geometry_mm).take(count) {
+                *slot = point.position_mm + point.orientation * m;
+            }
+        }
+        // Gate each visible marker on its own predicted distribution.
+        let mut result = MarkerUpdate::default();
+        let mut accepted = [0usize; MAX_MARKERS];
+        let mut n = 0;
+        for marker in (0..count).filter(|&m| visible & (1 << m) != 0) {
+            let mean: Vector3<f64> = (0..SIGMA).map(|i| predicted[i][marker] * wm(i)).sum();
+            let mut s = Matrix3::identity() * r;
+            for (i, p) in predicted.iter().enumerate() {
+                let d = p[marker] - mean;
+                s += d * d.transpose() * wc(i);
+            }
+            let innovation = measured_mm[marker] - mean;
+            let distance = match Cholesky::new(s) {
+                Some(c) => innovation.dot(&c.solve(&innovation)),
+                None => f64::INFINITY,
+            };
+            if distance <= gate {
+                accepted[n] = marker;
+                n += 1;
+            } else {
+                result.rejected |= 1 << marker;
+            }
+        }
+        let selected = &accepted[..n];
+        result.nis = match n {
+            0 => 0.0,
+            1 => self.marker_batch::<3>(&offsets, &predicted, selected, measured_mm, r),
+            2 => self.marker_batch::<6>(&offsets, &predicted, selected, measured_mm, r),
+            3 => self.marker_batch::<9>(&offsets, &predicted, selected, measured_mm, r),
+            4 => self.marker_batch::<12>(&offsets, &predicted, selected, measured_mm, r),
+            5 => self.marker_batch::<15>(&offsets, &predicted, selected, measured_mm, r),
+            6 => self.marker_batch::<18>(&offsets, &predicted, selected, measured_mm, r),
+            7 => self.marker_batch::<21>(&offsets, &predicted, selected, measured_mm, r),
+            _ => self.marker_batch::<24>(&offsets, &predicted, selected, measured_mm, r),
+        };
+        for &marker in selected {
+            result.used |= 1 << marker;
+        }
+        result
+    }
+
+    /// The joint update with `M / 3` accepted markers; returns the NIS.
+    fn marker_batch<const M: usize>(
+        &mut self,
+        offsets: &[Tangent; SIGMA],
+        predicted: &[[Vector3<f64>; MAX_MARKERS]; SIGMA],
+        selected: &[usize],
+        measured_mm: &[Vector3<f64>; MAX_MARKERS],
+        r: f64,
+    ) -> f64 {
+        let mut z = [SVector::<f64, M>::zeros(); SIGMA];
+        for (zi, p) in z.iter_mut().zip(predicted) {
+            for (slot, &marker) in selected.iter().enumerate() {
+                zi.fixed_rows_mut::<3>(3 * slot).copy_from(&p[marker]);
+            }
+        }
+        let mut measured = SVector::<f64, M>::zeros();
+        for (slot, &marker) in selected.iter().enumerate() {
+            measured
+                .fixed_rows_mut::<3>(3 * slot)
+                .copy_from(&measured_mm[marker]);
+        }
+        let mean: SVector<f64, M> = z.iter().enumerate().map(|(i, zi)| zi * wm(i)).sum();
+        let mut s = SMatrix::<f64, M, M>::identity() * r;
+        let mut cross = SMatrix::<f64, N, M>::zeros();
+        for (i, (zi, offset)) in z.iter().zip(offsets).enumerate() {
+            let d = zi - mean;
+            s += d * d.transpose() * wc(i);
+            cross += offset * d.transpose() * wc(i);
+        }
+        let Some(factor) = Cholesky::new(s) else {
+            return 0.0;
+        };
+        let innovation = measured - mean;
+        let gain = factor.solve(&cross.transpose()).transpose();
+        let correction = gain * innovation;
+        self.apply_correction(&correction);
+        self.covariance -= gain * s * gain.transpose();
+        self.reset_attitude(&correction);
+        innovation.dot(&factor.solve(&innovation))
+    }
+
+    /// Updates with a measured pose `tracker_from_tool` whose error covariance over
+    /// `[position (mm), rotation (rad, tool frame)]` is `covariance`, gated at `gate`
+    /// (squared Mahalanobis distance, 6 degrees of freedom).
+    pub fn update_pose(
+        &mut self,
+        tracker_from_tool: &Isometry3<f64>,
+        covariance: &Matrix6<f64>,
+        gate: f64,
+    ) -> PoseUpdate {
+        let mut innovation = Vector6::zeros();
+        innovation
+            .fixed_rows_mut::<3>(0)
+            .copy_from(&(tracker_from_tool.translation.vector - self.state.position_mm));
+        innovation.fixed_rows_mut::<3>(3).copy_from(
+            &(self.state.orientation.inverse() * tracker_from_tool.rotation).scaled_axis(),
+        );
+        let observed = [P, THETA];
+        let mut s = *covariance;
+        let mut cross = SMatrix::<f64, N, 6>::zeros();
+        for (a, &ia) in observed.iter().enumerate() {
+            for (b, &ib) in observed.iter().enumerate() {
+                let mut block = s.fixed_view_mut::<3, 3>(3 * a, 3 * b);
+                block += self.covariance.fixed_view::<3, 3>(ia, ib);
+            }
+            cross
+                .fixed_view_mut::<N, 3>(0, 3 * a)
+                .copy_from(&self.covariance.fixed_view::<N, 3>(0, ia));
+        }
+        let Some(factor) = Cholesky::new(s) else {
+            return PoseUpdate::default();
+        };
+        let nis = innovation.dot(&factor.solve(&innovation));
+        if nis > gate {
+            return PoseUpdate {
+                accepted: false,
+                nis,
+            };
+        }
+        let gain = factor.solve(&cross.transpose()).transpose();
+        let correction = gain * innovation;
+        self.apply_correction(&correction);
+        self.covariance -= gain * s * gain.transpose();
+        self.reset_attitude(&correction);
+        PoseUpdate {
+            accepted: true,
+            nis,
+        }
+    }
+
+    fn apply_correction(&mut self, correction: &Tangent) {
+        self.state = self.state.boxplus(correction);
+    }
+
+    /// Moves the covariance to the tangent space of the corrected mean.
+    fn reset_attitude(&mut self, correction: &Tangent) {
+        let dtheta: Vector3<f64> = correction.fixed_rows::<3>(THETA).into_owned();
+        let mut j = Matrix12::identity();
+        j.fixed_view_mut::<3, 3>(THETA, THETA)
+            .copy_from(&(Matrix3::identity() - skew(&dtheta) * 0.5));
+        self.covariance = j * self.covariance * j.transpose();
+        self.condition();
+    }
+
+    /// Symmetrizes the covariance and repairs it if it is not positive definite.
+    fn condition(&mut self) {
+        self.covariance = (self.covariance + self.covariance.transpose()) * 0.5;
+        if Cholesky::new(self.covariance).is_none() {
+            self.repair();
+        }
+    }
+
+    /// Clamps the covariance's eigenvalues to a small positive floor.
+    fn repair(&mut self) {
+        self.repairs += 1;
+        let symmetric = (self.covariance + self.covariance.transpose()) * 0.5;
+        let mut eigen = SymmetricEigen::new(symmetric);
+        let largest = eigen.eigenvalues.max().max(1e-12);
+        for value in eigen.eigenvalues.iter_mut() {
+            *value = value.max(largest * 1e-12).max(1e-12);
+        }
+        self.covariance = eigen.recompose();
+        self.covariance = (self.covariance + self.covariance.transpose()) * 0.5;
+    }
+
+    /// The filter predicted to `t_ns` without changing this one (the output predictor).
+    pub fn predicted(&self, t_ns: u64, noise: &ProcessNoise) -> Self {
+        let mut copy = *self;
+        copy.predict(t_ns, noise);
+        copy
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{Noise, model_step, observe, pointer};
+    use nalgebra::{Matrix6, UnitQuaternion, Vector6};
+
+    fn start() -> (ToolState, Matrix12) {
+        let state = ToolState::at_rest(
+            Vector3::new(10.0, -20.0, -1500.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.1, 0.2, 0.3)),
+        );
+        let mut p = Matrix12::identity();
+        for i in 0..3 {
+            p[(P + i, P + i)] = 1.0;
+            p[(V + i, V + i)] = 100.0;
+            p[(THETA + i, THETA + i)] = 1e-4;
+            p[(W + i, W + i)] = 0.01;
+        }
+        (state, p)
+    }
+
+    #[test]
+    fn translational_block_reproduces_a_linear_kalman_filter() {
+        // One marker at the tool origin measures p alone: the translational block is a linear
+        // constant-velocity problem, on which the unscented transform is exact.
+        let (state, p0) = start();
+        let noise = ProcessNoise {
+            accel_mm_s2: 500.0,
+            angular_accel_rad_s2: 5.0,
+        };
+        let mut ukf = Ukf::new(state, p0, 0);
+        let mut x = Vector6::zeros();
+        x.fixed_rows_mut::<3>(0).copy_from(&state.position_mm);
+        let mut p = Matrix6::zeros();
+        p.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&p0.fixed_view::<3, 3>(P, P));
+        p.fixed_view_mut::<3, 3>(3, 3)
+            .copy_from(&p0.fixed_view::<3, 3>(V, V));
+        let (sigma, dt) = (0.3, 1.0 / 60.0);
+        let mut rng = Noise::new(11);
+        let mut truth = state;
+        truth.velocity_mm_s = Vector3::new(50.0, -30.0, 10.0);
+        let origin = [Vector3::zeros()];
+        for k in 1..=300u64 {
+            truth = model_step(&truth, dt, &noise, &mut rng);
+            let t = k * 16_666_667;
+            let dt_exact = (t - ukf.t_ns) as f64 * 1e-9;
+            ukf.predict(t, &noise);
+            let f = Matrix6::identity() + {
+                let mut m = Matrix6::zeros();
+                m.fixed_view_mut::<3, 3>(0, 3)
+                    .copy_from(&(Matrix3::identity() * dt_exact));
+                m
+            };
+            let q = process_noise(&noise, dt_exact);
+            let mut q6 = Matrix6::zeros();
+            q6.fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&q.fixed_view::<3, 3>(P, P));
+            q6.fixed_view_mut::<3, 3>(0, 3)
+                .copy_from(&q.fixed_view::<3, 3>(P, V));
+            q6.fixed_view_mut::<3, 3>(3, 0)
+                .copy_from(&q.fixed_view::<3, 3>(V, P));
+            q6.fixed_view_mut::<3, 3>(3, 3)
+                .copy_from(&q.fixed_view::<3, 3>(V, V));
+            x = f * x;
+            p = f * p * f.transpose() + q6;
+            let z = truth.position_mm + rng.vector(sigma);
+            let mut measured = [Vector3::zeros(); MAX_MARKERS];
+            measured[0] = z;
+            ukf.update_markers(&origin, &measured, 0b1, sigma, f64::INFINITY);
+            let mut h = nalgebra::SMatrix::<f64, 3, 6>::zeros();
+            h.fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&Matrix3::identity());
+            let s = h * p * h.transpose() + Matrix3::identity() * sigma * sigma;
+            let gain = p * h.transpose() * s.try_inverse().unwrap();
+            x += gain * (z - h * x);
+            p = (Matrix6::identity() - gain * h) * p;
+            p = (p + p.transpose()) * 0.5;
+
+            assert!(
+                (ukf.state.position_mm - x.fixed_rows::<3>(0)).norm() < 1e-6,
+                "position at step {k}"
+            );
+            assert!(
+                (ukf.state.velocity_mm_s - x.fixed_rows::<3>(3)).norm() < 1e-6,
+                "velocity at step {k}"
+            );
+            for (a, b) in [(P, 0), (V, 3)] {
+                for (c, d) in [(P, 0), (V, 3)] {
+                    let diff = ukf.covariance.fixed_view::<3, 3>(a, c) - p.fixed_view::<3, 3>(b, d);
+                    assert!(
+                        diff.norm() < 1e-6 * p.norm().max(1.0),
+                        "covariance block at step {k}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn nis_is_consistent_with_its_chi_square_distribution() {
+        let geometry = pointer();
+        let noise = ProcessNoise {
+            accel_mm_s2: 300.0,
+            angular_accel_rad_s2: 3.0,
+        };
+        let sigma = 0.3;
+        let (mut truth, p0) = start();
+        let mut ukf = Ukf::new(truth, p0, 0);
+        let mut rng = Noise::new(5);
+        let (mut nis_sum, mut n) = (0.0, 0);
+        for k in 1..=3000u64 {
+            truth = model_step(&truth, 1.0 / 60.0, &noise, &mut rng);
+            let t = k * 16_666_667;
+            ukf.predict(t, &noise);
+            let o = observe(&geometry, &truth.pose(), t, 0b1111, sigma, &mut rng);
+            let update = ukf.update_markers(&geometry, &o.markers_mm, 0b1111, sigma, f64::INFINITY);
+            if k > 100 {
+                nis_sum += update.nis;
+                n += 1;
+            }
+        }
+        // Mean NIS of n chi-square(12) samples: 12 +- 1.96 sqrt(24 / n) at 95 %.
+        let mean = nis_sum / n as f64;
+        let bound = 1.96 * (24.0 / n as f64).sqrt();
+        assert!(
+            (mean - 12.0).abs() < bound + 0.25,
+            "mean NIS {mean} (12 expected, 95% band +-{bound})"
+        );
+    }
+
+    #[test]
+    fn an_outlier_marker_is_gated_out_and_the_rest_still_update() {
+        let geometry = pointer();
+        let noise = ProcessNoise {
+            accel_mm_s2: 300.0,
+            angular_accel_rad_s2: 3.0,
+        };
+        let (truth, p0) = start();
+        let mut ukf = Ukf::new(truth, p0, 0);
+        let mut rng = Noise::new(9);
+        for k in 1..=60u64 {
+            let t = k * 16_666_667;
+            ukf.predict(t, &noise);
+            let o = observe(&geometry, &truth.pose(), t, 0b1111, 0.3, &mut rng);
+            ukf.update_markers(&geometry, &o.markers_mm, 0b1111, 0.3, GATE_MARKER_P999);
+        }
+        let t = 61 * 16_666_667;
+        ukf.predict(t, &noise);
+        let mut o = observe(&geometry, &truth.pose(), t, 0b1111, 0.3, &mut rng);
+        o.markers_mm[2] += Vector3::new(0.0, 0.0, 15.0); // a reflection 15 mm off
+        let update = ukf.update_markers(&geometry, &o.markers_mm, 0b1111, 0.3, GATE_MARKER_P999);
+        assert_eq!(update.rejected, 0b0100);
+        assert_eq!(update.used, 0b1011);
+        assert!(
+            (ukf.state.position_mm - truth.position_mm).norm() < 1.0,
+            "the outlier did not pull the state"
+        );
+    }
+
+    #[test]
+    fn a_pose_measurement_pulls_the_state_by_its_weight() {
+        let (state, p0) = start();
+        let mut ukf = Ukf::new(state, p0, 0);
+        let target = Isometry3::from_parts(
+            nalgebra::Translation3::from(state.position_mm + Vector3::new(1.0, 0.0, 0.0)),
+            state.orientation,
+        );
+        // Equal position variances (1 mm^2 each): the update lands half way.
+        let update = ukf.update_pose(&target, &(Matrix6::identity()), GATE_POSE_P999);
+        assert!(update.accepted);
+        assert!((ukf.state.position_mm.x - state.position_mm.x - 0.5).abs() < 1e-9);
+        assert!((ukf.covariance[(P, P)] - 0.5).abs() < 1e-9);
+        let far = Isometry3::from_parts(
+            nalgebra::Translation3::from(state.position_mm + Vector3::new(50.0, 0.0, 0.0)),
+            state.orientation,
+        );
+        assert!(
+            !ukf.update_pose(&far, &Matrix6::identity(), GATE_POSE_P999)
+                .accepted,
+            "gated"
+        );
+    }
+}

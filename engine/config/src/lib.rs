@@ -73,6 +73,8 @@ pub struct Engine {
     pub valid_for_ns: u64,
     /// Which estimator runs per tool.
     pub estimator: EstimatorKind,
+    /// Process noise of the filter's constant-velocity model.
+    pub process: ProcessNoiseConfig,
     /// Period of the statistics channel.
     pub stats_period_ns: u64,
     /// Real-time setup of the loop thread.
@@ -82,8 +84,20 @@ pub struct Engine {
 /// The per-tool estimator of the engine.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum EstimatorKind {
+    /// The quaternion UKF: SF (EM-aided) for tools with a calibrated EM coil, NSF (optical
+    /// only) for the others.
+    Ukf,
     /// Fit each optical frame on its own (Kabsch), no filtering.
     ClosedForm,
+}
+
+/// White-noise acceleration densities of the filter's constant-velocity model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProcessNoiseConfig {
+    /// Linear acceleration, mm/s^2 per sqrt(Hz).
+    pub accel_mm_s2: f64,
+    /// Angular acceleration, rad/s^2 per sqrt(Hz) (`process_angular_accel_deg_s2` in the file).
+    pub angular_accel_rad_s2: f64,
 }
 
 /// What a device measures.
@@ -165,6 +179,26 @@ pub struct ToolEm {
     pub device: String,
     /// The coil's sensor name in that device's frames.
     pub sensor: String,
+    /// The OTS-EM calibration of the coil; without it the EM data cannot aid the filter.
+    pub calibration: Option<EmCalibration>,
+}
+
+/// The OTS-EM calibration of a tool's coil (the thesis' `A X = Y B`) and the noise the
+/// filter assumes for the EM pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EmCalibration {
+    /// X: tool (marker frame) <- coil.
+    pub tool_from_coil: PoseConfig,
+    /// Y: optical tracker <- EM field generator.
+    pub optical_from_em: PoseConfig,
+    /// EM position noise (per axis), mm.
+    pub em_sigma_mm: f64,
+    /// EM rotation noise (per axis), rad (`em_sigma_deg` in the file).
+    pub em_sigma_rad: f64,
+    /// Uncertainty of the calibration chain (per axis), mm.
+    pub calibration_sigma_mm: f64,
+    /// Uncertainty of the calibration chain (per axis), rad (`calibration_sigma_deg`).
+    pub calibration_sigma_rad: f64,
 }
 
 /// A rigid transform given in the file as a position and a unit quaternion.

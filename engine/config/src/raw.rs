@@ -16,13 +16,15 @@ pub struct File {
     pub robot_loops: Vec<RobotLoop>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Engine {
     pub rate_hz: Option<Spanned<f64>>,
     pub valid_for_ms: Option<Spanned<f64>>,
     pub estimator: Option<Spanned<String>>,
     pub stats_rate_hz: Option<Spanned<f64>>,
+    pub process_accel_mm_s2: Option<Spanned<f64>>,
+    pub process_angular_accel_deg_s2: Option<Spanned<f64>>,
     pub realtime: Option<Realtime>,
 }
 
@@ -63,6 +65,18 @@ pub struct Tool {
     pub marker_sigma_mm: Option<Spanned<f64>>,
     pub em_device: Option<Spanned<String>>,
     pub em_sensor: Option<Spanned<String>>,
+    pub em_calibration: Option<EmCalibration>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EmCalibration {
+    pub tool_from_coil: Pose,
+    pub optical_from_em: Pose,
+    pub em_sigma_mm: Option<Spanned<f64>>,
+    pub em_sigma_deg: Option<Spanned<f64>>,
+    pub calibration_sigma_mm: Option<Spanned<f64>>,
+    pub calibration_sigma_deg: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -15,6 +15,12 @@ const DEFAULT_RATE_HZ: f64 = 1000.0;
 const DEFAULT_VALID_FOR_MS: f64 = 50.0;
 const DEFAULT_STATS_RATE_HZ: f64 = 10.0;
 const DEFAULT_MARKER_SIGMA_MM: f64 = 0.25;
+const DEFAULT_PROCESS_ACCEL_MM_S2: f64 = 300.0;
+const DEFAULT_PROCESS_ANGULAR_ACCEL_DEG_S2: f64 = 170.0;
+const DEFAULT_EM_SIGMA_MM: f64 = 0.5;
+const DEFAULT_EM_SIGMA_DEG: f64 = 0.3;
+const DEFAULT_CALIBRATION_SIGMA_MM: f64 = 0.3;
+const DEFAULT_CALIBRATION_SIGMA_DEG: f64 = 0.2;
 
 /// The accepted range of a number: `(min, max]`, or `[min, max]` when `min_inclusive`;
 /// `rule` says it in words for the error message.
@@ -271,55 +277,63 @@ pub(crate) fn resolve(
 }
 
 fn resolve_engine(c: &Checker, engine: Option<&raw::Engine>) -> Result<Engine, ConfigError> {
-    let (rate, valid_for_ms, stats_rate, estimator, realtime) = match engine {
-        Some(e) => (
-            c.optional(
-                &e.rate_hz,
-                DEFAULT_RATE_HZ,
-                "engine.rate_hz",
-                Bounds::above(0.0, 20_000.0, "positive and at most 20000 Hz"),
-            )?,
-            c.optional(
-                &e.valid_for_ms,
-                DEFAULT_VALID_FOR_MS,
-                "engine.valid_for_ms",
-                Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
-            )?,
-            c.optional(
-                &e.stats_rate_hz,
-                DEFAULT_STATS_RATE_HZ,
-                "engine.stats_rate_hz",
-                Bounds::above(0.0, 1000.0, "positive and at most 1000 Hz"),
-            )?,
-            match &e.estimator {
-                None => EstimatorKind::ClosedForm,
-                Some(s) if s.get_ref() == "closed-form" => EstimatorKind::ClosedForm,
-                Some(s) => {
-                    return Err(c.at(
-                        s.span(),
-                        format!(
-                            "engine.estimator {:?} is unknown (known: \"closed-form\")",
-                            s.get_ref()
-                        ),
-                    ));
-                }
-            },
-            c.realtime(&e.realtime, "engine.realtime")?,
-        ),
-        None => (
-            DEFAULT_RATE_HZ,
-            DEFAULT_VALID_FOR_MS,
-            DEFAULT_STATS_RATE_HZ,
-            EstimatorKind::ClosedForm,
-            RealtimeRequest::default(),
-        ),
+    let empty = raw::Engine::default();
+    let e = engine.unwrap_or(&empty);
+    let rate = c.optional(
+        &e.rate_hz,
+        DEFAULT_RATE_HZ,
+        "engine.rate_hz",
+        Bounds::above(0.0, 20_000.0, "positive and at most 20000 Hz"),
+    )?;
+    let valid_for_ms = c.optional(
+        &e.valid_for_ms,
+        DEFAULT_VALID_FOR_MS,
+        "engine.valid_for_ms",
+        Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
+    )?;
+    let stats_rate = c.optional(
+        &e.stats_rate_hz,
+        DEFAULT_STATS_RATE_HZ,
+        "engine.stats_rate_hz",
+        Bounds::above(0.0, 1000.0, "positive and at most 1000 Hz"),
+    )?;
+    let estimator = match e
+        .estimator
+        .as_ref()
+        .map(|s| (s.get_ref().as_str(), s.span()))
+    {
+        None | Some(("ukf", _)) => EstimatorKind::Ukf,
+        Some(("closed-form", _)) => EstimatorKind::ClosedForm,
+        Some((other, span)) => {
+            return Err(c.at(
+                span,
+                format!("engine.estimator {other:?} is unknown (known: \"ukf\", \"closed-form\")"),
+            ));
+        }
+    };
+    let process = ProcessNoiseConfig {
+        accel_mm_s2: c.optional(
+            &e.process_accel_mm_s2,
+            DEFAULT_PROCESS_ACCEL_MM_S2,
+            "engine.process_accel_mm_s2",
+            Bounds::above(0.0, 1e7, "positive and at most 1e7"),
+        )?,
+        angular_accel_rad_s2: c
+            .optional(
+                &e.process_angular_accel_deg_s2,
+                DEFAULT_PROCESS_ANGULAR_ACCEL_DEG_S2,
+                "engine.process_angular_accel_deg_s2",
+                Bounds::above(0.0, 1e7, "positive and at most 1e7"),
+            )?
+            .to_radians(),
     };
     Ok(Engine {
         period_ns: (1e9 / rate).round() as u64,
         valid_for_ns: (valid_for_ms * 1e6).round() as u64,
         estimator,
+        process,
         stats_period_ns: (1e9 / stats_rate).round() as u64,
-        realtime,
+        realtime: c.realtime(&e.realtime, "engine.realtime")?,
     })
 }
 
@@ -452,44 +466,61 @@ fn resolve_tools(
             &format!("{key}.marker_sigma_mm"),
             Bounds::above(0.0, 100.0, "positive and at most 100 mm"),
         )?;
-        let em =
-            match (&t.em_device, &t.em_sensor) {
-                (None, None) => None,
-                (Some(device), Some(sensor)) => {
-                    let device_name = c.name(device, &format!("{key}.em_device"))?;
-                    match devices.iter().find(|d| d.name == device_name) {
-                        Some(d) if d.kind == DeviceKind::Em => {}
-                        Some(_) => {
-                            return Err(c.at(
-                                device.span(),
-                                format!("{key}.em_device {device_name:?} is not an EM device"),
-                            ));
-                        }
-                        None => return Err(c.at(
+        let em = match (&t.em_device, &t.em_sensor) {
+            (None, None) => {
+                if t.em_calibration.is_some() {
+                    return Err(c.at(
+                        t.name.span(),
+                        format!("{key}.em_calibration needs {key}.em_device and {key}.em_sensor"),
+                    ));
+                }
+                None
+            }
+            (Some(device), Some(sensor)) => {
+                let device_name = c.name(device, &format!("{key}.em_device"))?;
+                match devices.iter().find(|d| d.name == device_name) {
+                    Some(d) if d.kind == DeviceKind::Em => {}
+                    Some(_) => {
+                        return Err(c.at(
+                            device.span(),
+                            format!("{key}.em_device {device_name:?} is not an EM device"),
+                        ));
+                    }
+                    None => {
+                        return Err(c.at(
                             device.span(),
                             format!(
                                 "{key}.em_device {device_name:?} is not a device of this deployment"
                             ),
-                        )),
+                        ));
                     }
-                    Some(ToolEm {
-                        device: device_name,
-                        sensor: c.name(sensor, &format!("{key}.em_sensor"))?,
-                    })
                 }
-                (Some(device), None) => {
-                    return Err(c.at(
-                        device.span(),
-                        format!("{key}.em_device needs {key}.em_sensor (the coil's name)"),
-                    ));
-                }
-                (None, Some(sensor)) => {
-                    return Err(c.at(
-                        sensor.span(),
-                        format!("{key}.em_sensor needs {key}.em_device"),
-                    ));
-                }
-            };
+                Some(ToolEm {
+                    device: device_name,
+                    sensor: c.name(sensor, &format!("{key}.em_sensor"))?,
+                    calibration: match &t.em_calibration {
+                        Some(cal) => Some(resolve_calibration(
+                            c,
+                            cal,
+                            &format!("{key}.em_calibration"),
+                        )?),
+                        None => None,
+                    },
+                })
+            }
+            (Some(device), None) => {
+                return Err(c.at(
+                    device.span(),
+                    format!("{key}.em_device needs {key}.em_sensor (the coil's name)"),
+                ));
+            }
+            (None, Some(sensor)) => {
+                return Err(c.at(
+                    sensor.span(),
+                    format!("{key}.em_sensor needs {key}.em_device"),
+                ));
+            }
+        };
         tools.push(Tool {
             name,
             optical_device,
@@ -523,6 +554,38 @@ fn resolve_tools(
         }
     }
     Ok(tools)
+}
+
+fn resolve_calibration(
+    c: &Checker,
+    cal: &raw::EmCalibration,
+    key: &str,
+) -> Result<EmCalibration, ConfigError> {
+    let sigma = |value: &Option<Spanned<f64>>, default: f64, name: &str| {
+        c.optional(
+            value,
+            default,
+            &format!("{key}.{name}"),
+            Bounds::above(0.0, 100.0, "positive and at most 100"),
+        )
+    };
+    Ok(EmCalibration {
+        tool_from_coil: c.pose(&cal.tool_from_coil, &format!("{key}.tool_from_coil"))?,
+        optical_from_em: c.pose(&cal.optical_from_em, &format!("{key}.optical_from_em"))?,
+        em_sigma_mm: sigma(&cal.em_sigma_mm, DEFAULT_EM_SIGMA_MM, "em_sigma_mm")?,
+        em_sigma_rad: sigma(&cal.em_sigma_deg, DEFAULT_EM_SIGMA_DEG, "em_sigma_deg")?.to_radians(),
+        calibration_sigma_mm: sigma(
+            &cal.calibration_sigma_mm,
+            DEFAULT_CALIBRATION_SIGMA_MM,
+            "calibration_sigma_mm",
+        )?,
+        calibration_sigma_rad: sigma(
+            &cal.calibration_sigma_deg,
+            DEFAULT_CALIBRATION_SIGMA_DEG,
+            "calibration_sigma_deg",
+        )?
+        .to_radians(),
+    })
 }
 
 fn resolve_markers(

@@ -128,8 +128,11 @@ struct Core {
     optical_t_ns: u64,
     optical_visible: u32,
     optical_used: u32,
-    /// Whether an EM pose was fused after the newest optical frame.
-    em_since_optical: bool,
+    /// When the current occlusion began: the first optical frame missing markers after a
+    /// complete one (0: the newest frame is complete).
+    occlusion_start_ns: u64,
+    /// When an EM pose was last fused (0: never).
+    em_fused_ns: u64,
     /// Whether the newest update rejected a measurement.
     outlier: bool,
     /// Consecutive frames whose visible markers were all rejected.
@@ -147,7 +150,8 @@ impl Core {
         optical_t_ns: 0,
         optical_visible: 0,
         optical_used: 0,
-        em_since_optical: false,
+        occlusion_start_ns: 0,
+        em_fused_ns: 0,
         outlier: false,
         rejected_frames: 0,
         discrepancy: Vector6::new(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
@@ -376,6 +380,15 @@ impl ToolFilter {
         p
     }
 
+    /// Notes when an occlusion begins and ends (after an optical frame was fused).
+    fn track_occlusion(&self, core: &mut Core, t_ns: u64) {
+        if core.optical_used == self.all_markers() {
+            core.occlusion_start_ns = 0;
+        } else if core.occlusion_start_ns == 0 {
+            core.occlusion_start_ns = t_ns;
+        }
+    }
+
     /// (Re-)initializes from the closed-form fit of the frame, if it has enough markers.
     fn initialize(&self, core: &mut Core, o: &OpticalObservation, visible: u32) -> bool {
         let Ok(fit) = fit_rigid(
@@ -397,6 +410,7 @@ impl ToolFilter {
         core.t_fused_ns = o.t_meas_ns;
         core.optical_used = visible;
         core.rejected_frames = 0;
+        self.track_occlusion(core, o.t_meas_ns);
         true
     }
 
@@ -405,7 +419,6 @@ impl ToolFilter {
         core.optical_t_ns = o.t_meas_ns;
         core.optical_visible = visible;
         core.optical_used = 0;
-        core.em_since_optical = false;
         core.outlier = false;
         let diverged = core.ukf.is_some_and(|u| {
             let variance = u.covariance.fixed_view::<3, 3>(P, P).trace() / 3.0;
@@ -437,6 +450,7 @@ impl ToolFilter {
             self.counters.fused += 1;
         }
         core.ukf = Some(ukf);
+        self.track_occlusion(core, o.t_meas_ns);
         if visible.count_ones() >= 3 && update.used == 0 {
             core.rejected_frames += 1;
             if core.rejected_frames >= self.settings.reset_after_rejected_frames
@@ -490,7 +504,7 @@ impl ToolFilter {
         core.ukf = Some(ukf);
         if update.accepted {
             core.t_fused_ns = e.t_meas_ns;
-            core.em_since_optical = true;
+            core.em_fused_ns = e.t_meas_ns;
             self.counters.fused += 1;
         } else {
             core.outlier = true;
@@ -500,9 +514,14 @@ impl ToolFilter {
 
     fn source(&self) -> Source {
         let core = &self.core;
-        if core.optical_used == self.all_markers() && !core.em_since_optical {
+        // EM-aided: markers are hidden and EM poses have been fused since the occlusion
+        // began, the newest recently enough to matter.
+        let em_aiding = core.occlusion_start_ns != 0
+            && core.em_fused_ns >= core.occlusion_start_ns
+            && core.t_fused_ns.saturating_sub(core.em_fused_ns) <= self.settings.optical_timeout_ns;
+        if core.occlusion_start_ns == 0 && core.optical_used == self.all_markers() {
             Source::FullOptical
-        } else if core.em_since_optical {
+        } else if em_aiding {
             Source::EmAided
         } else if core.optical_used != 0 {
             Source::PartialOptical

@@ -23,6 +23,8 @@ use posebus_engine::estimator::{
     EmObservation, Estimate, OpticalObservation, PoseEstimator, Source,
 };
 use posebus_engine::geometry::{isometry_from_parts, parts_from_isometry};
+use posebus_engine::tool_filter::{EmAiding, FilterSettings, ToolFilter};
+use posebus_engine::ukf::ProcessNoise;
 use posebus_rt::{RealtimeStatus, Tick, clock};
 use posebus_shm_schema::{
     EmFrame, EngineStats, FusedPose, InputStats, MAX_INPUTS, MAX_MARKERS_PER_TOOL, Name,
@@ -180,11 +182,7 @@ impl Fusion {
             };
             let geometry: Vec<Vector3<f64>> =
                 tool.markers_mm.iter().map(|m| Vector3::from(*m)).collect();
-            let estimator: Box<dyn PoseEstimator> = match deployment.engine.estimator {
-                EstimatorKind::ClosedForm => {
-                    Box::new(ClosedForm::new(&geometry, tool.marker_sigma_mm))
-                }
-            };
+            let estimator = estimator_for(tool, &geometry, &deployment.engine);
             let name = Name::new(&tool.name)?;
             let mut out = FusedPose::EMPTY;
             out.tool = name;
@@ -438,6 +436,52 @@ impl Fusion {
         })
         .to_string()
     }
+}
+
+/// The estimator the deployment asks for: the UKF (SF when the tool's coil is calibrated,
+/// NSF otherwise) or the closed-form fit.
+pub fn estimator_for(
+    tool: &posebus_config::Tool,
+    geometry: &[Vector3<f64>],
+    engine: &posebus_config::Engine,
+) -> Box<dyn PoseEstimator> {
+    match engine.estimator {
+        EstimatorKind::ClosedForm => Box::new(ClosedForm::new(geometry, tool.marker_sigma_mm)),
+        EstimatorKind::Ukf => Box::new(ToolFilter::new(geometry, filter_settings(tool, engine))),
+    }
+}
+
+/// The filter settings of a tool.
+pub fn filter_settings(
+    tool: &posebus_config::Tool,
+    engine: &posebus_config::Engine,
+) -> FilterSettings {
+    let em = tool
+        .em
+        .as_ref()
+        .and_then(|em| em.calibration)
+        .map(|cal| EmAiding {
+            tool_from_coil: isometry_from_parts(
+                &cal.tool_from_coil.position_mm,
+                &cal.tool_from_coil.orientation_wxyz,
+            ),
+            optical_from_em: isometry_from_parts(
+                &cal.optical_from_em.position_mm,
+                &cal.optical_from_em.orientation_wxyz,
+            ),
+            sigma_mm: cal.em_sigma_mm,
+            sigma_rad: cal.em_sigma_rad,
+            calibration_sigma_mm: cal.calibration_sigma_mm,
+            calibration_sigma_rad: cal.calibration_sigma_rad,
+            discrepancy_tau_s: 1.0,
+            distortion_gain: 0.5,
+        });
+    let mut settings = FilterSettings::new(tool.marker_sigma_mm, em);
+    settings.process = ProcessNoise {
+        accel_mm_s2: engine.process.accel_mm_s2,
+        angular_accel_rad_s2: engine.process.angular_accel_rad_s2,
+    };
+    settings
 }
 
 /// Queues the measurements of one frame; a full queue drops them and reports it.

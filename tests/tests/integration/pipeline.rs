@@ -178,3 +178,86 @@ fn simulated_pipeline_delivers_fresh_accurate_poses_at_the_configured_rate() {
     assert!(fusion.terminate().success());
     assert!(sim.terminate().success());
 }
+
+#[test]
+fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
+    let _watchdog = Watchdog::start("EM-aided test", Duration::from_secs(120));
+    let ns = Namespace::new("emaid");
+    let node = ns.node("test");
+    let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
+    let mut truth_sub = Subscriber::<TruthFrame>::open(&node, SIM_TRUTH, 1024).unwrap();
+    let mut sim = ns.spawn("posebus-sim", &[]);
+    let mut fusion = ns.spawn("posebus-fusion", &[]);
+    // The default scene hides marker 3 from 4 s to 5 s, and every marker from 7 s to 7.3 s.
+    let (mut poses, mut hidden) = (Vec::new(), Vec::new());
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(12)
+        && hidden.last().is_none_or(|&(t, _)| {
+            t < hidden
+                .first()
+                .map_or(u64::MAX, |&(t0, _)| t0 + 7_600_000_000)
+        })
+    {
+        std::thread::sleep(Duration::from_millis(20));
+        while let Some(p) = fused.receive().unwrap() {
+            poses.push(*p);
+        }
+        while let Some(frame) = truth_sub.receive().unwrap() {
+            hidden.push((frame.stamp.t_meas_ns, frame.tools()[0].hidden_markers));
+        }
+    }
+    let span = |mask: u32| {
+        let inside: Vec<u64> = hidden
+            .iter()
+            .filter(|(_, m)| *m == mask)
+            .map(|(t, _)| *t)
+            .collect();
+        (
+            *inside.first().expect("occlusion seen"),
+            *inside.last().unwrap(),
+        )
+    };
+    let margin = 80_000_000; // a complete optical frame, then an EM frame, must arrive first
+    for (mask, markers) in [(0b1000, 3), (0b1111, 0)] {
+        let (from, to) = span(mask);
+        let during: Vec<&FusedPose> = poses
+            .iter()
+            .filter(|p| p.t_tick_ns >= from + margin && p.t_tick_ns <= to)
+            .collect();
+        assert!(
+            during.len() > 100,
+            "{} poses during the occlusion {mask:#b}",
+            during.len()
+        );
+        let aided = during
+            .iter()
+            .filter(|p| {
+                p.status & status::EM_AIDED != 0 && p.valid == 1 && p.markers_used == markers
+            })
+            .count();
+        assert!(
+            aided as f64 >= 0.9 * during.len() as f64,
+            "{aided} of {} poses EM-aided and valid with {markers} markers while {mask:#b} hidden; fusion stderr:\n{}",
+            during.len(),
+            fusion.stderr()
+        );
+        assert!(
+            during.iter().all(|p| p.status & status::FULL_OPTICAL == 0),
+            "full optical while markers hidden"
+        );
+    }
+    let clear: Vec<&FusedPose> = poses
+        .iter()
+        .filter(|p| p.t_tick_ns > span(0b1111).1 + 500_000_000)
+        .collect();
+    assert!(
+        clear
+            .iter()
+            .filter(|p| p.status & status::FULL_OPTICAL != 0)
+            .count() as f64
+            >= 0.9 * clear.len() as f64,
+        "back to full optical"
+    );
+    assert!(fusion.terminate().success());
+    assert!(sim.terminate().success());
+}

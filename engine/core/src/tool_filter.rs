@@ -75,6 +75,10 @@ pub struct FilterSettings {
     pub reset_position_sigma_mm: f64,
     /// Consecutive frames with three or more visible markers all rejected before a reset.
     pub reset_after_rejected_frames: u32,
+    /// A set of visible markers counts as a consistent rigid body when its fit residual is
+    /// within this many marker standard deviations; markers the filter rejects although
+    /// they form such a set mean the filter diverged.
+    pub rigid_rms_tolerance: f64,
     /// An optical frame older than this no longer counts as "the newest frame saw every
     /// marker" (EM takes over when the tool vanishes without the tracker reporting it), ns.
     pub optical_timeout_ns: u64,
@@ -87,16 +91,17 @@ impl FilterSettings {
         Self {
             marker_sigma_mm,
             process: ProcessNoise {
-                accel_mm_s2: 2_000.0,
-                angular_accel_rad_s2: 20.0,
+                accel_mm_s2: 300.0,
+                angular_accel_rad_s2: 3.0,
             },
             marker_gate: GATE_MARKER_P999,
             pose_gate: GATE_POSE_P999,
             em,
             initial_velocity_sigma_mm_s: 300.0,
-            initial_angular_velocity_sigma_rad_s: 3.0,
+            initial_angular_velocity_sigma_rad_s: 1.0,
             reset_position_sigma_mm: 100.0,
             reset_after_rejected_frames: 5,
+            rigid_rms_tolerance: 3.0,
             optical_timeout_ns: 150_000_000,
         }
     }
@@ -451,7 +456,14 @@ impl ToolFilter {
         }
         core.ukf = Some(ukf);
         self.track_occlusion(core, o.t_meas_ns);
-        if visible.count_ones() >= 3 && update.used == 0 {
+        if update.rejected != 0 && self.markers_agree(o, visible) {
+            // The rejected markers form a rigid set with the accepted ones: the markers are
+            // right and the filter is wrong (it diverged). Start again from their fit.
+            if self.initialize(core, o, visible) {
+                self.counters.resets += 1;
+                self.reset_pending = true;
+            }
+        } else if visible.count_ones() >= 3 && update.used == 0 {
             core.rejected_frames += 1;
             if core.rejected_frames >= self.settings.reset_after_rejected_frames
                 && self.initialize(core, o, visible)
@@ -462,6 +474,19 @@ impl ToolFilter {
         } else if update.used != 0 {
             core.rejected_frames = 0;
         }
+    }
+
+    /// Whether at least three visible markers fit the tool's geometry as a rigid body, with a
+    /// residual the marker noise explains (an outlier or a swapped marker breaks that).
+    fn markers_agree(&self, o: &OpticalObservation, visible: u32) -> bool {
+        fit_rigid(
+            &self.geometry[..self.marker_count],
+            &o.markers_mm[..self.marker_count],
+            visible,
+        )
+        .is_ok_and(|fit| {
+            fit.rms_mm <= self.settings.rigid_rms_tolerance * self.settings.marker_sigma_mm
+        })
     }
 
     fn fuse_em(&mut self, core: &mut Core, e: &EmObservation) {
@@ -891,6 +916,26 @@ mod tests {
             before,
             "the state is untouched"
         );
+    }
+
+    #[test]
+    fn a_single_reflected_marker_is_gated_without_a_reset() {
+        let geometry = pointer();
+        let mut filter = ToolFilter::new(&geometry, FilterSettings::new(0.3, None));
+        let mut noise = Noise::new(12);
+        let still = Isometry3::translation(0.0, 0.0, -1500.0);
+        for k in 0..40u64 {
+            let mut o = observe(&geometry, &still, k * 16 * MS, 0b1111, 0.3, &mut noise);
+            if k >= 30 {
+                o.markers_mm[1] += Vector3::new(12.0, 0.0, 0.0);
+            }
+            filter.optical(&o);
+        }
+        assert_eq!(filter.counters().resets, 0);
+        assert_eq!(filter.counters().markers_rejected, 10);
+        let e = filter.estimate(40 * 16 * MS).unwrap();
+        assert!(e.outlier_rejected && e.markers_used == 3);
+        assert!((e.tracker_from_tool.translation.vector - still.translation.vector).norm() < 0.5);
     }
 
     #[test]

@@ -95,6 +95,110 @@ pub struct Ukf {
     pub repairs: u32,
 }
 
+/// The state order of the square root for the prediction: rotation and angular velocity
+/// first, so the position and velocity columns leave the orientation alone.
+const PREDICT_ORDER: [usize; 4] = [THETA, W, P, V];
+/// Columns of the prediction's square root that touch the rotation.
+const ROTATION_COLUMNS: usize = 6;
+/// The state order of the square root for the marker update: position and rotation first,
+/// so the velocity columns do not move the markers.
+const UPDATE_ORDER: [usize; 4] = [P, THETA, V, W];
+/// Columns of the update's square root that move the markers.
+const MARKER_COLUMNS: usize = 6;
+/// The centre and the +/- points of the marker-moving columns.
+const MARKER_POINTS: usize = 1 + 2 * MARKER_COLUMNS;
+/// Weight of all the sigma points whose markers equal the centre's: the velocity pairs.
+const CENTRE_COPIES_WEIGHT: f64 = WI * (2 * (N - MARKER_COLUMNS)) as f64;
+
+/// The sigma points of a marker update: the square root's columns and the markers each
+/// distinct point predicts (index 0 the centre, whose markers the velocity points share).
+struct MarkerSigma<'a> {
+    columns: &'a [Tangent; N],
+    predicted: &'a [[Vector3<f64>; MAX_MARKERS]; MARKER_POINTS],
+}
+
+impl MarkerSigma<'_> {
+    /// Weights of the distinct points: the centre carries its own weight and that of the
+    /// velocity points that predict the same markers.
+    fn weights(i: usize) -> (f64, f64) {
+        if i == 0 {
+            (WM0 + CENTRE_COPIES_WEIGHT, WC0 + CENTRE_COPIES_WEIGHT)
+        } else {
+            (WI, WI)
+        }
+    }
+
+    /// Predicted mean and covariance (plus noise `r`) of one marker.
+    fn moments(&self, marker: usize, r: f64) -> (Vector3<f64>, Matrix3<f64>) {
+        let mean: Vector3<f64> = self
+            .predicted
+            .iter()
+            .enumerate()
+            .map(|(i, p)| p[marker] * Self::weights(i).0)
+            .sum();
+        let mut s = Matrix3::identity() * r;
+        for (i, p) in self.predicted.iter().enumerate() {
+            let d = p[marker] - mean;
+            s.ger(Self::weights(i).1, &d, &d, 1.0);
+        }
+        (mean, s)
+    }
+
+    /// Predicted mean and covariance (plus noise `r`) of stacked markers.
+    fn stacked_moments<const M: usize>(
+        &self,
+        z: &[SVector<f64, M>; MARKER_POINTS],
+        r: f64,
+    ) -> (SVector<f64, M>, SMatrix<f64, M, M>) {
+        let mean: SVector<f64, M> = z
+            .iter()
+            .enumerate()
+            .map(|(i, zi)| zi * Self::weights(i).0)
+            .sum();
+        let mut spread = SMatrix::<f64, M, M>::zeros();
+        for (i, zi) in z.iter().enumerate() {
+            add_outer_lower(&mut spread, Self::weights(i).1, &(zi - mean));
+        }
+        (
+            mean,
+            mirror_lower(spread) + SMatrix::<f64, M, M>::identity() * r,
+        )
+    }
+}
+
+/// Adds `w v v^T` to the lower triangle of `m` (the upper is left for [`mirror_lower`]).
+fn add_outer_lower<const D: usize>(m: &mut SMatrix<f64, D, D>, w: f64, v: &SVector<f64, D>) {
+    let v = v.as_slice();
+    // Column-major storage: column j holds rows 0..D; its lower part starts at row j.
+    for (j, column) in m.as_mut_slice().chunks_exact_mut(D).enumerate() {
+        let wj = w * v[j];
+        for (entry, vi) in column[j..].iter_mut().zip(&v[j..]) {
+            *entry += wj * vi;
+        }
+    }
+}
+
+/// The symmetric matrix whose lower triangle is that of `m`.
+fn mirror_lower<const D: usize>(mut m: SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
+    for j in 0..D {
+        for i in j + 1..D {
+            m[(j, i)] = m[(i, j)];
+        }
+    }
+    m
+}
+
+/// The right Jacobian of SO(3) at `phi`: `Exp(phi + d) ~ Exp(phi) Exp(J_r(phi) d)`.
+fn right_jacobian(phi: &Vector3<f64>) -> Matrix3<f64> {
+    let angle = phi.norm();
+    let k = skew(phi);
+    if angle < 1e-6 {
+        return Matrix3::identity() - k * 0.5;
+    }
+    Matrix3::identity() - k * ((1.0 - angle.cos()) / angle.powi(2))
+        + k * k * ((angle - angle.sin()) / angle.powi(3))
+}
+
 /// The process noise covariance over `dt_s` seconds.
 pub fn process_noise(noise: &ProcessNoise, dt_s: f64) -> Matrix12 {
     let mut q = Matrix12::zeros();
@@ -127,24 +231,40 @@ impl Ukf {
         ukf
     }
 
-    /// The sigma-point offsets `[0, S1..Sn, -S1..-Sn]` of the current covariance.
-    fn sigma_offsets(&mut self) -> [Tangent; SIGMA] {
-        let factor = match Cholesky::new(self.covariance * SCALE) {
+    /// The columns `S1..Sn` of `chol((n + lambda) P)`, the covariance taken with its 3-blocks
+    /// in the order `order` (block start indices into the tangent) and the columns mapped
+    /// back to tangent coordinates. Any square root gives a valid sigma set; the order decides which columns
+    /// leave which blocks untouched: with a block ordered first, the columns of the blocks
+    /// after it have zeros in it (the factor is lower triangular).
+    fn square_root(&mut self, order: &[usize; 4]) -> [Tangent; N] {
+        let permuted = |p: &Matrix12| {
+            let mut out = Matrix12::zeros();
+            for (bi, &a) in order.iter().enumerate() {
+                for (bj, &b) in order.iter().enumerate() {
+                    out.fixed_view_mut::<3, 3>(3 * bi, 3 * bj)
+                        .copy_from(&(p.fixed_view::<3, 3>(a, b) * SCALE));
+                }
+            }
+            out
+        };
+        let factor = match Cholesky::new(permuted(&self.covariance)) {
             Some(c) => c,
             None => {
                 self.repair();
-                Cholesky::new(self.covariance * SCALE)
+                Cholesky::new(permuted(&self.covariance))
                     .expect("a repaired covariance is positive definite")
             }
         };
         let l = factor.l();
-        let mut offsets = [Tangent::zeros(); SIGMA];
-        for k in 0..N {
-            let column: Tangent = l.column(k).into_owned();
-            offsets[1 + k] = column;
-            offsets[1 + N + k] = -column;
+        let mut columns = [Tangent::zeros(); N];
+        for (k, column) in columns.iter_mut().enumerate() {
+            for (bi, &a) in order.iter().enumerate() {
+                column
+                    .fixed_rows_mut::<3>(a)
+                    .copy_from(&l.fixed_view::<3, 1>(3 * bi, k));
+            }
         }
-        offsets
+        columns
     }
 
     /// Propagates the filter to `t_ns` (no-op if `t_ns` is not later than its time).
@@ -153,34 +273,56 @@ impl Ukf {
             return;
         }
         let dt = (t_ns - self.t_ns) as f64 * 1e-9;
-        let offsets = self.sigma_offsets();
-        let mut points = [self.state; SIGMA];
-        for (point, offset) in points.iter_mut().zip(&offsets) {
-            *point = self.state.boxplus(offset).predict(dt);
+        // Rotation blocks first: the columns of the position / velocity blocks then leave the
+        // orientation and angular velocity of their sigma points at the mean's.
+        let columns = self.square_root(&PREDICT_ORDER);
+        let centre = self.state.predict(dt);
+        let mut points = [centre; SIGMA];
+        for (k, column) in columns.iter().enumerate() {
+            for (sign, slot) in [(1.0, 1 + k), (-1.0, 1 + N + k)] {
+                let offset = column * sign;
+                points[slot] = if k < ROTATION_COLUMNS {
+                    self.state.boxplus(&offset).predict(dt)
+                } else {
+                    let v = self.state.velocity_mm_s + offset.fixed_rows::<3>(V);
+                    ToolState {
+                        position_mm: self.state.position_mm + offset.fixed_rows::<3>(P) + v * dt,
+                        velocity_mm_s: v,
+                        ..centre
+                    }
+                };
+            }
         }
-        let mut mean = points[0];
+        // The mean on the manifold (one iteration): the errors about the propagated centre,
+        // their weighted mean, and the mean moved by it; the covariance of the errors about
+        // their mean is the covariance at the new mean to first order.
         let mut errors = [Tangent::zeros(); SIGMA];
         let mut mean_error = Tangent::zeros();
-        for iteration in 0..3 {
-            mean_error = Tangent::zeros();
-            for (i, (error, point)) in errors.iter_mut().zip(&points).enumerate() {
-                *error = point.boxminus(&mean);
-                mean_error += *error * wm(i);
-            }
-            if iteration == 2 || mean_error.norm() < 1e-12 {
-                break;
-            }
-            mean = mean.boxplus(&mean_error);
+        for (i, (error, point)) in errors.iter_mut().zip(&points).enumerate().skip(1) {
+            let linear_point = (i - 1) % N >= ROTATION_COLUMNS;
+            *error = if linear_point {
+                // Same orientation and angular velocity as the centre: a linear difference.
+                let mut e = Tangent::zeros();
+                e.fixed_rows_mut::<3>(P)
+                    .copy_from(&(point.position_mm - centre.position_mm));
+                e.fixed_rows_mut::<3>(V)
+                    .copy_from(&(point.velocity_mm_s - centre.velocity_mm_s));
+                e
+            } else {
+                point.boxminus(&centre)
+            };
+            mean_error += *error * wm(i);
         }
         let mut covariance = process_noise(noise, dt);
+        let mut spread = Matrix12::zeros();
         for (i, error) in errors.iter().enumerate() {
-            let centred = error - mean_error;
-            covariance += centred * centred.transpose() * wc(i);
+            add_outer_lower(&mut spread, wc(i), &(error - mean_error));
         }
-        self.state = mean.boxplus(&mean_error);
+        covariance += mirror_lower(spread);
+        self.state = centre.boxplus(&mean_error);
         self.covariance = covariance;
         self.t_ns = t_ns;
-        self.condition();
+        self.symmetrize();
     }
 
     /// Updates with the visible markers (bit `i` of `visible`: `measured_mm[i]` is marker
@@ -196,25 +338,45 @@ impl Ukf {
     ) -> MarkerUpdate {
         let count = geometry_mm.len().min(MAX_MARKERS);
         let r = sigma_mm * sigma_mm;
-        let offsets = self.sigma_offsets();
-        let mut predicted = [[Vector3::zeros(); MAX_MARKERS]; SIGMA];
-        for (point_markers, offset) in predicted.iter_mut().zip(&offsets) {
-            let point = self.state.boxplus(offset);
-            for (slot, m) in point_markers.iter_mut().zip(geometry_mm).take(count) {
-                *slot = point.position_mm + point.orientation * m;
+        // Position and rotation first: the velocity and angular-velocity columns then do not
+        // move the markers, so those sigma points predict the centre's markers exactly.
+        let columns = self.square_root(&UPDATE_ORDER);
+        let mut predicted = [[Vector3::zeros(); MAX_MARKERS]; MARKER_POINTS];
+        let markers_at = |position: Vector3<f64>,
+                          orientation: nalgebra::UnitQuaternion<f64>,
+                          out: &mut [Vector3<f64>; MAX_MARKERS]| {
+            for (slot, m) in out.iter_mut().zip(geometry_mm).take(count) {
+                *slot = position + orientation * m;
+            }
+        };
+        markers_at(
+            self.state.position_mm,
+            self.state.orientation,
+            &mut predicted[0],
+        );
+        for (k, column) in columns.iter().take(MARKER_COLUMNS).enumerate() {
+            for (sign, slot) in [(1.0, 1 + k), (-1.0, 1 + MARKER_COLUMNS + k)] {
+                let position = self.state.position_mm + column.fixed_rows::<3>(P) * sign;
+                let rotation = nalgebra::UnitQuaternion::from_scaled_axis(
+                    column.fixed_rows::<3>(THETA) * sign,
+                );
+                markers_at(
+                    position,
+                    self.state.orientation * rotation,
+                    &mut predicted[slot],
+                );
             }
         }
+        let sigma = MarkerSigma {
+            columns: &columns,
+            predicted: &predicted,
+        };
         // Gate each visible marker on its own predicted distribution.
         let mut result = MarkerUpdate::default();
         let mut accepted = [0usize; MAX_MARKERS];
         let mut n = 0;
         for marker in (0..count).filter(|&m| visible & (1 << m) != 0) {
-            let mean: Vector3<f64> = (0..SIGMA).map(|i| predicted[i][marker] * wm(i)).sum();
-            let mut s = Matrix3::identity() * r;
-            for (i, p) in predicted.iter().enumerate() {
-                let d = p[marker] - mean;
-                s += d * d.transpose() * wc(i);
-            }
+            let (mean, s) = sigma.moments(marker, r);
             let innovation = measured_mm[marker] - mean;
             let distance = match Cholesky::new(s) {
                 Some(c) => innovation.dot(&c.solve(&innovation)),
@@ -230,14 +392,14 @@ impl Ukf {
         let selected = &accepted[..n];
         result.nis = match n {
             0 => 0.0,
-            1 => self.marker_batch::<3>(&offsets, &predicted, selected, measured_mm, r),
-            2 => self.marker_batch::<6>(&offsets, &predicted, selected, measured_mm, r),
-            3 => self.marker_batch::<9>(&offsets, &predicted, selected, measured_mm, r),
-            4 => self.marker_batch::<12>(&offsets, &predicted, selected, measured_mm, r),
-            5 => self.marker_batch::<15>(&offsets, &predicted, selected, measured_mm, r),
-            6 => self.marker_batch::<18>(&offsets, &predicted, selected, measured_mm, r),
-            7 => self.marker_batch::<21>(&offsets, &predicted, selected, measured_mm, r),
-            _ => self.marker_batch::<24>(&offsets, &predicted, selected, measured_mm, r),
+            1 => self.marker_batch::<3>(&sigma, selected, measured_mm, r),
+            2 => self.marker_batch::<6>(&sigma, selected, measured_mm, r),
+            3 => self.marker_batch::<9>(&sigma, selected, measured_mm, r),
+            4 => self.marker_batch::<12>(&sigma, selected, measured_mm, r),
+            5 => self.marker_batch::<15>(&sigma, selected, measured_mm, r),
+            6 => self.marker_batch::<18>(&sigma, selected, measured_mm, r),
+            7 => self.marker_batch::<21>(&sigma, selected, measured_mm, r),
+            _ => self.marker_batch::<24>(&sigma, selected, measured_mm, r),
         };
         for &marker in selected {
             result.used |= 1 << marker;
@@ -248,31 +410,28 @@ impl Ukf {
     /// The joint update with `M / 3` accepted markers; returns the NIS.
     fn marker_batch<const M: usize>(
         &mut self,
-        offsets: &[Tangent; SIGMA],
-        predicted: &[[Vector3<f64>; MAX_MARKERS]; SIGMA],
+        sigma: &MarkerSigma<'_>,
         selected: &[usize],
         measured_mm: &[Vector3<f64>; MAX_MARKERS],
         r: f64,
     ) -> f64 {
-        let mut z = [SVector::<f64, M>::zeros(); SIGMA];
-        for (zi, p) in z.iter_mut().zip(predicted) {
+        let stack = |markers: &[Vector3<f64>; MAX_MARKERS]| {
+            let mut z = SVector::<f64, M>::zeros();
             for (slot, &marker) in selected.iter().enumerate() {
-                zi.fixed_rows_mut::<3>(3 * slot).copy_from(&p[marker]);
+                z.fixed_rows_mut::<3>(3 * slot).copy_from(&markers[marker]);
             }
-        }
-        let mut measured = SVector::<f64, M>::zeros();
-        for (slot, &marker) in selected.iter().enumerate() {
-            measured
-                .fixed_rows_mut::<3>(3 * slot)
-                .copy_from(&measured_mm[marker]);
-        }
-        let mean: SVector<f64, M> = z.iter().enumerate().map(|(i, zi)| zi * wm(i)).sum();
-        let mut s = SMatrix::<f64, M, M>::identity() * r;
+            z
+        };
+        let z: [SVector<f64, M>; MARKER_POINTS] =
+            core::array::from_fn(|i| stack(&sigma.predicted[i]));
+        let measured = stack(measured_mm);
+        let (mean, s) = sigma.stacked_moments(&z, r);
         let mut cross = SMatrix::<f64, N, M>::zeros();
-        for (i, (zi, offset)) in z.iter().zip(offsets).enumerate() {
-            let d = zi - mean;
-            s += d * d.transpose() * wc(i);
-            cross += offset * d.transpose() * wc(i);
+        // The +/- pairs of a column: W (z+ - z-) for its cross-covariance (the pairs of the
+        // velocity columns predict the same markers and cancel).
+        for (k, column) in sigma.columns.iter().take(MARKER_COLUMNS).enumerate() {
+            let difference = z[1 + k] - z[1 + MARKER_COLUMNS + k];
+            cross.ger(WI, column, &difference, 1.0);
         }
         let Some(factor) = Cholesky::new(s) else {
             return 0.0;
@@ -281,7 +440,8 @@ impl Ukf {
         let gain = factor.solve(&cross.transpose()).transpose();
         let correction = gain * innovation;
         self.apply_correction(&correction);
-        self.covariance -= gain * s * gain.transpose();
+        // K S K^T = C K^T, since K = C S^-1.
+        self.covariance -= cross * gain.transpose();
         self.reset_attitude(&correction);
         innovation.dot(&factor.solve(&innovation))
     }
@@ -339,19 +499,31 @@ impl Ukf {
         self.state = self.state.boxplus(correction);
     }
 
-    /// Moves the covariance to the tangent space of the corrected mean.
+    /// Moves the covariance to the tangent space of the corrected mean: `P <- J P J^T` with
+    /// `J` the identity but for its rotation block `I - [dtheta]x / 2`.
     fn reset_attitude(&mut self, correction: &Tangent) {
         let dtheta: Vector3<f64> = correction.fixed_rows::<3>(THETA).into_owned();
-        let mut j = Matrix12::identity();
-        j.fixed_view_mut::<3, 3>(THETA, THETA)
-            .copy_from(&(Matrix3::identity() - skew(&dtheta) * 0.5));
-        self.covariance = j * self.covariance * j.transpose();
-        self.condition();
+        let j = Matrix3::identity() - skew(&dtheta) * 0.5;
+        let rows = j * self.covariance.fixed_view::<3, N>(THETA, 0);
+        self.covariance
+            .fixed_view_mut::<3, N>(THETA, 0)
+            .copy_from(&rows);
+        let columns = self.covariance.fixed_view::<N, 3>(0, THETA) * j.transpose();
+        self.covariance
+            .fixed_view_mut::<N, 3>(0, THETA)
+            .copy_from(&columns);
+        self.symmetrize();
+    }
+
+    /// Makes the covariance exactly symmetric. (Positive definiteness is checked by the
+    /// Cholesky factorization every step starts with, which repairs it when needed.)
+    fn symmetrize(&mut self) {
+        self.covariance = (self.covariance + self.covariance.transpose()) * 0.5;
     }
 
     /// Symmetrizes the covariance and repairs it if it is not positive definite.
     fn condition(&mut self) {
-        self.covariance = (self.covariance + self.covariance.transpose()) * 0.5;
+        self.symmetrize();
         if Cholesky::new(self.covariance).is_none() {
             self.repair();
         }
@@ -370,11 +542,33 @@ impl Ukf {
         self.covariance = (self.covariance + self.covariance.transpose()) * 0.5;
     }
 
-    /// The filter predicted to `t_ns` without changing this one (the output predictor).
+    /// The filter predicted to `t_ns` without changing this one: the output predictor that
+    /// carries the newest fused estimate to a tick. The mean follows the motion model; the
+    /// covariance its first-order propagation `F P F^T + Q`, with, for the rotation error in
+    /// the tool frame, `dtheta' = Exp(w dt)^T dtheta + J_r(w dt) dt dw` (exact to first
+    /// order, and the horizon is at most a few frame periods). Cheap: it runs for every
+    /// tool at every tick.
     pub fn predicted(&self, t_ns: u64, noise: &ProcessNoise) -> Self {
-        let mut copy = *self;
-        copy.predict(t_ns, noise);
-        copy
+        if t_ns <= self.t_ns {
+            return *self;
+        }
+        let dt = (t_ns - self.t_ns) as f64 * 1e-9;
+        let mut f = Matrix12::identity();
+        let step = self.state.angular_velocity_rad_s * dt;
+        let rotation_t = nalgebra::Rotation3::new(step).into_inner().transpose();
+        for k in 0..3 {
+            f[(P + k, V + k)] = dt;
+        }
+        f.fixed_view_mut::<3, 3>(THETA, THETA)
+            .copy_from(&rotation_t);
+        f.fixed_view_mut::<3, 3>(THETA, W)
+            .copy_from(&(right_jacobian(&step) * dt));
+        Self {
+            state: self.state.predict(dt),
+            covariance: f * self.covariance * f.transpose() + process_noise(noise, dt),
+            t_ns,
+            repairs: self.repairs,
+        }
     }
 }
 

@@ -15,7 +15,7 @@
 #define POSEBUS_SCHEMA_VERSION 1
 
 // Maximum number of tools in one optical frame, and of fused tools in a deployment.
-#define POSEBUS_MAX_TOOLS 8
+#define POSEBUS_MAX_TOOLS 16
 
 // Maximum number of markers of one tool (NDI passive tool definitions use 3 to 6).
 #define POSEBUS_MAX_MARKERS_PER_TOOL 8
@@ -24,7 +24,7 @@
 #define POSEBUS_MAX_STRAY_MARKERS 32
 
 // Maximum number of sensors (coils) in one EM frame.
-#define POSEBUS_MAX_EM_SENSORS 8
+#define POSEBUS_MAX_EM_SENSORS 16
 
 // Maximum number of input channels the fusion engine reports statistics for.
 #define POSEBUS_MAX_INPUTS 4

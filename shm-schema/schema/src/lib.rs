@@ -56,13 +56,13 @@ pub use validate::InvalidSample;
 pub const SCHEMA_VERSION: u32 = 1;
 
 /// Maximum number of tools in one optical frame, and of fused tools in a deployment.
-pub const MAX_TOOLS: usize = 8;
+pub const MAX_TOOLS: usize = 16;
 /// Maximum number of markers of one tool (NDI passive tool definitions use 3 to 6).
 pub const MAX_MARKERS_PER_TOOL: usize = 8;
 /// Maximum number of stray markers (markers not assigned to a tool) in one optical frame.
 pub const MAX_STRAY_MARKERS: usize = 32;
 /// Maximum number of sensors (coils) in one EM frame.
-pub const MAX_EM_SENSORS: usize = 8;
+pub const MAX_EM_SENSORS: usize = 16;
 /// Maximum number of input channels the fusion engine reports statistics for.
 pub const MAX_INPUTS: usize = 4;
 /// Length of a [`Name`] in bytes (UTF-8, NUL-padded, at most this many bytes).

@@ -384,8 +384,10 @@ fn c_compiler_sees_the_same_layout_as_rust() {
     let source = dir.join("layout.c");
     let binary = dir.join("layout");
     std::fs::write(&source, program).unwrap();
-    let include_dir = header_path().parent().unwrap().to_path_buf();
-    compile(&source, &binary, &include_dir);
+    // Compile against the freshly generated header (the other test compares it with the
+    // checked-in one), so the two tests never race on the file.
+    std::fs::write(dir.join("posebus_schema.h"), generate_header()).unwrap();
+    compile(&source, &binary, &dir);
     let output = Command::new(&binary).output().expect("layout program runs");
     assert!(output.status.success());
     let printed = String::from_utf8(output.stdout).unwrap();

@@ -1,0 +1,114 @@
+//! A full fusion tick (drain, order, fuse, predict to the tick, publish every tool), timed
+//! with 1, 4 and 16 tools through real shared memory: with a new optical frame for every
+//! tool (the tick that fuses) and without (the ticks between frames: output prediction
+//! and publication only).
+//!
+//! `cargo bench -p posebus-fusion --bench tick`
+
+use std::time::{Duration, Instant};
+
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use nalgebra::{Isometry3, Point3, Vector3};
+use posebus_config::Deployment;
+use posebus_fusion::Fusion;
+use posebus_fusion::events::EventSink;
+use posebus_rt::{DeadlineLoop, clock};
+use posebus_shm_schema::{Name, OpticalFrame, OpticalTool, Stamp, tool_flags};
+use posebus_transport::{Publisher, create_node_with_prefix, remove_namespace_files};
+
+const GEOMETRY: [[f64; 3]; 4] = [
+    [0.0, 0.0, 0.0],
+    [0.0, 50.0, 0.0],
+    [25.0, 100.0, 0.0],
+    [-25.0, 135.0, 10.0],
+];
+
+fn deployment(tools: usize) -> Deployment {
+    let mut text = String::from(
+        "[engine]\nestimator = \"ukf\"\n[[devices]]\nname = \"optical\"\nkind = \"optical\"\ndriver = \"sim\"\n\
+         [[devices]]\nname = \"em\"\nkind = \"em\"\ndriver = \"sim\"\n",
+    );
+    for i in 0..tools {
+        text += &format!(
+            "[[tools]]\nname = \"tool{i}\"\noptical_device = \"optical\"\nmarkers_mm = {GEOMETRY:?}\nem_device = \"em\"\nem_sensor = \"coil{i}\"\n\
+             [tools.em_calibration]\ntool_from_coil = {{ position_mm = [0, 20, -10], orientation_wxyz = [1, 0, 0, 0] }}\n\
+             optical_from_em = {{ position_mm = [0, 0, -1200], orientation_wxyz = [1, 0, 0, 0] }}\n"
+        );
+    }
+    text += "[scene]\n";
+    Deployment::from_toml(&text, "bench").expect("bench deployment")
+}
+
+fn frame(tools: usize, now: u64, step: u64) -> OpticalFrame {
+    let mut frame = OpticalFrame::EMPTY;
+    frame.stamp = Stamp {
+        seq: 0,
+        t_meas_ns: now - 1_000_000,
+        t_arrival_ns: now,
+        t_publish_ns: 0,
+        device_frame: step,
+    };
+    frame.device = Name::new("optical").unwrap();
+    for i in 0..tools {
+        let pose = Isometry3::new(
+            Vector3::new(i as f64 * 40.0, step as f64 * 0.01, -1500.0),
+            Vector3::new(0.0, 0.0, 0.001 * step as f64),
+        );
+        let mut tool = OpticalTool::EMPTY;
+        tool.name = Name::new(&format!("tool{i}")).unwrap();
+        tool.marker_count = 4;
+        tool.marker_visible = 0b1111;
+        tool.flags = tool_flags::MISSING;
+        for (slot, m) in tool.markers_mm.iter_mut().zip(GEOMETRY) {
+            *slot = (pose * Point3::from(m)).coords.into();
+        }
+        frame.tools[i] = tool;
+    }
+    frame.tool_count = tools as u32;
+    frame
+}
+
+fn tick(c: &mut Criterion) {
+    let mut group = c.benchmark_group("fusion tick");
+    for tools in [1usize, 4, 16] {
+        let prefix = format!("posebus_bench_tick_{tools}_{}_", std::process::id());
+        {
+            let node = create_node_with_prefix("bench", &prefix).unwrap();
+            let mut optical =
+                Publisher::<OpticalFrame>::open(&node, "posebus/optical/frames").unwrap();
+            let mut fusion =
+                Fusion::build(&node, &deployment(tools), EventSink::discarding()).unwrap();
+            let mut ticks = DeadlineLoop::new(1_000_000, clock::now_ns());
+            let mut step = 0;
+            for fuse in [true, false] {
+                let name = if fuse {
+                    "new frame for every tool"
+                } else {
+                    "no new measurement"
+                };
+                group.bench_with_input(BenchmarkId::new(name, tools), &tools, |b, &tools| {
+                    b.iter_custom(|iterations| {
+                        let mut total = Duration::ZERO;
+                        for _ in 0..iterations {
+                            step += 1;
+                            let now = clock::now_ns();
+                            if fuse || step < 3 {
+                                optical.publish(&mut frame(tools, now, step)).unwrap();
+                            }
+                            let t = ticks.tick_at(clock::now_ns());
+                            let start = Instant::now();
+                            fusion.tick(&t);
+                            total += start.elapsed();
+                        }
+                        total
+                    })
+                });
+            }
+        }
+        remove_namespace_files(&prefix);
+    }
+    group.finish();
+}
+
+criterion_group!(benches, tick);
+criterion_main!(benches);

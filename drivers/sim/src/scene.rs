@@ -271,24 +271,29 @@ impl Scene {
         }
     }
 
-    /// Applies the static distortion field to a true EM pose; also returns how much the
-    /// device's own error indicator rises there (a fraction of the offset).
+    /// Applies the scene's static distortion field (if any) to a true EM pose.
     fn distort(&self, exact: &Isometry3<f64>) -> (Isometry3<f64>, f64) {
-        let Some(d) = self.distortion else {
-            return (*exact, 0.0);
-        };
-        let p = exact.translation.vector;
-        let offset = Vector3::from(d.offset_mm);
-        let weight = (-(p - Vector3::from(d.center_mm)).norm_squared()
-            / (2.0 * d.radius_mm * d.radius_mm))
-            .exp();
-        let rotation = UnitQuaternion::from_scaled_axis(Vector3::z() * (d.rotation_rad * weight));
-        let distorted = Isometry3::from_parts(
-            Translation3::from(p + offset * weight),
-            rotation * exact.rotation,
-        );
-        (distorted, 0.3 * weight * offset.norm())
+        match &self.distortion {
+            Some(d) => distort(d, exact),
+            None => (*exact, 0.0),
+        }
     }
+}
+
+/// Applies a static distortion field to a true EM pose (EM frame); also returns how much the
+/// device's own error indicator rises there (a fraction of the offset).
+pub fn distort(d: &Distortion, exact: &Isometry3<f64>) -> (Isometry3<f64>, f64) {
+    let p = exact.translation.vector;
+    let offset = Vector3::from(d.offset_mm);
+    let weight = (-(p - Vector3::from(d.center_mm)).norm_squared()
+        / (2.0 * d.radius_mm * d.radius_mm))
+        .exp();
+    let rotation = UnitQuaternion::from_scaled_axis(Vector3::z() * (d.rotation_rad * weight));
+    let distorted = Isometry3::from_parts(
+        Translation3::from(p + offset * weight),
+        rotation * exact.rotation,
+    );
+    (distorted, 0.3 * weight * offset.norm())
 }
 
 #[cfg(test)]

@@ -202,7 +202,7 @@ pub struct EmCalibration {
 }
 
 /// A rigid transform given in the file as a position and a unit quaternion.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct PoseConfig {
     /// Translation, mm.
     pub position_mm: [f64; 3],

@@ -74,6 +74,23 @@ pub struct Estimate {
     pub em_discrepancy: (f64, f64),
 }
 
+/// What an estimator counted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct EstimatorCounters {
+    /// Measurements fused (optical frames and EM poses).
+    pub fused: u64,
+    /// Visible markers rejected by their gate.
+    pub markers_rejected: u64,
+    /// EM poses rejected by their gate.
+    pub em_rejected: u64,
+    /// Measurements older than the history, rejected.
+    pub too_old: u64,
+    /// Measurements fused late, by rewinding and replaying.
+    pub replays: u64,
+    /// Re-initializations after divergence.
+    pub resets: u64,
+}
+
 /// A per-tool pose estimator. Measurements arrive in measurement-time order; `estimate`
 /// is asked for times at or after every measurement fed so far.
 pub trait PoseEstimator: Send {
@@ -85,6 +102,11 @@ pub trait PoseEstimator: Send {
 
     /// The estimate for `t_ns`, or `None` while the tool has never been observed.
     fn estimate(&mut self, t_ns: u64) -> Option<Estimate>;
+
+    /// What it counted so far (estimators that count nothing report zeros).
+    fn counters(&self) -> EstimatorCounters {
+        EstimatorCounters::default()
+    }
 
     /// Forgets everything (e.g. after the tool's source restarted).
     fn reset(&mut self);

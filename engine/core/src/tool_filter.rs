@@ -24,7 +24,9 @@
 
 use nalgebra::{Isometry3, Matrix3, Matrix6, Point3, Vector3, Vector6};
 
-use crate::estimator::{EmObservation, Estimate, OpticalObservation, PoseEstimator, Source};
+use crate::estimator::{
+    EmObservation, Estimate, EstimatorCounters, OpticalObservation, PoseEstimator, Source,
+};
 use crate::geometry::{fit_covariance, fit_rigid, skew};
 use crate::state::{P, THETA, ToolState, V, W};
 use crate::ukf::{GATE_MARKER_P999, GATE_POSE_P999, ProcessNoise, Ukf};
@@ -92,7 +94,8 @@ impl FilterSettings {
             marker_sigma_mm,
             process: ProcessNoise {
                 accel_mm_s2: 300.0,
-                angular_accel_rad_s2: 3.0,
+                // 30 degrees/s^2 per sqrt(Hz).
+                angular_accel_rad_s2: 0.52,
             },
             marker_gate: GATE_MARKER_P999,
             pose_gate: GATE_POSE_P999,
@@ -171,27 +174,11 @@ struct Entry {
     after: Core,
 }
 
-/// Counters of a tool filter.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct FilterCounters {
-    /// Measurements fused (optical frames and EM poses).
-    pub fused: u64,
-    /// Visible markers rejected by their gate.
-    pub markers_rejected: u64,
-    /// EM poses rejected by their gate.
-    pub em_rejected: u64,
-    /// Measurements older than the history, rejected.
-    pub too_old: u64,
-    /// Measurements fused late, by rewinding and replaying.
-    pub replays: u64,
-    /// Re-initializations after divergence.
-    pub resets: u64,
-}
-
 /// Number of fused measurements kept for rewind and replay.
 pub const HISTORY: usize = 64;
 
 /// The per-tool estimator (see the module documentation).
+#[derive(Clone)]
 pub struct ToolFilter {
     geometry: [Vector3<f64>; MAX_MARKERS],
     marker_count: usize,
@@ -203,7 +190,7 @@ pub struct ToolFilter {
     ring: Box<[Entry]>,
     head: usize,
     len: usize,
-    counters: FilterCounters,
+    counters: EstimatorCounters,
     /// Set by a reset; reported once through the estimate.
     reset_pending: bool,
 }
@@ -240,14 +227,9 @@ impl ToolFilter {
             ring: vec![empty; HISTORY].into_boxed_slice(),
             head: 0,
             len: 0,
-            counters: FilterCounters::default(),
+            counters: EstimatorCounters::default(),
             reset_pending: false,
         }
-    }
-
-    /// The counters so far.
-    pub fn counters(&self) -> &FilterCounters {
-        &self.counters
     }
 
     /// The filter itself (mean and covariance at the newest fused measurement).
@@ -655,6 +637,10 @@ impl PoseEstimator for ToolFilter {
         })
     }
 
+    fn counters(&self) -> EstimatorCounters {
+        self.counters
+    }
+
     fn reset(&mut self) {
         self.core = Core::EMPTY;
         self.base = Core::EMPTY;
@@ -935,7 +921,8 @@ mod tests {
         assert_eq!(filter.counters().markers_rejected, 10);
         let e = filter.estimate(40 * 16 * MS).unwrap();
         assert!(e.outlier_rejected && e.markers_used == 3);
-        assert!((e.tracker_from_tool.translation.vector - still.translation.vector).norm() < 0.5);
+        // Accepted, the 12 mm reflection would pull the estimate by about 3 mm (12 / 4).
+        assert!((e.tracker_from_tool.translation.vector - still.translation.vector).norm() < 1.5);
     }
 
     #[test]

@@ -28,7 +28,7 @@ use posebus_engine::ukf::ProcessNoise;
 use posebus_rt::{RealtimeStatus, Tick, clock};
 use posebus_shm_schema::{
     EmFrame, EngineStats, FusedPose, InputStats, MAX_INPUTS, MAX_MARKERS_PER_TOOL, Name,
-    OpticalFrame, Pose, STATE_DIM, em_flags, rt_flags, services, status, tool_flags,
+    OpticalFrame, Pose, STATE_DIM, ToolStats, em_flags, rt_flags, services, status, tool_flags,
 };
 use posebus_transport::{Node, Publisher, Subscriber};
 
@@ -410,6 +410,18 @@ impl Fusion {
                     service: input.service,
                 };
             }
+            for (slot, track) in s.tools.iter_mut().zip(&self.tracks) {
+                let c = track.estimator.counters();
+                *slot = ToolStats {
+                    fused: c.fused,
+                    markers_rejected: c.markers_rejected,
+                    em_rejected: c.em_rejected,
+                    too_old: c.too_old,
+                    replays: c.replays,
+                    resets: c.resets,
+                    tool: track.name,
+                };
+            }
             // A lost statistics sample is superseded by the next one.
             self.samples_published += 1;
             let _ = self.stats_publisher.publish(s);
@@ -432,6 +444,10 @@ impl Fusion {
             "inputs": self.inputs.iter().map(|i| {
                 let c = i.counters();
                 serde_json::json!({"service": i.service.as_str(), "received": c.received, "rejected": c.rejected, "lost": c.lost, "restarts": c.restarts, "out_of_order": i.out_of_order})
+            }).collect::<Vec<_>>(),
+            "tools": self.tracks.iter().map(|t| {
+                let c = t.estimator.counters();
+                serde_json::json!({"tool": t.name.as_str(), "fused": c.fused, "markers_rejected": c.markers_rejected, "em_rejected": c.em_rejected, "too_old": c.too_old, "replays": c.replays, "resets": c.resets})
             }).collect::<Vec<_>>(),
         })
         .to_string()

@@ -319,6 +319,24 @@ typedef struct PosebusInputStats {
   struct PosebusName service;
 } PosebusInputStats;
 
+// Counters of one tool's estimator.
+typedef struct PosebusToolStats {
+  // Measurements fused (optical frames and EM poses).
+  uint64_t fused;
+  // Visible markers rejected by their gate (outliers).
+  uint64_t markers_rejected;
+  // EM poses rejected by their gate.
+  uint64_t em_rejected;
+  // Measurements older than the estimator's history, rejected.
+  uint64_t too_old;
+  // Measurements that arrived late and were fused by rewinding and replaying.
+  uint64_t replays;
+  // Re-initializations after the filter diverged.
+  uint64_t resets;
+  // The tool's name.
+  struct PosebusName tool;
+} PosebusToolStats;
+
 // Statistics of the fusion loop, published a few times per second.
 //
 // Deadline bookkeeping: every period either runs one tick or is counted in
@@ -356,6 +374,8 @@ typedef struct PosebusEngineStats {
   struct PosebusLatencyHistogram compute;
   // Per-input counters; the first `input_count` are in use.
   struct PosebusInputStats inputs[POSEBUS_MAX_INPUTS];
+  // Per-tool estimator counters; the first `tool_count` are in use.
+  struct PosebusToolStats tools[POSEBUS_MAX_TOOLS];
   // Number of input slots in use.
   uint32_t input_count;
   // Number of tools fused.
@@ -470,6 +490,7 @@ typedef struct PosebusTruthFrame {
 #define POSEBUS_TYPE_NAME_FUSED_POSE "posebus.FusedPose.v1"
 #define POSEBUS_TYPE_NAME_LATENCY_HISTOGRAM "posebus.LatencyHistogram.v1"
 #define POSEBUS_TYPE_NAME_INPUT_STATS "posebus.InputStats.v1"
+#define POSEBUS_TYPE_NAME_TOOL_STATS "posebus.ToolStats.v1"
 #define POSEBUS_TYPE_NAME_ENGINE_STATS "posebus.EngineStats.v1"
 #define POSEBUS_TYPE_NAME_HEALTH "posebus.Health.v1"
 #define POSEBUS_TYPE_NAME_TRUTH_TOOL "posebus.TruthTool.v1"

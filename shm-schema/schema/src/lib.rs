@@ -47,7 +47,7 @@ pub use fused::{COVARIANCE_LEN, FusedPose, STATE_DIM, status};
 pub use health::{Health, HealthState};
 pub use histogram::LatencyHistogram;
 pub use optical::{OpticalFrame, OpticalTool, tool_flags};
-pub use stats::{EngineStats, InputStats, rt_flags};
+pub use stats::{EngineStats, InputStats, ToolStats, rt_flags};
 pub use truth::{TruthFrame, TruthTool};
 pub use validate::InvalidSample;
 

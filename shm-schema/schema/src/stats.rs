@@ -4,7 +4,7 @@
 use iceoryx2::prelude::*;
 
 use crate::validate::{InvalidSample, check_count};
-use crate::{LatencyHistogram, MAX_INPUTS, Name};
+use crate::{LatencyHistogram, MAX_INPUTS, MAX_TOOLS, Name};
 
 /// Bits of [`EngineStats::rt_flags`]: the real-time setup the engine obtained.
 pub mod rt_flags {
@@ -60,6 +60,40 @@ impl InputStats {
     };
 }
 
+/// Counters of one tool's estimator.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("posebus.ToolStats.v1")]
+pub struct ToolStats {
+    /// Measurements fused (optical frames and EM poses).
+    pub fused: u64,
+    /// Visible markers rejected by their gate (outliers).
+    pub markers_rejected: u64,
+    /// EM poses rejected by their gate.
+    pub em_rejected: u64,
+    /// Measurements older than the estimator's history, rejected.
+    pub too_old: u64,
+    /// Measurements that arrived late and were fused by rewinding and replaying.
+    pub replays: u64,
+    /// Re-initializations after the filter diverged.
+    pub resets: u64,
+    /// The tool's name.
+    pub tool: Name,
+}
+
+impl ToolStats {
+    /// Nothing counted yet.
+    pub const EMPTY: Self = Self {
+        fused: 0,
+        markers_rejected: 0,
+        em_rejected: 0,
+        too_old: 0,
+        replays: 0,
+        resets: 0,
+        tool: Name::EMPTY,
+    };
+}
+
 /// Statistics of the fusion loop, published a few times per second.
 ///
 /// Deadline bookkeeping: every period either runs one tick or is counted in
@@ -100,6 +134,8 @@ pub struct EngineStats {
     pub compute: LatencyHistogram,
     /// Per-input counters; the first `input_count` are in use.
     pub inputs: [InputStats; MAX_INPUTS],
+    /// Per-tool estimator counters; the first `tool_count` are in use.
+    pub tools: [ToolStats; MAX_TOOLS],
     /// Number of input slots in use.
     pub input_count: u32,
     /// Number of tools fused.
@@ -132,6 +168,7 @@ impl EngineStats {
         lateness: LatencyHistogram::EMPTY,
         compute: LatencyHistogram::EMPTY,
         inputs: [InputStats::EMPTY; MAX_INPUTS],
+        tools: [ToolStats::EMPTY; MAX_TOOLS],
         input_count: 0,
         tool_count: 0,
         rt_flags: 0,
@@ -145,11 +182,17 @@ impl EngineStats {
         &self.inputs[..(self.input_count as usize).min(MAX_INPUTS)]
     }
 
-    /// Checks the input count.
+    /// The tool slots in use.
+    pub fn tools(&self) -> &[ToolStats] {
+        &self.tools[..(self.tool_count as usize).min(MAX_TOOLS)]
+    }
+
+    /// Checks the counts.
     ///
     /// # Errors
     /// [`InvalidSample::CountTooLarge`].
     pub fn validate(&self) -> Result<(), InvalidSample> {
-        check_count(self.input_count, MAX_INPUTS, "input_count")
+        check_count(self.input_count, MAX_INPUTS, "input_count")?;
+        check_count(self.tool_count, MAX_TOOLS, "tool_count")
     }
 }

@@ -138,6 +138,19 @@ fn layouts() -> Vec<Layout> {
             ]
         ),
         layout!(
+            ToolStats,
+            "PosebusToolStats",
+            [
+                fused,
+                markers_rejected,
+                em_rejected,
+                too_old,
+                replays,
+                resets,
+                tool
+            ]
+        ),
+        layout!(
             EngineStats,
             "PosebusEngineStats",
             [
@@ -156,6 +169,7 @@ fn layouts() -> Vec<Layout> {
                 lateness,
                 compute,
                 inputs,
+                tools,
                 input_count,
                 tool_count,
                 rt_flags,

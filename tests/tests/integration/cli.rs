@@ -164,3 +164,90 @@ fn echo_prints_fused_poses_as_json_lines_and_list_shows_services_and_dead_nodes(
     );
     assert!(fusion.terminate().success());
 }
+
+#[test]
+fn evaluate_occlusion_writes_results_report_and_plots() {
+    let _watchdog = Watchdog::start("posebus evaluate", Duration::from_secs(120));
+    let ns = Namespace::new("eval");
+    let out = posebus_tests::bin_dir()
+        .join("test-files")
+        .join(format!("{}evaluation", ns.prefix));
+    let _ = std::fs::remove_dir_all(&out);
+    let mut evaluate = ns.spawn(
+        "posebus",
+        &[
+            "evaluate",
+            "occlusion",
+            "--quick",
+            "--seed",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    let status = evaluate
+        .wait_timeout(Duration::from_secs(100))
+        .expect("evaluate ends");
+    assert!(status.success(), "{}", evaluate.stderr());
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let classes = [
+        "arcs",
+        "circles",
+        "curve_lines",
+        "straight_lines",
+        "eight_shaped",
+        "random",
+        "rectangles",
+        "sinusoids",
+        "overall",
+    ];
+    for class in classes {
+        for (window, lags) in [("9", 9), ("19", 19)] {
+            for hidden in ["1", "2", "3"] {
+                for algorithm in ["SF", "NSF", "EM"] {
+                    let cell = &results["classes"][class][window][hidden][algorithm];
+                    for key in ["rmse_mm", "rmse_deg", "ci95_mm", "ci95_deg"] {
+                        let values = cell[key].as_array().unwrap_or_else(|| {
+                            panic!("{class}.{window}.{hidden}.{algorithm}.{key}")
+                        });
+                        assert_eq!(values.len(), lags);
+                        assert!(
+                            values
+                                .iter()
+                                .all(|v| v.as_f64().is_some_and(|v| v.is_finite() && v >= 0.0))
+                        );
+                    }
+                }
+            }
+        }
+    }
+    // Through a full 19-sample occlusion, EM aiding keeps the error bounded; optical alone drifts.
+    let overall = &results["classes"]["overall"]["19"]["3"];
+    let last = |alg: &str| {
+        overall[alg]["rmse_mm"]
+            .as_array()
+            .unwrap()
+            .last()
+            .unwrap()
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        last("SF") < 2.0 && last("NSF") > 5.0 * last("SF"),
+        "SF {} NSF {}",
+        last("SF"),
+        last("NSF")
+    );
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        report.contains("| trajectory | 1 hidden SF | 1 hidden NSF | 2 hidden SF |"),
+        "{report}"
+    );
+    assert!(report.contains("| **overall** |"));
+    for class in classes {
+        let png = std::fs::read(out.join("plots").join(format!("{class}_w9.png"))).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+    }
+    std::fs::remove_dir_all(&out).ok();
+}

@@ -143,6 +143,10 @@ pub fn stats(s: &EngineStats) -> Value {
         "lateness_ns": quantiles(&s.lateness), "lateness_max_ns": s.lateness_max_ns,
         "compute_ns": quantiles(&s.compute), "compute_max_ns": s.compute_max_ns,
         "rt_flags": s.rt_flags, "cpu": s.cpu, "priority": s.priority, "inputs": inputs,
+        "tools": s.tools().iter().map(|t| json!({
+            "tool": name(&t.tool), "fused": t.fused, "markers_rejected": t.markers_rejected,
+            "em_rejected": t.em_rejected, "too_old": t.too_old, "replays": t.replays, "resets": t.resets,
+        })).collect::<Vec<_>>(),
     })
 }
 

@@ -7,6 +7,7 @@
 //! - `posebus check` resolves a deployment file and reports the first problem.
 
 mod echo;
+mod evaluate;
 mod json;
 mod list;
 mod status;
@@ -33,6 +34,9 @@ enum Command {
     List(list::Args),
     /// Print the samples of a service.
     Echo(echo::Args),
+    /// Reproduce the thesis' evaluation on simulated data.
+    #[command(subcommand)]
+    Evaluate(evaluate::Experiment),
     /// Check a deployment file without starting anything.
     Check {
         /// Deployment file (default: the embedded default deployment).
@@ -47,6 +51,7 @@ fn main() -> ExitCode {
         Command::Up(args) => up::run(&args),
         Command::List(args) => list::run(&args),
         Command::Echo(args) => echo::run(&args),
+        Command::Evaluate(experiment) => evaluate::run(&experiment),
         Command::Check { config } => check(config),
     }
 }

@@ -1,0 +1,82 @@
+//! `posebus evaluate occlusion|distortion --out DIR`: the thesis' experiments on simulated
+//! data (see the posebus-evaluate crate), with a progress bar.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use posebus_evaluate::dataset::{Setup, THESIS_CLASSES};
+use posebus_evaluate::experiment::Tuning;
+use tracing::error;
+
+/// Which experiment.
+#[derive(clap::Subcommand)]
+pub enum Experiment {
+    /// Experiment 1: occlusions of 1, 2 or 3 markers, SF vs NSF vs EM alone.
+    Occlusion(Args),
+    /// Experiment 2: the same under a strong static EM distortion field.
+    Distortion(Args),
+}
+
+/// Arguments of `posebus evaluate`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Output directory (results.json, report.md, plots/).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of every simulated recording.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// One short recording per class (a quick check, not the thesis protocol).
+    #[arg(long)]
+    quick: bool,
+    /// Filter process noise: linear acceleration density, mm/s^2/sqrt(Hz).
+    #[arg(long, default_value_t = Tuning::DEFAULT.accel_mm_s2)]
+    accel_mm_s2: f64,
+    /// Filter process noise: angular acceleration density, deg/s^2/sqrt(Hz).
+    #[arg(long, default_value_t = Tuning::DEFAULT.angular_accel_deg_s2)]
+    angular_accel_deg_s2: f64,
+}
+
+pub fn run(experiment: &Experiment) -> ExitCode {
+    let (name, args, mut setup) = match experiment {
+        Experiment::Occlusion(args) => ("occlusion", args, Setup::thesis()),
+        Experiment::Distortion(args) => ("distortion", args, posebus_evaluate::distortion_setup()),
+    };
+    if !(args.accel_mm_s2 > 0.0 && args.angular_accel_deg_s2 > 0.0) {
+        eprintln!("the process noise densities must be positive");
+        return ExitCode::from(2);
+    }
+    let mut classes = THESIS_CLASSES.to_vec();
+    if args.quick {
+        setup.duration_s = 10.0;
+        classes.iter_mut().for_each(|(_, n)| *n = 1);
+    }
+    let tuning = Tuning {
+        accel_mm_s2: args.accel_mm_s2,
+        angular_accel_deg_s2: args.angular_accel_deg_s2,
+    };
+    let total: usize = classes.iter().map(|(_, n)| n).sum();
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} recordings ({elapsed})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(format!("evaluate {name}"));
+    let evaluation =
+        posebus_evaluate::occlusion(name, &setup, &classes, args.seed, &tuning, |done, _| {
+            bar.set_position(done as u64)
+        });
+    bar.finish();
+    match posebus_evaluate::write(&evaluation, &args.out) {
+        Ok(()) => {
+            println!("{}", args.out.join("report.md").display());
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            error!("{e}");
+            ExitCode::from(1)
+        }
+    }
+}

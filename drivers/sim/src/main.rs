@@ -7,7 +7,6 @@ use clap::Parser;
 use posebus_config::Deployment;
 use posebus_rt::{Shutdown, clock};
 use posebus_sim::direct::{DirectSim, PROCESS};
-use tracing::error;
 
 /// The posebus scene simulator: publishes the frames of every device with `driver = "sim"`
 /// and the ground truth (`posebus/sim/truth`) until stopped.
@@ -25,20 +24,11 @@ struct Args {
 fn main() -> ExitCode {
     posebus_rt::logging::init(PROCESS);
     let args = Args::parse();
-    let deployment = match Deployment::load_or_default(args.config.as_deref()) {
+    let deployment = match Deployment::load_for_main(args.config.as_deref()) {
         Ok(deployment) => deployment,
-        Err(e) => {
-            error!("{e}");
-            return ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
-    match run(&deployment, args.duration) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            error!("{e:#}");
-            ExitCode::from(1)
-        }
-    }
+    posebus_rt::exit::from_run(run(&deployment, args.duration))
 }
 
 fn run(deployment: &Deployment, duration_s: Option<f64>) -> anyhow::Result<()> {

@@ -399,6 +399,18 @@ impl Deployment {
         }
     }
 
+    /// For a binary's `main`: [`load_or_default`](Self::load_or_default), or the error logged
+    /// and the exit code for bad configuration (2).
+    ///
+    /// # Errors
+    /// The exit code to return when the deployment cannot be used.
+    pub fn load_for_main(path: Option<&Path>) -> Result<Self, std::process::ExitCode> {
+        Self::load_or_default(path).map_err(|e| {
+            tracing::error!("{e}");
+            std::process::ExitCode::from(posebus_rt::exit::USAGE)
+        })
+    }
+
     /// Checks a deployment given as TOML text; `origin` names it in errors.
     ///
     /// # Errors

@@ -542,20 +542,13 @@ fn optical_measurement(
             &tool.tracker_from_tool.orientation_wxyz,
         )
     });
-    let t_meas_ns = frame.stamp.t_meas_ns;
-    Some(Measurement {
-        tool: index,
-        input,
-        t_meas_ns,
-        t_arrival_ns: frame.stamp.t_arrival_ns,
-        device_frame: frame.stamp.device_frame,
-        payload: Payload::Optical(OpticalObservation {
-            t_meas_ns,
-            markers_mm: markers,
-            visible: tool.marker_visible,
-            device_pose,
-        }),
-    })
+    let payload = Payload::Optical(OpticalObservation {
+        t_meas_ns: frame.stamp.t_meas_ns,
+        markers_mm: markers,
+        visible: tool.marker_visible,
+        device_pose,
+    });
+    Some(Measurement::of(index, input, &frame.stamp, payload))
 }
 
 fn em_measurement(
@@ -570,20 +563,13 @@ fn em_measurement(
     let index = tracks.iter().position(|t| {
         t.em.is_some_and(|(i, name)| i == input && name == sensor.name)
     })?;
-    let t_meas_ns = frame.stamp.t_meas_ns;
     let pose = &sensor.tracker_from_sensor;
-    Some(Measurement {
-        tool: index,
-        input,
-        t_meas_ns,
-        t_arrival_ns: frame.stamp.t_arrival_ns,
-        device_frame: frame.stamp.device_frame,
-        payload: Payload::Em(EmObservation {
-            t_meas_ns,
-            tracker_from_sensor: isometry_from_parts(&pose.position_mm, &pose.orientation_wxyz),
-            error_rms_mm: sensor.error_rms_mm,
-        }),
-    })
+    let payload = Payload::Em(EmObservation {
+        t_meas_ns: frame.stamp.t_meas_ns,
+        tracker_from_sensor: isometry_from_parts(&pose.position_mm, &pose.orientation_wxyz),
+        error_rms_mm: sensor.error_rms_mm,
+    });
+    Some(Measurement::of(index, input, &frame.stamp, payload))
 }
 
 fn source_bit(source: Source) -> u32 {

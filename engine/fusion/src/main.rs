@@ -11,7 +11,7 @@ use posebus_fusion::events::{self, EventLogger};
 use posebus_rt::{DeadlineLoop, Shutdown, clock, realtime};
 use posebus_shm_schema::HealthState;
 use posebus_transport::{HealthReporter, TransportError};
-use tracing::{error, info};
+use tracing::info;
 
 /// The posebus fusion engine: fuses the deployment's tracker frames into one pose per tool,
 /// published at a fixed rate on `posebus/fused/<tool>`, with loop statistics on
@@ -30,20 +30,11 @@ struct Args {
 fn main() -> ExitCode {
     posebus_rt::logging::init("fusion");
     let args = Args::parse();
-    let deployment = match Deployment::load_or_default(args.config.as_deref()) {
+    let deployment = match Deployment::load_for_main(args.config.as_deref()) {
         Ok(deployment) => deployment,
-        Err(e) => {
-            error!("{e}");
-            return ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
-    match run(&deployment, args.duration) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            error!("{e:#}");
-            ExitCode::from(1)
-        }
-    }
+    posebus_rt::exit::from_run(run(&deployment, args.duration))
 }
 
 fn run(deployment: &Deployment, duration_s: Option<f64>) -> anyhow::Result<()> {

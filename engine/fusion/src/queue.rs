@@ -32,6 +32,25 @@ pub struct Measurement {
     pub payload: Payload,
 }
 
+impl Measurement {
+    /// A measurement of tool `tool` from input `input`, stamped like its frame.
+    pub fn of(
+        tool: usize,
+        input: usize,
+        stamp: &posebus_shm_schema::Stamp,
+        payload: Payload,
+    ) -> Self {
+        Self {
+            tool,
+            input,
+            t_meas_ns: stamp.t_meas_ns,
+            t_arrival_ns: stamp.t_arrival_ns,
+            device_frame: stamp.device_frame,
+            payload,
+        }
+    }
+}
+
 /// The queue was full: the measurement was dropped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct QueueFull;

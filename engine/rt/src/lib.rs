@@ -8,6 +8,7 @@
 
 pub mod clock;
 mod deadline;
+pub mod exit;
 pub mod logging;
 pub mod realtime;
 mod shutdown;

@@ -93,16 +93,10 @@ fn main() -> ExitCode {
         Ok(s) => s,
         Err(e) => {
             error!("{e}");
-            return ExitCode::from(2);
+            return ExitCode::from(posebus_rt::exit::USAGE);
         }
     };
-    match run(&settings, args.duration) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            error!("{e:#}");
-            ExitCode::from(1)
-        }
-    }
+    posebus_rt::exit::from_run(run(&settings, args.duration))
 }
 
 /// What the loop counted.

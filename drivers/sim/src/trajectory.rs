@@ -34,6 +34,10 @@ pub struct Trajectory {
     rotation_amplitude_rad: f64,
     /// For `Random`: per axis, (amplitude fraction, angular frequency, phase) of 4 sinusoids.
     random_terms: [[(f64, f64, f64); 4]; 3],
+    /// For `Stations`: the seed of the station poses.
+    station_seed: u64,
+    /// For `Pivot`: the tip in the tool frame, mm.
+    tip_mm: Vector3<f64>,
 }
 
 impl Trajectory {
@@ -59,11 +63,13 @@ impl Trajectory {
             center_mm: Vector3::from(tool.center_mm),
             rotation_amplitude_rad: tool.rotation_amplitude_rad,
             random_terms,
+            station_seed: rng.random(),
+            tip_mm: Vector3::from(tool.tip_mm),
         }
     }
 
-    /// Position of the tool origin at `t_s`, tracker frame, mm.
-    pub fn position_at(&self, t_s: f64) -> Vector3<f64> {
+    /// Position of the tool origin at `t_s` for the periodic classes, tracker frame, mm.
+    fn position_at(&self, t_s: f64) -> Vector3<f64> {
         let (a, w) = (self.amplitude_mm, self.omega);
         let phase = w * t_s;
         let offset = match self.kind {
@@ -93,6 +99,10 @@ impl Trajectory {
                 let x = a * phase.sin();
                 Vector3::new(x, 0.3 * a * (3.0 * PI * x / a.max(1e-9)).sin(), 0.0)
             }
+            // Their poses come from `pose_at` directly.
+            TrajectoryKind::Stations | TrajectoryKind::Pivot => {
+                return self.pose_at(t_s).translation.vector;
+            }
         };
         // Every class also drifts a little in depth, as a hand does.
         let depth = Vector3::new(0.0, 0.0, 0.1 * a * (0.5 * phase + 1.0).sin());
@@ -104,9 +114,9 @@ impl Trajectory {
         self.center_mm + offset + depth
     }
 
-    /// Orientation of the tool at `t_s`: a bounded oscillation about the mean orientation
-    /// (tool z axis towards the optical tracker).
-    pub fn orientation_at(&self, t_s: f64) -> UnitQuaternion<f64> {
+    /// Orientation of the tool at `t_s` for the periodic classes: a bounded oscillation
+    /// about the mean orientation (tool z axis towards the optical tracker).
+    fn orientation_at(&self, t_s: f64) -> UnitQuaternion<f64> {
         let (r, w) = (self.rotation_amplitude_rad, self.omega);
         let rotvec = Vector3::new(
             r * (w * t_s).sin(),
@@ -118,19 +128,73 @@ impl Trajectory {
 
     /// Pose at `t_s`.
     pub fn pose_at(&self, t_s: f64) -> Isometry3<f64> {
+        match self.kind {
+            TrajectoryKind::Stations => self.station_pose(t_s),
+            TrajectoryKind::Pivot => {
+                // A cone swept about the tip, which stays at the centre.
+                let (r, w) = (self.rotation_amplitude_rad, self.omega);
+                let rotvec = Vector3::new(
+                    r * (w * t_s).cos(),
+                    r * (w * t_s).sin(),
+                    0.3 * r * (2.3 * w * t_s).sin(),
+                );
+                let orientation = UnitQuaternion::from_scaled_axis(rotvec);
+                Isometry3::from_parts(
+                    Translation3::from(self.center_mm - orientation * self.tip_mm),
+                    orientation,
+                )
+            }
+            _ => Isometry3::from_parts(
+                Translation3::from(self.position_at(t_s)),
+                self.orientation_at(t_s),
+            ),
+        }
+    }
+
+    /// Calibration stations: still at station `k` for the first 60 % of period `k`, then a
+    /// smooth move to station `k + 1`.
+    fn station_pose(&self, t_s: f64) -> Isometry3<f64> {
+        let period = 2.0 * PI / self.omega;
+        let k = (t_s / period).floor().max(0.0) as u64;
+        let phase = (t_s / period - k as f64).clamp(0.0, 1.0);
+        let (from, to) = (self.station(k), self.station(k + 1));
+        let u = ((phase - 0.6) / 0.4).clamp(0.0, 1.0);
+        let s = u * u * (3.0 - 2.0 * u);
+        let position = from.translation.vector.lerp(&to.translation.vector, s);
         Isometry3::from_parts(
-            Translation3::from(self.position_at(t_s)),
-            self.orientation_at(t_s),
+            Translation3::from(position),
+            from.rotation.slerp(&to.rotation, s),
         )
+    }
+
+    /// Station `k`: a seeded position within the amplitude around the centre and an
+    /// orientation up to the rotation amplitude from the mean, about a varied axis.
+    fn station(&self, k: u64) -> Isometry3<f64> {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(
+            self.station_seed ^ k.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        );
+        let a = self.amplitude_mm;
+        let offset = Vector3::new(
+            rng.random_range(-a..=a),
+            rng.random_range(-a..=a),
+            0.5 * rng.random_range(-a..=a),
+        );
+        let axis = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
+        let angle = rng.random_range(0.5..=1.0) * self.rotation_amplitude_rad;
+        let rotation = UnitQuaternion::from_scaled_axis(axis.normalize() * angle);
+        Isometry3::from_parts(Translation3::from(self.center_mm + offset), rotation)
     }
 
     /// Pose and velocities at `t_s` (velocities by central differences).
     pub fn motion_at(&self, t_s: f64) -> Motion {
         let h = DIFF_STEP_S;
-        let velocity = (self.position_at(t_s + h) - self.position_at(t_s - h)) / (2.0 * h);
-        let angular = (self.orientation_at(t_s - h).inverse() * self.orientation_at(t_s + h))
-            .scaled_axis()
-            / (2.0 * h);
+        let (before, after) = (self.pose_at(t_s - h), self.pose_at(t_s + h));
+        let velocity = (after.translation.vector - before.translation.vector) / (2.0 * h);
+        let angular = (before.rotation.inverse() * after.rotation).scaled_axis() / (2.0 * h);
         Motion {
             tracker_from_tool: self.pose_at(t_s),
             velocity_mm_s: velocity,
@@ -165,6 +229,7 @@ mod tests {
             center_mm: [0.0, 0.0, -1500.0],
             rotation_amplitude_rad: 0.2,
             tool_from_coil: PoseConfig::IDENTITY,
+            tip_mm: [0.0, -100.0, 0.0],
         }
     }
 
@@ -197,17 +262,46 @@ mod tests {
             for i in 0..50 {
                 let ts = 0.37 + i as f64 * 0.081;
                 let m = t.motion_at(ts);
-                let step = (t.position_at(ts + dt) - t.position_at(ts)) / dt;
+                let (now, next) = (t.pose_at(ts), t.pose_at(ts + dt));
+                let step = (next.translation.vector - now.translation.vector) / dt;
                 assert!(
                     (m.velocity_mm_s - step).norm() < 2.0 + 0.02 * step.norm(),
                     "{name} at {ts}"
                 );
-                let rot = t.orientation_at(ts).inverse() * t.orientation_at(ts + dt);
+                let rot = now.rotation.inverse() * next.rotation;
                 assert!(
                     (m.angular_velocity_rad_s - rot.scaled_axis() / dt).norm() < 0.05,
                     "{name} at {ts}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn stations_hold_still_then_move_to_a_different_orientation() {
+        let mut t = tool(TrajectoryKind::Stations);
+        t.rotation_amplitude_rad = 0.6;
+        let traj = Trajectory::new(&t, 5);
+        // Period 4 s: still from 0 to 2.4 s, moving from 2.4 s to 4 s.
+        let still = traj.motion_at(1.0);
+        assert!(still.velocity_mm_s.norm() < 1e-6 && still.angular_velocity_rad_s.norm() < 1e-6);
+        assert!(traj.motion_at(3.2).velocity_mm_s.norm() > 1.0);
+        let (a, b) = (traj.pose_at(1.0), traj.pose_at(5.0));
+        assert!(
+            a.rotation.angle_to(&b.rotation) > 0.05,
+            "consecutive stations differ"
+        );
+    }
+
+    #[test]
+    fn a_pivoting_tool_keeps_its_tip_at_the_centre() {
+        let mut t = tool(TrajectoryKind::Pivot);
+        t.rotation_amplitude_rad = 0.4;
+        let traj = Trajectory::new(&t, 1);
+        for i in 0..50 {
+            let pose = traj.pose_at(i as f64 * 0.13);
+            let tip = pose * nalgebra::Point3::from(Vector3::from(t.tip_mm));
+            assert!((tip.coords - Vector3::from(t.center_mm)).norm() < 1e-9);
         }
     }
 

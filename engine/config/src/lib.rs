@@ -16,6 +16,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod calibration_file;
 mod raw;
 mod resolve;
 
@@ -268,11 +269,17 @@ pub enum TrajectoryKind {
     Rectangles,
     /// Along a sinusoid, back and forth.
     Sinusoids,
+    /// Calibration stations: still at a varied pose for 60 % of each period, then a smooth
+    /// move to the next (not one of the thesis' classes).
+    Stations,
+    /// Pivoting about the tool tip (`tip_mm`) held at the centre, sweeping a cone (for pivot
+    /// calibration).
+    Pivot,
 }
 
 impl TrajectoryKind {
     /// Every class with its name in the file.
-    pub const ALL: [(Self, &'static str); 8] = [
+    pub const ALL: [(Self, &'static str); 10] = [
         (Self::Arcs, "arcs"),
         (Self::Circles, "circles"),
         (Self::CurveLines, "curve-lines"),
@@ -281,6 +288,8 @@ impl TrajectoryKind {
         (Self::Random, "random"),
         (Self::Rectangles, "rectangles"),
         (Self::Sinusoids, "sinusoids"),
+        (Self::Stations, "stations"),
+        (Self::Pivot, "pivot"),
     ];
 
     /// The name in the file.
@@ -310,6 +319,8 @@ pub struct SceneTool {
     pub rotation_amplitude_rad: f64,
     /// Pose of the EM coil in the tool frame (X).
     pub tool_from_coil: PoseConfig,
+    /// The tool tip in the tool frame, mm (the pivot point of the `pivot` trajectory).
+    pub tip_mm: [f64; 3],
 }
 
 /// A scheduled occlusion of some markers of one tool.

@@ -71,8 +71,9 @@ pub struct Tool {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EmCalibration {
-    pub tool_from_coil: Pose,
-    pub optical_from_em: Pose,
+    pub file: Option<Spanned<String>>,
+    pub tool_from_coil: Option<Pose>,
+    pub optical_from_em: Option<Pose>,
     pub em_sigma_mm: Option<Spanned<f64>>,
     pub em_sigma_deg: Option<Spanned<f64>>,
     pub calibration_sigma_mm: Option<Spanned<f64>>,
@@ -118,6 +119,7 @@ pub struct SceneTool {
     pub center_mm: Option<Spanned<Vec<f64>>>,
     pub rotation_amplitude_deg: Option<Spanned<f64>>,
     pub tool_from_coil: Option<Pose>,
+    pub tip_mm: Option<Spanned<Vec<f64>>>,
 }
 
 #[derive(Debug, Deserialize)]

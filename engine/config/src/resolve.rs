@@ -4,10 +4,12 @@
 
 use std::collections::HashSet;
 use std::ops::Range;
+use std::path::{Path, PathBuf};
 
 use posebus_shm_schema::{MAX_EM_SENSORS, MAX_MARKERS_PER_TOOL, MAX_TOOLS, NAME_LEN};
 use toml::Spanned;
 
+use crate::calibration_file::CalibrationFile;
 use crate::raw;
 use crate::*;
 
@@ -503,6 +505,7 @@ fn resolve_tools(
                             c,
                             cal,
                             &format!("{key}.em_calibration"),
+                            t.name.get_ref(),
                         )?),
                         None => None,
                     },
@@ -560,6 +563,7 @@ fn resolve_calibration(
     c: &Checker,
     cal: &raw::EmCalibration,
     key: &str,
+    tool: &str,
 ) -> Result<EmCalibration, ConfigError> {
     let sigma = |value: &Option<Spanned<f64>>, default: f64, name: &str| {
         c.optional(
@@ -569,19 +573,61 @@ fn resolve_calibration(
             Bounds::above(0.0, 100.0, "positive and at most 100"),
         )
     };
+    // X and Y from a calibration file (relative paths from the deployment file's folder), or
+    // given inline.
+    let (tool_from_coil, optical_from_em, residual) =
+        match (&cal.file, &cal.tool_from_coil, &cal.optical_from_em) {
+            (Some(file), None, None) => {
+                let base = Path::new(c.origin)
+                    .parent()
+                    .filter(|p| Path::new(c.origin).is_file() && !p.as_os_str().is_empty());
+                let path = base
+                    .map(|b| b.join(file.get_ref()))
+                    .unwrap_or_else(|| PathBuf::from(file.get_ref()));
+                let loaded = CalibrationFile::load(&path, tool)
+                    .map_err(|e| c.at(file.span(), format!("{key}.file: {e}")))?;
+                // The residual RMS of the calibration bounds the chain's uncertainty (per axis).
+                let per_axis = |rms: f64| rms / 3f64.sqrt();
+                (
+                    loaded.tool_from_coil,
+                    loaded.optical_from_em,
+                    Some((per_axis(loaded.rms_mm), per_axis(loaded.rms_deg))),
+                )
+            }
+            (None, Some(x), Some(y)) => (
+                c.pose(x, &format!("{key}.tool_from_coil"))?,
+                c.pose(y, &format!("{key}.optical_from_em"))?,
+                None,
+            ),
+            (Some(file), _, _) => {
+                return Err(c.at(
+                    file.span(),
+                    format!(
+                        "{key}: give either file or tool_from_coil and optical_from_em, not both"
+                    ),
+                ));
+            }
+            _ => {
+                return Err(c.whole(format!(
+                    "{key} needs file = \"...\" or both tool_from_coil and optical_from_em"
+                )));
+            }
+        };
+    let (default_mm, default_deg) =
+        residual.unwrap_or((DEFAULT_CALIBRATION_SIGMA_MM, DEFAULT_CALIBRATION_SIGMA_DEG));
     Ok(EmCalibration {
-        tool_from_coil: c.pose(&cal.tool_from_coil, &format!("{key}.tool_from_coil"))?,
-        optical_from_em: c.pose(&cal.optical_from_em, &format!("{key}.optical_from_em"))?,
+        tool_from_coil,
+        optical_from_em,
         em_sigma_mm: sigma(&cal.em_sigma_mm, DEFAULT_EM_SIGMA_MM, "em_sigma_mm")?,
         em_sigma_rad: sigma(&cal.em_sigma_deg, DEFAULT_EM_SIGMA_DEG, "em_sigma_deg")?.to_radians(),
         calibration_sigma_mm: sigma(
             &cal.calibration_sigma_mm,
-            DEFAULT_CALIBRATION_SIGMA_MM,
+            default_mm.max(1e-3),
             "calibration_sigma_mm",
         )?,
         calibration_sigma_rad: sigma(
             &cal.calibration_sigma_deg,
-            DEFAULT_CALIBRATION_SIGMA_DEG,
+            default_deg.max(1e-3),
             "calibration_sigma_deg",
         )?
         .to_radians(),
@@ -752,6 +798,10 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
                     position_mm: [0.0, 20.0, -10.0],
                     orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
                 },
+            },
+            tip_mm: match &s.tip_mm {
+                Some(v) => c.vector3(v, &format!("{key}.tip_mm"))?,
+                None => [0.0, -100.0, 0.0],
             },
         });
     }

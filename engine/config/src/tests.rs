@@ -153,3 +153,83 @@ fn occlusion_masks_and_periods() {
             .contains("hidden must be")
     );
 }
+
+fn with_calibration_file(name: &str, contents: &str) -> (std::path::PathBuf, String) {
+    let dir =
+        std::env::temp_dir().join(format!("posebus-config-test-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("calibration.toml"), contents).unwrap();
+    let deployment = format!(
+        "{}\n[[devices]]\nname = \"em\"\nkind = \"em\"\ndriver = \"sim\"\n",
+        minimal().replace(
+            "markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]",
+            "markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\nem_device = \"em\"\nem_sensor = \"coil\"\n[tools.em_calibration]\nfile = \"calibration.toml\"\n"
+        )
+    );
+    let path = dir.join("deployment.toml");
+    std::fs::write(&path, &deployment).unwrap();
+    (path, deployment)
+}
+
+const IDENTITY_ROW_MAJOR: &str = "[1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]";
+
+#[test]
+fn a_calibration_file_next_to_the_deployment_is_loaded() {
+    let x = "[1, 0, 0, 5, 0, 1, 0, 20, 0, 0, 1, -10, 0, 0, 0, 1]";
+    let file = format!(
+        "tool = \"pointer\"\nx = {x}\ny = {IDENTITY_ROW_MAJOR}\nrms_mm = 0.6\nrms_deg = 0.3\nstations_used = 12\nstations_rejected = 1\n"
+    );
+    let (path, _) = with_calibration_file("ok", &file);
+    let d = Deployment::load(&path).unwrap();
+    let cal = d.tools[0].em.as_ref().unwrap().calibration.unwrap();
+    assert_eq!(cal.tool_from_coil.position_mm, [5.0, 20.0, -10.0]);
+    assert!(
+        (cal.calibration_sigma_mm - 0.6 / 3f64.sqrt()).abs() < 1e-12,
+        "residual RMS per axis"
+    );
+}
+
+#[test]
+fn an_inconsistent_calibration_file_is_refused_with_its_location() {
+    let sheared = "[1, 0.2, 0, 5, 0, 1, 0, 20, 0, 0, 1, -10, 0, 0, 0, 1]";
+    let cases = [
+        (
+            format!(
+                "x = {sheared}\ny = {IDENTITY_ROW_MAJOR}\nrms_mm = 0.6\nrms_deg = 0.3\nstations_used = 12\nstations_rejected = 0\n"
+            ),
+            "x is not a rigid transform",
+        ),
+        (
+            format!(
+                "tool = \"stylus\"\nx = {IDENTITY_ROW_MAJOR}\ny = {IDENTITY_ROW_MAJOR}\nrms_mm = 0.6\nrms_deg = 0.3\nstations_used = 12\nstations_rejected = 0\n"
+            ),
+            "for tool \"stylus\"",
+        ),
+        (
+            format!(
+                "x = [1, 0, 0]\ny = {IDENTITY_ROW_MAJOR}\nrms_mm = 0.6\nrms_deg = 0.3\nstations_used = 12\nstations_rejected = 0\n"
+            ),
+            "not 16",
+        ),
+        ("x = [".to_string(), "calibration.toml:1:"),
+    ];
+    for (i, (contents, expected)) in cases.iter().enumerate() {
+        let (path, deployment) = with_calibration_file(&format!("bad{i}"), contents);
+        let line = deployment
+            .lines()
+            .position(|l| l.starts_with("file ="))
+            .unwrap()
+            + 1;
+        let err = Deployment::load(&path).unwrap_err().to_string();
+        assert!(err.contains(&format!("deployment.toml:{line}:")), "{err}");
+        assert!(err.contains(expected), "{err}");
+    }
+    let (path, _) = with_calibration_file("missing", "");
+    std::fs::remove_file(path.parent().unwrap().join("calibration.toml")).unwrap();
+    assert!(
+        Deployment::load(&path)
+            .unwrap_err()
+            .to_string()
+            .contains("calibration.toml")
+    );
+}

@@ -8,6 +8,7 @@
 //!   its first-order covariance.
 //! - [`estimator`]: the interface every per-tool estimator implements, and the inputs and
 //!   outputs it works on.
+//! - [`calibration`]: OTS-EM `A X = Y B`, hand-eye `A X = X B` and pivot calibration.
 //! - [`closed_form`]: the estimator that fits each optical frame on its own (no filter).
 //! - [`state`]: the thesis' tool state `(p, v, q, w)` and its manifold operations.
 //! - [`ukf`]: the error-state unscented Kalman filter over that state.
@@ -15,6 +16,7 @@
 //!   OTS-EM discrepancy), fusing late measurements by rewind and replay.
 #![deny(missing_docs)]
 
+pub mod calibration;
 pub mod closed_form;
 pub mod estimator;
 pub mod geometry;

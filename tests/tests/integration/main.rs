@@ -2,6 +2,7 @@
 //! real binaries in its own iceoryx2 namespace. Build the binaries first
 //! (`cargo build --workspace`; `./dev test` does).
 
+mod calibrate;
 mod cli;
 mod faults;
 mod pipeline;

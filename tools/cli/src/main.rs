@@ -6,6 +6,7 @@
 //! - `posebus echo SERVICE` prints a channel's samples, as text or JSON lines.
 //! - `posebus check` resolves a deployment file and reports the first problem.
 
+mod calibrate;
 mod echo;
 mod evaluate;
 mod json;
@@ -34,6 +35,9 @@ enum Command {
     List(list::Args),
     /// Print the samples of a service.
     Echo(echo::Args),
+    /// Spatial calibration: OTS-EM hand-eye (A X = Y B) or pivot.
+    #[command(subcommand)]
+    Calibrate(calibrate::Calibration),
     /// Reproduce the thesis' evaluation on simulated data.
     #[command(subcommand)]
     Evaluate(evaluate::Experiment),
@@ -52,6 +56,7 @@ fn main() -> ExitCode {
         Command::List(args) => list::run(&args),
         Command::Echo(args) => echo::run(&args),
         Command::Evaluate(experiment) => evaluate::run(&experiment),
+        Command::Calibrate(calibration) => calibrate::run(&calibration),
         Command::Check { config } => check(config),
     }
 }

@@ -1,0 +1,282 @@
+//! `posebus calibrate`: live collection from the simulator recovers its true X, Y and tip;
+//! bad input is refused with exit code 2.
+
+use std::time::Duration;
+
+use posebus_tests::{Namespace, Proc, Watchdog};
+use serde_json::Value;
+
+/// The default deployment with the pointer moving as `trajectory` and no occlusions.
+fn deployment(trajectory: &str, extra: &str) -> String {
+    let text = posebus_config::DEFAULT_DEPLOYMENT.replace(
+        "trajectory = \"eight-shaped\"\nperiod_s = 8\namplitude_mm = 100",
+        &format!("trajectory = \"{trajectory}\"\n{extra}"),
+    );
+    let start = text.find("# Every 10 s: one marker hidden").unwrap();
+    let end = text.find("[[robot_loops]]").unwrap();
+    format!("{}{}", &text[..start], &text[end..])
+}
+
+fn numbers(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+fn translation(m: &[f64]) -> [f64; 3] {
+    [m[3], m[7], m[11]]
+}
+
+fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// Angle of the rotation part of a row-major matrix, degrees.
+fn angle_deg(m: &[f64]) -> f64 {
+    let trace = m[0] + m[5] + m[10];
+    ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+#[test]
+fn live_hand_eye_stations_from_the_simulator_recover_its_x_and_y() {
+    let _watchdog = Watchdog::start("live hand-eye", Duration::from_secs(150));
+    let ns = Namespace::new("handeye");
+    let config = ns.file(
+        "stations.toml",
+        &deployment("stations", "period_s = 2\namplitude_mm = 60")
+            .replace("rotation_amplitude_deg = 15", "rotation_amplitude_deg = 35"),
+    );
+    let out = ns.file("calibration.toml", "");
+    let mut sim = ns.spawn("posebus-sim", &["--config", config.to_str().unwrap()]);
+    let mut calibrate = ns.spawn(
+        "posebus",
+        &[
+            "calibrate",
+            "hand-eye",
+            "--live",
+            "--tool",
+            "pointer",
+            "--stations",
+            "10",
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--timeout",
+            "100",
+        ],
+    );
+    let status = calibrate
+        .wait_timeout(Duration::from_secs(120))
+        .expect("calibration ends");
+    assert!(status.success(), "{}", calibrate.stderr());
+    let summary: Value = serde_json::from_str(calibrate.stdout().trim()).unwrap();
+    for key in [
+        "x",
+        "y",
+        "rms_mm",
+        "rms_deg",
+        "stations_used",
+        "stations_rejected",
+    ] {
+        assert!(!summary[key].is_null(), "{key} missing in {summary}");
+    }
+    let (x, y) = (numbers(&summary["x"]), numbers(&summary["y"]));
+    // The simulator's truth: the coil at (0, 20, -10) in the tool, the field generator at
+    // (0, 0, -1200) in the optical frame, both unrotated.
+    assert!(
+        distance(translation(&x), [0.0, 20.0, -10.0]) < 1.0 && angle_deg(&x) < 0.5,
+        "X {x:?}"
+    );
+    assert!(
+        distance(translation(&y), [0.0, 0.0, -1200.0]) < 2.0 && angle_deg(&y) < 0.5,
+        "Y {y:?}"
+    );
+    assert_eq!(
+        summary["stations_used"].as_u64().unwrap() + summary["stations_rejected"].as_u64().unwrap(),
+        10
+    );
+    // The file the fusion loads, and the input saved for a re-run that gives the same result.
+    let file: toml::Table = std::fs::read_to_string(&out).unwrap().parse().unwrap();
+    assert_eq!(file["tool"].as_str(), Some("pointer"));
+    let pairs = out.with_extension("pairs.json");
+    let again = ns.file("again.toml", "");
+    let mut rerun = ns.spawn(
+        "posebus",
+        &[
+            "calibrate",
+            "hand-eye",
+            "--pairs",
+            pairs.to_str().unwrap(),
+            "--out",
+            again.to_str().unwrap(),
+        ],
+    );
+    assert!(
+        rerun
+            .wait_timeout(Duration::from_secs(30))
+            .unwrap()
+            .success(),
+        "{}",
+        rerun.stderr()
+    );
+    let rerun_summary: Value = serde_json::from_str(rerun.stdout().trim()).unwrap();
+    // The saved matrices are re-orthonormalized when read: the same result to 1e-6.
+    for key in ["x", "y"] {
+        let (a, b) = (numbers(&rerun_summary[key]), numbers(&summary[key]));
+        assert!(
+            a.iter().zip(&b).all(|(p, q)| (p - q).abs() < 1e-6),
+            "{key}: {a:?} vs {b:?}"
+        );
+    }
+    assert!(sim.terminate().success());
+}
+
+#[test]
+fn live_pivot_poses_from_the_simulator_recover_its_tip() {
+    let _watchdog = Watchdog::start("live pivot", Duration::from_secs(120));
+    let ns = Namespace::new("pivot");
+    let config = ns.file(
+        "pivot.toml",
+        &deployment("pivot", "period_s = 6\ntip_mm = [0, -100, 0]")
+            .replace("rotation_amplitude_deg = 15", "rotation_amplitude_deg = 35"),
+    );
+    let out = ns.file("pivot.json", "");
+    let mut sim = ns.spawn("posebus-sim", &["--config", config.to_str().unwrap()]);
+    let mut calibrate = ns.spawn(
+        "posebus",
+        &[
+            "calibrate",
+            "pivot",
+            "--live",
+            "--tool",
+            "pointer",
+            "--stations",
+            "60",
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--timeout",
+            "90",
+        ],
+    );
+    assert!(
+        calibrate
+            .wait_timeout(Duration::from_secs(100))
+            .expect("pivot ends")
+            .success(),
+        "{}",
+        calibrate.stderr()
+    );
+    let summary: Value = serde_json::from_str(calibrate.stdout().trim()).unwrap();
+    let tip = numbers(&summary["tip_mm"]);
+    let pivot = numbers(&summary["pivot_mm"]);
+    assert!(
+        distance([tip[0], tip[1], tip[2]], [0.0, -100.0, 0.0]) < 1.0,
+        "tip {tip:?}"
+    );
+    assert!(
+        distance([pivot[0], pivot[1], pivot[2]], [0.0, 0.0, -1500.0]) < 1.0,
+        "pivot {pivot:?}"
+    );
+    assert!(summary["rms_mm"].as_f64().unwrap() < 1.0);
+    assert!(
+        out.with_extension("poses.json").exists(),
+        "input saved beside the result"
+    );
+    assert!(sim.terminate().success());
+}
+
+#[test]
+fn bad_calibration_input_is_refused_with_exit_code_2_and_advice() {
+    let ns = Namespace::new("badcal");
+    let identity = "[1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]";
+    let scaled = "[2,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]";
+    let cases = [
+        (
+            format!(
+                "{{\"pairs\": [{{\"a\": {identity}, \"b\": {identity}}}, {{\"a\": {scaled}, \"b\": {identity}}}]}}"
+            ),
+            "station 1: a is not a rigid transform",
+        ),
+        (
+            format!("{{\"pairs\": [{{\"a\": {identity}, \"b\": {identity}}}]}}"),
+            "at least 3",
+        ),
+        ("{\"pairs\": [".to_string(), "pairs.json:1:"),
+        (
+            format!("{{\"pairs\": [{{\"a\": [1, 2], \"b\": {identity}}}]}}"),
+            "not 16",
+        ),
+    ];
+    for (contents, expected) in cases {
+        let pairs = ns.file("pairs.json", &contents);
+        let out = ns.file("out.toml", "");
+        let mut command = ns.command("posebus");
+        command.args([
+            "calibrate",
+            "hand-eye",
+            "--pairs",
+            pairs.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let mut proc = Proc::spawn("posebus calibrate", command);
+        let status = proc.wait_timeout(Duration::from_secs(20)).unwrap();
+        assert_eq!(status.code(), Some(2), "{contents}: {}", proc.stderr());
+        assert!(
+            proc.stderr().contains(expected),
+            "{expected:?} not in {}",
+            proc.stderr()
+        );
+    }
+}
+
+#[test]
+fn the_fusion_refuses_an_inconsistent_calibration_file_at_start() {
+    let ns = Namespace::new("calfile");
+    let sheared = "[1, 0.3, 0, 0, 0, 1, 0, 20, 0, 0, 1, -10, 0, 0, 0, 1]";
+    let identity = "[1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, -1200, 0, 0, 0, 1]";
+    let good_x = "[1, 0, 0, 0, 0, 1, 0, 20, 0, 0, 1, -10, 0, 0, 0, 1]";
+    let calibration = |x: &str| {
+        format!(
+            "tool = \"pointer\"\nx = {x}\ny = {identity}\nrms_mm = 0.5\nrms_deg = 0.2\nstations_used = 12\nstations_rejected = 0\n"
+        )
+    };
+    let inline = posebus_config::DEFAULT_DEPLOYMENT;
+    let start = inline
+        .find("tool_from_coil = { position_mm = [0.2")
+        .unwrap();
+    let end = inline[start..].find("em_sigma_mm").unwrap() + start;
+    let with_file = format!(
+        "{}file = \"{}\"\n{}",
+        &inline[..start],
+        ns.prefix.clone() + "calibration.toml",
+        &inline[end..]
+    );
+    let config = ns.file("deployment.toml", &with_file);
+    ns.file("calibration.toml", &calibration(good_x));
+    let mut check = ns.spawn("posebus", &["check", "--config", config.to_str().unwrap()]);
+    assert!(
+        check
+            .wait_timeout(Duration::from_secs(20))
+            .unwrap()
+            .success(),
+        "{}",
+        check.stderr()
+    );
+    ns.file("calibration.toml", &calibration(sheared));
+    let mut fusion = ns.spawn("posebus-fusion", &["--config", config.to_str().unwrap()]);
+    let status = fusion
+        .wait_timeout(Duration::from_secs(20))
+        .expect("the fusion refuses to start");
+    assert_eq!(status.code(), Some(2));
+    assert!(
+        fusion.stderr().contains("x is not a rigid transform"),
+        "{}",
+        fusion.stderr()
+    );
+}

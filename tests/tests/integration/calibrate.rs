@@ -6,7 +6,8 @@ use std::time::Duration;
 use posebus_tests::{Namespace, Proc, Watchdog};
 use serde_json::Value;
 
-/// The default deployment with the pointer moving as `trajectory` and no occlusions.
+/// The default deployment with the pointer moving as `trajectory`, no occlusions, and the
+/// devices played directly by the simulator.
 fn deployment(trajectory: &str, extra: &str) -> String {
     let text = posebus_config::DEFAULT_DEPLOYMENT.replace(
         "trajectory = \"eight-shaped\"\nperiod_s = 8\namplitude_mm = 100",
@@ -14,7 +15,7 @@ fn deployment(trajectory: &str, extra: &str) -> String {
     );
     let start = text.find("# Every 10 s: one marker hidden").unwrap();
     let end = text.find("[[robot_loops]]").unwrap();
-    format!("{}{}", &text[..start], &text[end..])
+    posebus_tests::direct(&format!("{}{}", &text[..start], &text[end..]))
 }
 
 fn numbers(v: &Value) -> Vec<f64> {
@@ -123,12 +124,12 @@ fn live_hand_eye_stations_from_the_simulator_recover_its_x_and_y() {
         rerun.stderr()
     );
     let rerun_summary: Value = serde_json::from_str(rerun.stdout().trim()).unwrap();
-    // The saved matrices are re-orthonormalized when read: the same result to 1e-6.
+    // Live stations are solved in their saved form: a re-run gives the very same result.
     for key in ["x", "y"] {
-        let (a, b) = (numbers(&rerun_summary[key]), numbers(&summary[key]));
-        assert!(
-            a.iter().zip(&b).all(|(p, q)| (p - q).abs() < 1e-6),
-            "{key}: {a:?} vs {b:?}"
+        assert_eq!(
+            numbers(&rerun_summary[key]),
+            numbers(&summary[key]),
+            "{key}"
         );
     }
     assert!(sim.terminate().success());

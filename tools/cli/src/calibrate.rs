@@ -181,22 +181,8 @@ fn beside(path: &Path, suffix: &str) -> PathBuf {
 }
 
 fn hand_eye(args: &HandEyeArgs) -> Result<(), Failure> {
-    let (stations, tool) = match &args.pairs {
-        Some(path) => {
-            let file: PairsFile = read_json(path)?;
-            let stations = file
-                .pairs
-                .iter()
-                .enumerate()
-                .map(|(i, p)| {
-                    Ok(ax_yb::Station {
-                        a: matrix(&p.a, i, "a")?,
-                        b: matrix(&p.b, i, "b")?,
-                    })
-                })
-                .collect::<Result<Vec<_>, Failure>>()?;
-            (stations, None)
-        }
+    let (pairs, tool) = match &args.pairs {
+        Some(path) => (read_json::<PairsFile>(path)?, None),
         None => {
             let (stations, tool) = collect_stations(&args.live)?;
             let pairs = PairsFile {
@@ -212,9 +198,22 @@ fn hand_eye(args: &HandEyeArgs) -> Result<(), Failure> {
                 &beside(&args.out, "pairs.json"),
                 &serde_json::to_string_pretty(&pairs).expect("pairs serialize"),
             )?;
-            (stations, Some(tool))
+            (pairs, Some(tool))
         }
     };
+    // Live stations go through the saved form too, so a re-run from the pairs file solves
+    // exactly the same problem.
+    let stations = pairs
+        .pairs
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            Ok(ax_yb::Station {
+                a: matrix(&p.a, i, "a")?,
+                b: matrix(&p.b, i, "b")?,
+            })
+        })
+        .collect::<Result<Vec<_>, Failure>>()?;
     let result = ax_yb::calibrate(&stations, args.seed)?;
     let mut file = CalibrationFile::new(tool, &result.x, &result.y);
     file.rms_mm = result.rms_mm;
@@ -243,15 +242,8 @@ fn hand_eye(args: &HandEyeArgs) -> Result<(), Failure> {
 }
 
 fn pivot_calibration(args: &PivotArgs) -> Result<(), Failure> {
-    let poses = match &args.poses {
-        Some(path) => {
-            let file: PosesFile = read_json(path)?;
-            file.poses
-                .iter()
-                .enumerate()
-                .map(|(i, p)| matrix(p, i, "pose"))
-                .collect::<Result<Vec<_>, Failure>>()?
-        }
+    let file = match &args.poses {
+        Some(path) => read_json::<PosesFile>(path)?,
         None => {
             let (poses, tool) = collect_pivot(&args.live)?;
             let save = args
@@ -266,9 +258,16 @@ fn pivot_calibration(args: &PivotArgs) -> Result<(), Failure> {
                 &save,
                 &serde_json::to_string_pretty(&file).expect("poses serialize"),
             )?;
-            poses
+            file
         }
     };
+    // Live poses go through the saved form too: a re-run from the file gives the same tip.
+    let poses = file
+        .poses
+        .iter()
+        .enumerate()
+        .map(|(i, p)| matrix(p, i, "pose"))
+        .collect::<Result<Vec<_>, Failure>>()?;
     let result = if args.inlier_mm > 0.0 {
         pivot::calibrate_ransac(&poses, args.inlier_mm, 1)?
     } else {

@@ -1,0 +1,310 @@
+//! Tool definition (`.rom`) files and their upload with `PVWR`.
+
+use thiserror::Error;
+
+use crate::command::{Command, CommandError, PVWR_CHUNK};
+
+/// Number of `PVWR` chunks in the tool definition memory.
+pub const ROM_CHUNKS: usize = ROM_SIZE / PVWR_CHUNK;
+
+const _: () = assert!(ROM_SIZE.is_multiple_of(PVWR_CHUNK) && ROM_CHUNKS <= 16);
+
+/// Size of the tool definition memory: files are zero-padded to it.
+pub const ROM_SIZE: usize = 1024;
+
+/// Why bytes cannot be a tool definition.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum RomError {
+    /// Empty file.
+    #[error("the tool definition file is empty")]
+    Empty,
+    /// Larger than the device's tool definition memory.
+    #[error("the tool definition file has {0} bytes, more than the 1024 a device holds")]
+    TooLarge(usize),
+}
+
+/// A tool definition, zero-padded to [`ROM_SIZE`].
+#[derive(Clone, PartialEq, Eq)]
+pub struct ToolDefinition {
+    bytes: Box<[u8; ROM_SIZE]>,
+    len: usize,
+}
+
+impl std::fmt::Debug for ToolDefinition {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "ToolDefinition({} bytes)", self.len)
+    }
+}
+
+impl ToolDefinition {
+    /// Checks and pads the contents of a `.rom` file.
+    ///
+    /// # Errors
+    /// [`RomError`] for an empty or too large file.
+    pub fn new(contents: &[u8]) -> Result<Self, RomError> {
+        if contents.is_empty() {
+            return Err(RomError::Empty);
+        }
+        if contents.len() > ROM_SIZE {
+            return Err(RomError::TooLarge(contents.len()));
+        }
+        let mut bytes = Box::new([0; ROM_SIZE]);
+        bytes[..contents.len()].copy_from_slice(contents);
+        Ok(Self {
+            bytes,
+            len: contents.len(),
+        })
+    }
+
+    /// The padded 1024 bytes.
+    pub fn padded(&self) -> &[u8; ROM_SIZE] {
+        &self.bytes
+    }
+
+    /// Length of the original file.
+    pub fn file_len(&self) -> usize {
+        self.len
+    }
+
+    /// The `PVWR` commands that upload it to `handle`: 64-byte chunks at 0x0000..0x03C0,
+    /// trailing chunks that are all zero omitted (the device memory starts zeroed), but at
+    /// least the first chunk.
+    pub fn upload(&self, handle: u8) -> Vec<Command> {
+        let chunks: Vec<&[u8]> = self.bytes.chunks_exact(PVWR_CHUNK).collect();
+        let used = chunks
+            .iter()
+            .rposition(|chunk| chunk.iter().any(|&b| b != 0))
+            .map_or(1, |last| last + 1);
+        chunks
+            .into_iter()
+            .take(used)
+            .zip((0u16..).step_by(PVWR_CHUNK))
+            .map(|(chunk, address)| {
+                let mut data = [0; PVWR_CHUNK];
+                data.copy_from_slice(chunk);
+                Command::Pvwr {
+                    handle,
+                    address,
+                    data,
+                }
+            })
+            .collect()
+    }
+}
+
+/// A device's tool definition memory for one port handle, filled by `PVWR` (emulator side).
+#[derive(Clone, PartialEq, Eq)]
+pub struct RomImage {
+    bytes: Box<[u8; ROM_SIZE]>,
+    written: u16,
+}
+
+impl Default for RomImage {
+    fn default() -> Self {
+        Self {
+            bytes: Box::new([0; ROM_SIZE]),
+            written: 0,
+        }
+    }
+}
+
+impl RomImage {
+    /// Stores one `PVWR` chunk.
+    ///
+    /// # Errors
+    /// [`CommandError::InvalidParameters`] when `address` is not a multiple
+    /// of 64 below 1024.
+    pub fn write(&mut self, address: u16, data: &[u8; PVWR_CHUNK]) -> Result<(), CommandError> {
+        let start = usize::from(address);
+        if !start.is_multiple_of(PVWR_CHUNK) || start >= ROM_SIZE {
+            return Err(CommandError::InvalidParameters(
+                "PVWR address must be a multiple of 64 below 1024",
+            ));
+        }
+        let chunk = start / PVWR_CHUNK;
+        self.bytes[start..start + PVWR_CHUNK].copy_from_slice(data);
+        self.written |= 1 << chunk;
+        Ok(())
+    }
+
+    /// Which chunks were written: bit `k` for the chunk at address `64 * k`.
+    pub fn written_chunks(&self) -> u16 {
+        self.written
+    }
+
+    /// Whether any chunk was written.
+    pub fn is_written(&self) -> bool {
+        self.written != 0
+    }
+
+    /// The 1024 bytes as written so far.
+    pub fn bytes(&self) -> &[u8; ROM_SIZE] {
+        &self.bytes
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Uploads `definition` into a fresh image through the encoded and parsed commands, as
+    /// driver and emulator do.
+    fn upload_into_image(definition: &ToolDefinition, handle: u8) -> RomImage {
+        let mut image = RomImage::default();
+        for command in definition.upload(handle) {
+            match Command::parse(&command.to_bytes()) {
+                Ok(Command::Pvwr {
+                    handle: h,
+                    address,
+                    data,
+                }) => {
+                    assert_eq!(h, handle);
+                    image.write(address, &data).unwrap();
+                }
+                other => panic!("not a PVWR: {other:?}"),
+            }
+        }
+        image
+    }
+
+    fn addresses(commands: &[Command]) -> Vec<u16> {
+        commands
+            .iter()
+            .map(|c| match c {
+                Command::Pvwr { address, .. } => *address,
+                other => panic!("not a PVWR: {other:?}"),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn rejects_empty_and_too_large() {
+        assert_eq!(ToolDefinition::new(&[]), Err(RomError::Empty));
+        assert_eq!(
+            ToolDefinition::new(&[1; ROM_SIZE + 1]),
+            Err(RomError::TooLarge(ROM_SIZE + 1))
+        );
+        assert!(ToolDefinition::new(&[1; ROM_SIZE]).is_ok());
+    }
+
+    #[test]
+    fn pads_with_zeros() {
+        let definition = ToolDefinition::new(b"NDI\x01\x02").unwrap();
+        assert_eq!(definition.file_len(), 5);
+        assert_eq!(&definition.padded()[..5], b"NDI\x01\x02");
+        assert!(definition.padded()[5..].iter().all(|&b| b == 0));
+        assert_eq!(format!("{definition:?}"), "ToolDefinition(5 bytes)");
+    }
+
+    #[test]
+    fn full_file_uploads_sixteen_chunks() {
+        let definition = ToolDefinition::new(&[0x5A; ROM_SIZE]).unwrap();
+        let commands = definition.upload(0x0A);
+        assert_eq!(
+            addresses(&commands),
+            (0..16).map(|k| k * 64).collect::<Vec<u16>>()
+        );
+        assert_eq!(addresses(&commands).last(), Some(&0x03C0));
+    }
+
+    #[test]
+    fn trailing_zero_chunks_are_omitted_inner_ones_kept() {
+        let mut contents = vec![0u8; 752];
+        contents[0] = 1;
+        contents[3 * 64 + 7] = 2; // chunk 3; chunks 1 and 2 stay zero
+        let definition = ToolDefinition::new(&contents).unwrap();
+        let commands = definition.upload(1);
+        assert_eq!(addresses(&commands), vec![0, 64, 128, 192]);
+        let image = upload_into_image(&definition, 1);
+        assert_eq!(image.bytes(), definition.padded());
+        assert_eq!(image.written_chunks(), 0b1111);
+    }
+
+    #[test]
+    fn all_zero_file_still_uploads_one_chunk() {
+        let definition = ToolDefinition::new(&[0; 100]).unwrap();
+        let commands = definition.upload(2);
+        assert_eq!(
+            commands,
+            vec![Command::Pvwr {
+                handle: 2,
+                address: 0,
+                data: [0; PVWR_CHUNK]
+            }]
+        );
+    }
+
+    #[test]
+    fn real_tool_definitions_upload() {
+        // Real NDI .rom files from the shared data, when the checkout has them beside it.
+        let dir =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/plus");
+        for name in ["8700248.rom", "8700339.rom", "8700340.rom"] {
+            let Ok(contents) = std::fs::read(dir.join(name)) else {
+                eprintln!("{name} not found beside the checkout: skipped");
+                continue;
+            };
+            assert_eq!(contents.len(), 752);
+            let definition = ToolDefinition::new(&contents).unwrap();
+            let commands = definition.upload(0x0A);
+            assert!(commands.len() <= 12, "{name}: {} chunks", commands.len());
+            let image = upload_into_image(&definition, 0x0A);
+            assert_eq!(&image.bytes()[..752], &contents[..]);
+        }
+    }
+
+    #[test]
+    fn write_checks_address() {
+        let mut image = RomImage::default();
+        assert!(!image.is_written());
+        for bad in [1u16, 63, 65, 1024, 1088, u16::MAX] {
+            assert!(matches!(
+                image.write(bad, &[1; PVWR_CHUNK]),
+                Err(CommandError::InvalidParameters(_))
+            ));
+        }
+        assert!(!image.is_written());
+        assert_eq!(image.bytes(), &[0; ROM_SIZE]);
+        image.write(0x03C0, &[7; PVWR_CHUNK]).unwrap();
+        assert!(image.is_written());
+        assert_eq!(image.written_chunks(), 1 << 15);
+        assert!(image.bytes()[0x03C0..].iter().all(|&b| b == 7));
+        assert!(image.bytes()[..0x03C0].iter().all(|&b| b == 0));
+    }
+
+    #[test]
+    fn rewriting_a_chunk_replaces_it() {
+        let mut image = RomImage::default();
+        image.write(64, &[1; PVWR_CHUNK]).unwrap();
+        image.write(64, &[2; PVWR_CHUNK]).unwrap();
+        assert_eq!(image.written_chunks(), 0b10);
+        assert!(image.bytes()[64..128].iter().all(|&b| b == 2));
+    }
+
+    proptest! {
+        #[test]
+        fn upload_reproduces_the_padded_file(
+            contents in proptest::collection::vec(any::<u8>(), 1..=ROM_SIZE),
+            handle in any::<u8>(),
+        ) {
+            let definition = ToolDefinition::new(&contents).unwrap();
+            let commands = definition.upload(handle);
+            prop_assert!(!commands.is_empty() && commands.len() <= ROM_CHUNKS);
+            prop_assert!(commands.len() <= contents.len().div_ceil(PVWR_CHUNK));
+            let image = upload_into_image(&definition, handle);
+            prop_assert_eq!(image.bytes(), definition.padded());
+            let expected_mask = (1u32 << commands.len()) - 1;
+            prop_assert_eq!(u32::from(image.written_chunks()), expected_mask);
+        }
+
+        #[test]
+        fn write_never_panics(address in any::<u16>(), byte in any::<u8>()) {
+            let mut image = RomImage::default();
+            let result = image.write(address, &[byte; PVWR_CHUNK]);
+            let valid = usize::from(address) % PVWR_CHUNK == 0 && usize::from(address) < ROM_SIZE;
+            prop_assert_eq!(result.is_ok(), valid);
+            prop_assert_eq!(image.is_written(), valid);
+        }
+    }
+}

@@ -120,12 +120,21 @@ fn percentiles(mut v: Vec<u64>) -> (u64, u64, u64, usize) {
     (at(0.5), at(0.9), at(0.99), v.len())
 }
 
+/// The default deployment with the simulator publishing the devices' frames directly: the
+/// latency rounds measure the engine and the transport, not the serial path.
+fn direct_config(ns: &Namespace) -> String {
+    ns.file("direct.toml", &posebus_tests::direct_default_deployment())
+        .display()
+        .to_string()
+}
+
 fn posebus_round(seconds: u64) -> ((u64, u64, u64, usize), u64) {
     let ns = Namespace::new("bench_posebus");
     let node = ns.node("bench");
     let mut reader = PoseReader::open(&node, "pointer").expect("reader");
-    let _sim = ns.spawn("posebus-sim", &[]);
-    let mut fusion = ns.spawn("posebus-fusion", &[]);
+    let config = direct_config(&ns);
+    let _sim = ns.spawn("posebus-sim", &["--config", &config]);
+    let mut fusion = ns.spawn("posebus-fusion", &["--config", &config]);
     let warm_up = Instant::now() + Duration::from_secs(2);
     let end = warm_up + Duration::from_secs(seconds);
     let mut latencies = Vec::with_capacity((seconds * 1100) as usize);
@@ -214,7 +223,7 @@ fn bare_round(seconds: u64) -> (u64, u64, u64, usize) {
     let (pubsub, event) = open_bare(&node);
     let subscriber = pubsub.subscriber_builder().buffer_size(1).create().unwrap();
     let listener = event.listener_builder().create().unwrap();
-    let _sim = ns.spawn("posebus-sim", &[]);
+    let _sim = ns.spawn("posebus-sim", &["--config", &direct_config(&ns)]);
     let mut command = Command::new(std::env::current_exe().unwrap());
     command
         .args(["--bare-publisher", &ns.prefix, &(seconds + 3).to_string()])
@@ -239,7 +248,7 @@ fn bare_round(seconds: u64) -> (u64, u64, u64, usize) {
 /// Median wake-up latency of cyclictest with the fusion's settings, ns.
 fn cyclictest_round(seconds: u64) -> u64 {
     let ns = Namespace::new("bench_cyclic");
-    let _sim = ns.spawn("posebus-sim", &[]);
+    let _sim = ns.spawn("posebus-sim", &["--config", &direct_config(&ns)]);
     let output = Command::new("cyclictest")
         .args([
             "-m",
@@ -305,37 +314,42 @@ fn cpu_ticks(pid: u32) -> u64 {
 }
 
 fn soak_run(seconds: u64) {
-    println!("soak: default deployment for {seconds} s");
+    println!("soak: default deployment (emulated Polaris and Aurora, NDI drivers) for {seconds} s");
     let ns = Namespace::new("bench_soak");
     let mut procs = [
         ns.spawn("posebus-sim", &[]),
+        ns.spawn("posebus-ndi", &["--device", "optical"]),
+        ns.spawn("posebus-ndi", &["--device", "em"]),
         ns.spawn("posebus-fusion", &[]),
         ns.spawn("posebus-robot-loop", &[]),
     ];
-    let names = ["posebus-sim", "posebus-fusion", "posebus-robot-loop"];
+    let names = [
+        "posebus-sim",
+        "posebus-ndi optical",
+        "posebus-ndi em",
+        "posebus-fusion",
+        "posebus-robot-loop",
+    ];
     std::thread::sleep(Duration::from_secs(10));
     let warm: Vec<u64> = procs.iter().map(|p| rss_kb(p.pid())).collect();
-    let fusion_cpu_start = cpu_ticks(procs[1].pid());
+    let cpu_start: Vec<u64> = procs.iter().map(|p| cpu_ticks(p.pid())).collect();
     let start = Instant::now();
     std::thread::sleep(Duration::from_secs(seconds.saturating_sub(10).max(1)));
     let end: Vec<u64> = procs.iter().map(|p| rss_kb(p.pid())).collect();
     let ticks_per_s = 100.0; // USER_HZ on Linux
-    let cpu_s = (cpu_ticks(procs[1].pid()) - fusion_cpu_start) as f64 / ticks_per_s;
     let wall_s = start.elapsed().as_secs_f64();
     for (i, name) in names.iter().enumerate() {
+        let cpu_s = (cpu_ticks(procs[i].pid()) - cpu_start[i]) as f64 / ticks_per_s;
         println!(
-            "RESULT soak {name}: RSS {} kB after warm-up, {} kB after {seconds} s (growth {} kB)",
+            "RESULT soak {name}: RSS {} kB after warm-up, {} kB after {seconds} s (growth {} kB); CPU {:.2}% of one core",
             warm[i],
             end[i],
-            end[i] as i64 - warm[i] as i64
+            end[i] as i64 - warm[i] as i64,
+            100.0 * cpu_s / wall_s
         );
     }
-    println!(
-        "RESULT soak fusion CPU share at 1 kHz, one tool: {:.2}% of one core",
-        100.0 * cpu_s / wall_s
-    );
     for p in &mut procs {
         p.terminate();
     }
-    println!("fusion summary: {}", procs[1].stdout().trim());
+    println!("fusion summary: {}", procs[3].stdout().trim());
 }

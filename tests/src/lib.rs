@@ -12,6 +12,8 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+pub mod ndi;
+
 use posebus_rt::{DeadlineLoop, RealtimeRequest, realtime};
 use posebus_transport::Node;
 
@@ -34,6 +36,31 @@ pub fn bin(name: &str) -> PathBuf {
         path.display()
     );
     path
+}
+
+/// The embedded default deployment with its devices played by the simulator directly; see
+/// [`direct`].
+pub fn direct_default_deployment() -> String {
+    direct(posebus_config::DEFAULT_DEPLOYMENT)
+}
+
+/// A deployment with every device played by the simulator directly (`driver = "sim"`)
+/// instead of emulated for the NDI driver: for tests of what lies downstream of the
+/// drivers.
+pub fn direct(deployment: &str) -> String {
+    let mut file: toml::Table = deployment.parse().expect("the deployment parses");
+    let devices = file
+        .get_mut("devices")
+        .and_then(toml::Value::as_array_mut)
+        .expect("the default deployment has devices");
+    for device in devices.iter_mut().filter_map(toml::Value::as_table_mut) {
+        device.insert("driver".into(), "sim".into());
+        device.remove("ndi");
+        if let Some(sim) = device.get_mut("sim").and_then(toml::Value::as_table_mut) {
+            sim.remove("model");
+        }
+    }
+    toml::to_string(&file).expect("a deployment serializes")
 }
 
 /// A unique iceoryx2 namespace for one test. Its files are removed when it is dropped;

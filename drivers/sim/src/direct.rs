@@ -32,6 +32,8 @@ enum DevicePublisher {
 }
 
 struct DeviceState {
+    /// Index in [`Scene::devices`].
+    scene_index: usize,
     publisher: DevicePublisher,
     name: Name,
     period_ns: f64,
@@ -63,17 +65,20 @@ pub struct DirectSim {
 }
 
 impl DirectSim {
-    /// Opens a channel for every simulated device and the truth channel. Time zero of the
-    /// scene is now.
+    /// Opens a channel for every device the simulator publishes directly and the truth
+    /// channel. Time zero of the scene is `t0_ns` (host clock).
     ///
     /// # Errors
     /// When the deployment has no scene, or a channel cannot be opened (e.g. another
     /// process already publishes a device's frames).
-    pub fn open(node: &Node, deployment: &Deployment) -> anyhow::Result<Self> {
+    pub fn open(node: &Node, deployment: &Deployment, t0_ns: u64) -> anyhow::Result<Self> {
         let scene = Scene::new(deployment)?;
         let health = HealthReporter::open(node, PROCESS)?;
         let mut devices = Vec::new();
-        for model in &scene.devices {
+        for (scene_index, model) in scene.devices.iter().enumerate() {
+            if !model.direct {
+                continue;
+            }
             let service = services::device_frames(&model.name);
             let publisher = match model.kind {
                 DeviceKind::Optical => DevicePublisher::Optical(Publisher::open(node, &service)?),
@@ -81,6 +86,7 @@ impl DirectSim {
             };
             info!(device = model.name, %service, rate_hz = model.rate_hz, "simulating device");
             devices.push(DeviceState {
+                scene_index,
                 publisher,
                 name: Name::new(&model.name).context("device name")?,
                 period_ns: model.frame_period_ns(),
@@ -110,7 +116,7 @@ impl DirectSim {
             truth,
             next_truth: 0,
             health,
-            t0_ns: clock::now_ns(),
+            t0_ns,
             optical: OpticalFrame::EMPTY,
             em: EmFrame::EMPTY,
             truth_frame: TruthFrame::EMPTY,
@@ -195,6 +201,7 @@ impl DirectSim {
             device_frame: frame,
         };
         let device = &mut self.devices[index];
+        let scene_index = device.scene_index;
         let published = match &mut device.publisher {
             DevicePublisher::Optical(publisher) => {
                 let out = &mut self.optical;
@@ -202,7 +209,7 @@ impl DirectSim {
                 out.stamp = stamp;
                 out.device = device.name;
                 let names = &self.tool_names;
-                self.scene.measure_optical(index, t_s, |m| {
+                self.scene.measure_optical(scene_index, t_s, |m| {
                     out.tools[out.tool_count as usize] = optical_tool(names[m.tool], &m);
                     out.tool_count += 1;
                 });
@@ -214,7 +221,7 @@ impl DirectSim {
                 out.stamp = stamp;
                 out.device = device.name;
                 let names = &self.sensor_names;
-                self.scene.measure_em(index, t_s, |c| {
+                self.scene.measure_em(scene_index, t_s, |c| {
                     out.sensors[out.sensor_count as usize] = em_sensor(names[c.tool], &c);
                     out.sensor_count += 1;
                 });

@@ -1,41 +1,170 @@
-//! `posebus-sim`: plays the simulated devices of a deployment, live.
+//! `posebus-sim`: plays the simulated devices of a deployment, live: publishes the frames of
+//! every `driver = "sim"` device and the ground truth, and emulates every NDI device that
+//! has a `[devices.sim]` model on a pseudo-terminal at its `port`; or (`posebus-sim ndi`)
+//! emulates one NDI device alone, with faults on request.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::Parser;
-use posebus_config::Deployment;
+use anyhow::Context as _;
+use clap::{Parser, Subcommand};
+use posebus_config::{Deployment, Driver, NdiModel};
 use posebus_rt::{Shutdown, clock};
 use posebus_sim::direct::{DirectSim, PROCESS};
+use posebus_sim::ndi::{self, EmulatorOptions, Fault};
+use tracing::error;
 
-/// The posebus scene simulator: publishes the frames of every device with `driver = "sim"`
-/// and the ground truth (`posebus/sim/truth`) until stopped.
+/// The posebus scene simulator.
 #[derive(Parser)]
 #[command(version)]
 struct Args {
     /// Deployment file (default: the embedded default deployment).
-    #[arg(long)]
+    #[arg(long, global = true)]
     config: Option<PathBuf>,
     /// Stop after this many seconds.
-    #[arg(long)]
+    #[arg(long, global = true)]
     duration: Option<f64>,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Emulate one NDI device (Polaris, Vega, Aurora) on a pseudo-terminal.
+    Ndi(NdiArgs),
+}
+
+#[derive(clap::Args)]
+struct NdiArgs {
+    /// The model to play.
+    #[arg(long, value_parser = parse_model)]
+    model: NdiModel,
+    /// Make this path a link to the terminal (the driver's `port`).
+    #[arg(long)]
+    link: PathBuf,
+    /// The deployment device it plays (default: the first device the model can be).
+    #[arg(long)]
+    device: Option<String>,
+    /// The deployment whose scene drives it (same as --config).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Start the frame counter here (e.g. 4294967000 to see it wrap).
+    #[arg(long, default_value_t = 0)]
+    frame_start: u32,
+    /// Inject a fault: KIND@START_S+DURATION_S, KIND one of bit-flip, drop-byte, truncate,
+    /// silence, hang-up, garbage (repeatable).
+    #[arg(long = "fault")]
+    faults: Vec<Fault>,
+    /// Plug a wired tool in late: TOOL@SECONDS (repeatable).
+    #[arg(long = "plug", value_parser = parse_plug)]
+    plugs: Vec<(String, f64)>,
+}
+
+fn parse_model(name: &str) -> Result<NdiModel, String> {
+    NdiModel::parse(name).ok_or_else(|| format!("{name:?}: polaris, vega or aurora"))
+}
+
+fn parse_plug(text: &str) -> Result<(String, f64), String> {
+    let (tool, at) = text
+        .split_once('@')
+        .ok_or_else(|| format!("{text:?}: expected TOOL@SECONDS"))?;
+    let at: f64 = at
+        .parse()
+        .ok()
+        .filter(|s: &f64| s.is_finite() && *s >= 0.0)
+        .ok_or_else(|| format!("{text:?}: expected TOOL@SECONDS"))?;
+    Ok((tool.to_string(), at))
 }
 
 fn main() -> ExitCode {
     posebus_rt::logging::init(PROCESS);
     let args = Args::parse();
-    let deployment = match Deployment::load_for_main(args.config.as_deref()) {
+    let config = match &args.command {
+        Some(Command::Ndi(ndi)) => ndi.scene.as_ref().or(args.config.as_ref()),
+        None => args.config.as_ref(),
+    };
+    let deployment = match Deployment::load_for_main(config.map(PathBuf::as_path)) {
         Ok(deployment) => deployment,
         Err(code) => return code,
     };
-    posebus_rt::exit::from_run(run(&deployment, args.duration))
+    let until = args.duration.map(|s| clock::now_ns() + (s * 1e9) as u64);
+    posebus_rt::exit::from_run(match args.command {
+        Some(Command::Ndi(ndi)) => emulate_one(&deployment, ndi, until),
+        None => run(&deployment, until),
+    })
 }
 
-fn run(deployment: &Deployment, duration_s: Option<f64>) -> anyhow::Result<()> {
+/// Direct devices and truth on this thread, each emulated device on its own.
+fn run(deployment: &Deployment, until: Option<u64>) -> anyhow::Result<()> {
     let shutdown = Shutdown::install()?;
     let node = posebus_transport::create_node("posebus-sim")?;
-    let mut sim = DirectSim::open(&node, deployment)?;
-    let until = duration_s.map(|s| clock::now_ns() + (s * 1e9) as u64);
+    let t0 = clock::now_ns();
+    let mut sim = DirectSim::open(&node, deployment, t0)?;
+    let emulators: Vec<_> = deployment
+        .emulated_devices()
+        .map(|(device, model)| {
+            let Driver::Ndi(ndi) = &device.driver else {
+                unreachable!("emulated devices have an NDI driver")
+            };
+            let options = EmulatorOptions {
+                model,
+                device: device.name.clone(),
+                link: ndi.port.clone(),
+                frame_start: 0,
+                faults: Vec::new(),
+                late_plugs: Vec::new(),
+                scene_t0_ns: t0,
+            };
+            let (deployment, shutdown) = (deployment.clone(), shutdown.clone());
+            std::thread::Builder::new()
+                .name(format!("emulate-{}", device.name))
+                .spawn(move || {
+                    let result = ndi::run(&deployment, &options, &shutdown, until);
+                    if let Err(e) = &result {
+                        error!(device = options.device, "emulator failed: {e:#}");
+                        shutdown.request();
+                    }
+                    result
+                })
+                .context("starting an emulator thread")
+        })
+        .collect::<anyhow::Result<_>>()?;
     sim.run(&shutdown, until);
+    shutdown.request();
+    for emulator in emulators {
+        emulator
+            .join()
+            .map_err(|_| anyhow::anyhow!("an emulator thread panicked"))??;
+    }
+    Ok(())
+}
+
+fn emulate_one(deployment: &Deployment, args: NdiArgs, until: Option<u64>) -> anyhow::Result<()> {
+    let shutdown = Shutdown::install()?;
+    let device = match args.device {
+        Some(name) => name,
+        None => deployment
+            .devices
+            .iter()
+            .find(|d| d.kind == args.model.kind() && d.sim.is_some())
+            .map(|d| d.name.clone())
+            .with_context(|| {
+                format!(
+                    "no device in {} that a {} could be",
+                    deployment.origin,
+                    args.model.as_str()
+                )
+            })?,
+    };
+    let options = EmulatorOptions {
+        model: args.model,
+        device,
+        link: args.link,
+        frame_start: args.frame_start,
+        faults: args.faults,
+        late_plugs: args.plugs,
+        scene_t0_ns: clock::now_ns(),
+    };
+    ndi::run(deployment, &options, &shutdown, until)?;
     Ok(())
 }

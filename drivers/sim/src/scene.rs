@@ -73,6 +73,9 @@ pub struct SimDeviceModel {
     pub rate_hz: f64,
     /// Delay between a measurement and its arrival, ns.
     pub latency_ns: u64,
+    /// Whether the simulator publishes its frames directly (`driver = "sim"`), rather than
+    /// emulating the device for its real driver.
+    pub direct: bool,
     /// The noise and clock model.
     pub model: SimDevice,
     rng: StdRng,
@@ -153,23 +156,22 @@ impl Scene {
                 }
             })
             .collect();
-        #[allow(
-            clippy::unnecessary_filter_map,
-            reason = "devices of other drivers are not simulated"
-        )]
+        // Every device the simulator plays: published directly or emulated on its wire.
         let devices = deployment
             .devices
             .iter()
             .enumerate()
-            .filter_map(|(i, d)| match &d.driver {
-                Driver::Sim(model) => Some(SimDeviceModel {
+            .filter_map(|(i, d)| {
+                let model = d.sim.as_ref()?;
+                Some(SimDeviceModel {
                     name: d.name.clone(),
                     kind: d.kind,
                     rate_hz: d.rate_hz,
                     latency_ns: d.latency_ns,
+                    direct: matches!(d.driver, Driver::Sim),
                     model: model.clone(),
                     rng: StdRng::seed_from_u64(scene.seed.wrapping_mul(31).wrapping_add(i as u64)),
-                }),
+                })
             })
             .collect();
         Ok(Self {

@@ -20,7 +20,7 @@ pub mod calibration_file;
 mod raw;
 mod resolve;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 pub use posebus_rt::RealtimeRequest;
 
@@ -124,6 +124,9 @@ pub struct Device {
     pub latency_ns: u64,
     /// Which process drives it.
     pub driver: Driver,
+    /// How the simulator plays it: always present for `driver = "sim"`; for a real driver,
+    /// present when the simulator emulates the device on its wire protocol.
+    pub sim: Option<SimDevice>,
 }
 
 impl Device {
@@ -136,8 +139,91 @@ impl Device {
 /// Which process drives a device.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Driver {
-    /// The scene simulator plays the device.
-    Sim(SimDevice),
+    /// The scene simulator publishes the device's frames itself.
+    Sim,
+    /// `posebus-ndi` drives an NDI Combined API device over a serial line.
+    Ndi(NdiDevice),
+}
+
+/// An NDI Combined API device (Polaris, Vega, Aurora) on a serial line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NdiDevice {
+    /// The serial device (`/dev/ttyUSB0`, or the link an emulator makes). A relative path is
+    /// relative to [`runtime_dir`].
+    pub port: PathBuf,
+    /// The line rate the driver negotiates with `COMM`, bits per second.
+    pub baud: u32,
+    /// How the driver polls.
+    pub reply: NdiReply,
+    /// Ask for each tool's marker positions (BX option 0x0008) where the device has them.
+    pub marker_positions: bool,
+    /// How long the driver waits for a reply before it counts the device as silent, ns.
+    pub reply_timeout_ns: u64,
+    /// The driver's scheduling (default: `SCHED_FIFO` 60 and locked memory when
+    /// permitted, so that polling keeps up with the device's frames on a loaded host).
+    pub realtime: RealtimeRequest,
+}
+
+/// The tracking command the NDI driver polls with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NdiReply {
+    /// `BX`: binary, with marker positions.
+    Bx,
+    /// `TX`: text, transforms only (for firmware whose BX misbehaves).
+    Tx,
+}
+
+/// Which device an emulator plays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NdiModel {
+    /// Polaris Spectra/Vicra: optical, 60 Hz.
+    Polaris,
+    /// Polaris Vega: optical, 60 Hz.
+    Vega,
+    /// Aurora: electromagnetic, 40 Hz.
+    Aurora,
+}
+
+impl NdiModel {
+    /// The name in configuration files and on the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            NdiModel::Polaris => "polaris",
+            NdiModel::Vega => "vega",
+            NdiModel::Aurora => "aurora",
+        }
+    }
+
+    /// The model of a name.
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "polaris" => Some(NdiModel::Polaris),
+            "vega" => Some(NdiModel::Vega),
+            "aurora" => Some(NdiModel::Aurora),
+            _ => None,
+        }
+    }
+
+    /// What the model measures.
+    pub fn kind(self) -> DeviceKind {
+        match self {
+            NdiModel::Polaris | NdiModel::Vega => DeviceKind::Optical,
+            NdiModel::Aurora => DeviceKind::Em,
+        }
+    }
+}
+
+/// Where a deployment's run-time files live (emulator links, by default): the directory
+/// `posebus-<prefix>` in the temporary directory, `<prefix>` being `POSEBUS_IPC_PREFIX` (or
+/// `default`), so that deployments in different namespaces do not collide.
+pub fn runtime_dir() -> PathBuf {
+    let prefix = std::env::var("POSEBUS_IPC_PREFIX").unwrap_or_else(|_| "default".into());
+    runtime_dir_for(&prefix)
+}
+
+/// [`runtime_dir`] of the namespace `prefix`.
+pub fn runtime_dir_for(prefix: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("posebus-{prefix}"))
 }
 
 /// The simulated device model.
@@ -149,6 +235,9 @@ pub struct SimDevice {
     pub noise_rad: f64,
     /// How much faster the device's frame clock runs than the host clock, ppm.
     pub clock_drift_ppm: f64,
+    /// The device an emulator plays on the wire (`model` in the file; devices with
+    /// `driver = "ndi"` only).
+    pub emulate: Option<NdiModel>,
 }
 
 /// A tracked tool.
@@ -164,6 +253,9 @@ pub struct Tool {
     pub marker_sigma_mm: f64,
     /// The EM coil on the tool, if any.
     pub em: Option<ToolEm>,
+    /// Its NDI tool definition file (passive tools; uploaded with `PVWR`). Without one the
+    /// tool is wired (active tool, Aurora coil) and found by the device.
+    pub rom: Option<PathBuf>,
 }
 
 impl Tool {
@@ -461,11 +553,17 @@ impl Deployment {
         self.tools.iter().find(|t| t.name == name)
     }
 
-    /// Whether any device is played by the simulator.
+    /// Whether the simulator publishes any device's frames directly.
     pub fn has_simulated_devices(&self) -> bool {
+        self.devices.iter().any(|d| matches!(d.driver, Driver::Sim))
+    }
+
+    /// The devices the simulator emulates on their wire protocol, with the model it plays.
+    pub fn emulated_devices(&self) -> impl Iterator<Item = (&Device, NdiModel)> {
         self.devices
             .iter()
-            .any(|d| matches!(d.driver, Driver::Sim(_)))
+            .filter_map(|d| Some((d, d.sim.as_ref()?.emulate?)))
+            .filter(|(d, _)| matches!(d.driver, Driver::Ndi(_)))
     }
 }
 

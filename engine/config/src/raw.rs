@@ -46,6 +46,18 @@ pub struct Device {
     pub rate_hz: Option<Spanned<f64>>,
     pub latency_ms: Option<Spanned<f64>>,
     pub sim: Option<SimDevice>,
+    pub ndi: Option<NdiDevice>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NdiDevice {
+    pub port: Spanned<String>,
+    pub baud: Option<Spanned<i64>>,
+    pub reply: Option<Spanned<String>>,
+    pub marker_positions: Option<bool>,
+    pub reply_timeout_ms: Option<Spanned<f64>>,
+    pub realtime: Option<Realtime>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -54,6 +66,7 @@ pub struct SimDevice {
     pub noise_mm: Option<Spanned<Vec<f64>>>,
     pub noise_deg: Option<Spanned<f64>>,
     pub clock_drift_ppm: Option<Spanned<f64>>,
+    pub model: Option<Spanned<String>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -66,6 +79,7 @@ pub struct Tool {
     pub em_device: Option<Spanned<String>>,
     pub em_sensor: Option<Spanned<String>>,
     pub em_calibration: Option<EmCalibration>,
+    pub rom: Option<Spanned<String>>,
 }
 
 #[derive(Debug, Deserialize)]

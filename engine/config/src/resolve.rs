@@ -62,6 +62,15 @@ struct Checker<'a> {
 }
 
 impl Checker<'_> {
+    /// A path given in the file: relative paths are relative to the file's folder.
+    fn beside_file(&self, path: &str) -> PathBuf {
+        let origin = Path::new(self.origin);
+        match origin.parent() {
+            Some(folder) if origin.is_file() && !folder.as_os_str().is_empty() => folder.join(path),
+            _ => PathBuf::from(path),
+        }
+    }
+
     fn at(&self, span: Range<usize>, message: impl Into<String>) -> ConfigError {
         let (line, column) = line_column(self.text, span.start);
         ConfigError::At {
@@ -225,7 +234,7 @@ pub(crate) fn resolve(
         Some(scene) => Some(resolve_scene(&c, scene, &tools)?),
         None => None,
     };
-    if scene.is_none() && devices.iter().any(|d| matches!(d.driver, Driver::Sim(_))) {
+    if scene.is_none() && devices.iter().any(|d| matches!(d.driver, Driver::Sim)) {
         return Err(c.whole(
             "a device has driver = \"sim\" but there is no [scene] section describing what it sees",
         ));
@@ -372,48 +381,67 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             &format!("{key}.latency_ms"),
             Bounds::within(0.0, 10_000.0, "between 0 and 10000 ms"),
         )?;
+        let emulate = match d.sim.as_ref().and_then(|s| s.model.as_ref()) {
+            Some(model) => {
+                let parsed = NdiModel::parse(model.get_ref()).ok_or_else(|| {
+                    c.at(
+                        model.span(),
+                        format!(
+                            "{key}.sim.model {:?} is unknown (known: \"polaris\", \"vega\", \"aurora\")",
+                            model.get_ref()
+                        ),
+                    )
+                })?;
+                if parsed.kind() != kind {
+                    return Err(c.at(
+                        model.span(),
+                        format!(
+                            "{key}.sim.model {:?} does not measure what kind says",
+                            model.get_ref()
+                        ),
+                    ));
+                }
+                Some(parsed)
+            }
+            None => None,
+        };
         let driver = match d.driver.get_ref().as_str() {
             "sim" => {
-                let sim = d.sim.as_ref();
-                let noise_mm = match sim.and_then(|s| s.noise_mm.as_ref()) {
-                    Some(n) => {
-                        let v = c.vector3(n, &format!("{key}.sim.noise_mm"))?;
-                        if v.iter().any(|x| *x < 0.0) {
-                            return Err(
-                                c.at(n.span(), format!("{key}.sim.noise_mm must not be negative"))
-                            );
-                        }
-                        v
-                    }
-                    None => match kind {
-                        DeviceKind::Optical => [0.25, 0.25, 0.25],
-                        DeviceKind::Em => [0.5, 0.5, 0.5],
-                    },
+                if let Some(ndi) = &d.ndi {
+                    return Err(c.at(
+                        ndi.port.span(),
+                        format!("{key}.ndi is for driver = \"ndi\""),
+                    ));
+                }
+                if emulate.is_some() {
+                    return Err(c.at(
+                        d.driver.span(),
+                        format!("{key}.sim.model is for devices with driver = \"ndi\" that the simulator emulates"),
+                    ));
+                }
+                Driver::Sim
+            }
+            "ndi" => {
+                let Some(ndi) = &d.ndi else {
+                    return Err(c.at(
+                        d.driver.span(),
+                        format!(
+                            "{key} has driver = \"ndi\" but no [devices.ndi] table with its port"
+                        ),
+                    ));
                 };
-                let noise_deg = c.optional(
-                    &sim.and_then(|s| s.noise_deg.clone()),
-                    0.3,
-                    &format!("{key}.sim.noise_deg"),
-                    Bounds::within(0.0, 90.0, "between 0 and 90 degrees"),
-                )?;
-                let clock_drift_ppm = c.optional(
-                    &sim.and_then(|s| s.clock_drift_ppm.clone()),
-                    0.0,
-                    &format!("{key}.sim.clock_drift_ppm"),
-                    Bounds::within(-10_000.0, 10_000.0, "between -10000 and 10000 ppm"),
-                )?;
-                Driver::Sim(SimDevice {
-                    noise_mm,
-                    noise_rad: noise_deg.to_radians(),
-                    clock_drift_ppm,
-                })
+                Driver::Ndi(resolve_ndi(c, ndi, &key)?)
             }
             other => {
                 return Err(c.at(
                     d.driver.span(),
-                    format!("{key}.driver {other:?} is unknown (known: \"sim\")"),
+                    format!("{key}.driver {other:?} is unknown (known: \"sim\", \"ndi\")"),
                 ));
             }
+        };
+        let sim = match (&d.sim, &driver) {
+            (None, Driver::Ndi(_)) => None,
+            (sim, _) => Some(resolve_sim_model(c, sim.as_ref(), kind, &key, emulate)?),
         };
         devices.push(Device {
             name,
@@ -421,9 +449,118 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             rate_hz,
             latency_ns: (latency_ms * 1e6).round() as u64,
             driver,
+            sim,
         });
     }
     Ok(devices)
+}
+
+fn resolve_sim_model(
+    c: &Checker,
+    sim: Option<&raw::SimDevice>,
+    kind: DeviceKind,
+    key: &str,
+    emulate: Option<NdiModel>,
+) -> Result<SimDevice, ConfigError> {
+    let noise_mm = match sim.and_then(|s| s.noise_mm.as_ref()) {
+        Some(n) => {
+            let v = c.vector3(n, &format!("{key}.sim.noise_mm"))?;
+            if v.iter().any(|x| *x < 0.0) {
+                return Err(c.at(n.span(), format!("{key}.sim.noise_mm must not be negative")));
+            }
+            v
+        }
+        None => match kind {
+            DeviceKind::Optical => [0.25, 0.25, 0.25],
+            DeviceKind::Em => [0.5, 0.5, 0.5],
+        },
+    };
+    let noise_deg = c.optional(
+        &sim.and_then(|s| s.noise_deg.clone()),
+        0.3,
+        &format!("{key}.sim.noise_deg"),
+        Bounds::within(0.0, 90.0, "between 0 and 90 degrees"),
+    )?;
+    let clock_drift_ppm = c.optional(
+        &sim.and_then(|s| s.clock_drift_ppm.clone()),
+        0.0,
+        &format!("{key}.sim.clock_drift_ppm"),
+        Bounds::within(-10_000.0, 10_000.0, "between -10000 and 10000 ppm"),
+    )?;
+    Ok(SimDevice {
+        noise_mm,
+        noise_rad: noise_deg.to_radians(),
+        clock_drift_ppm,
+        emulate,
+    })
+}
+
+/// Line rates an NDI device can be switched to that Linux can set on a serial port.
+const NDI_HOST_RATES: [u32; 7] = [9600, 19200, 38400, 57600, 115200, 230400, 921600];
+
+fn resolve_ndi(c: &Checker, ndi: &raw::NdiDevice, key: &str) -> Result<NdiDevice, ConfigError> {
+    let port = PathBuf::from(ndi.port.get_ref());
+    if port.as_os_str().is_empty() {
+        return Err(c.at(ndi.port.span(), format!("{key}.ndi.port must not be empty")));
+    }
+    let port = if port.is_relative() {
+        runtime_dir().join(port)
+    } else {
+        port
+    };
+    let baud = match &ndi.baud {
+        None => 115_200,
+        Some(b) => match u32::try_from(*b.get_ref()) {
+            Ok(rate) if NDI_HOST_RATES.contains(&rate) => rate,
+            Ok(14_400 | 1_228_739) => {
+                return Err(c.at(
+                    b.span(),
+                    format!(
+                        "{key}.ndi.baud {}: the device has this rate but Linux cannot set it on a serial port (use one of {NDI_HOST_RATES:?})",
+                        b.get_ref()
+                    ),
+                ));
+            }
+            _ => {
+                return Err(c.at(
+                    b.span(),
+                    format!("{key}.ndi.baud must be one of {NDI_HOST_RATES:?}"),
+                ));
+            }
+        },
+    };
+    let reply = match ndi.reply.as_ref().map(|r| r.get_ref().as_str()) {
+        None | Some("bx") => NdiReply::Bx,
+        Some("tx") => NdiReply::Tx,
+        Some(other) => {
+            return Err(c.at(
+                ndi.reply.as_ref().map(|r| r.span()).unwrap_or_default(),
+                format!("{key}.ndi.reply {other:?} is unknown (known: \"bx\", \"tx\")"),
+            ));
+        }
+    };
+    let reply_timeout_ms = c.optional(
+        &ndi.reply_timeout_ms,
+        500.0,
+        &format!("{key}.ndi.reply_timeout_ms"),
+        Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
+    )?;
+    let realtime = match &ndi.realtime {
+        Some(_) => c.realtime(&ndi.realtime, &format!("{key}.ndi.realtime"))?,
+        None => RealtimeRequest {
+            fifo_priority: Some(60),
+            lock_memory: true,
+            ..RealtimeRequest::default()
+        },
+    };
+    Ok(NdiDevice {
+        port,
+        baud,
+        reply,
+        marker_positions: ndi.marker_positions.unwrap_or(true),
+        reply_timeout_ns: (reply_timeout_ms * 1e6).round() as u64,
+        realtime,
+    })
 }
 
 fn resolve_tools(
@@ -524,12 +661,32 @@ fn resolve_tools(
                 ));
             }
         };
+        let rom = match &t.rom {
+            Some(rom) => {
+                let path = c.beside_file(rom.get_ref());
+                let len = std::fs::metadata(&path)
+                    .map_err(|e| c.at(rom.span(), format!("{key}.rom {}: {e}", path.display())))?
+                    .len();
+                if len == 0 || len > 1024 {
+                    return Err(c.at(
+                        rom.span(),
+                        format!(
+                            "{key}.rom {} has {len} bytes: an NDI tool definition has 1 to 1024",
+                            path.display()
+                        ),
+                    ));
+                }
+                Some(path)
+            }
+            None => None,
+        };
         tools.push(Tool {
             name,
             optical_device,
             markers_mm,
             marker_sigma_mm,
             em,
+            rom,
         });
     }
     for device in devices {
@@ -578,12 +735,7 @@ fn resolve_calibration(
     let (tool_from_coil, optical_from_em, residual) =
         match (&cal.file, &cal.tool_from_coil, &cal.optical_from_em) {
             (Some(file), None, None) => {
-                let base = Path::new(c.origin)
-                    .parent()
-                    .filter(|p| Path::new(c.origin).is_file() && !p.as_os_str().is_empty());
-                let path = base
-                    .map(|b| b.join(file.get_ref()))
-                    .unwrap_or_else(|| PathBuf::from(file.get_ref()));
+                let path = c.beside_file(file.get_ref());
                 let loaded = CalibrationFile::load(&path, tool)
                     .map_err(|e| c.at(file.span(), format!("{key}.file: {e}")))?;
                 // The residual RMS of the calibration bounds the chain's uncertainty (per axis).

@@ -233,3 +233,101 @@ fn an_inconsistent_calibration_file_is_refused_with_its_location() {
             .contains("calibration.toml")
     );
 }
+
+fn ndi_device(ndi: &str, sim: &str) -> String {
+    format!(
+        r#"
+[[devices]]
+name = "optical"
+kind = "optical"
+driver = "ndi"
+[devices.ndi]
+{ndi}
+{sim}
+
+[[tools]]
+name = "pointer"
+optical_device = "optical"
+markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]
+"#
+    )
+}
+
+#[test]
+fn an_ndi_device_resolves_with_defaults_and_an_emulation_model() {
+    let d = resolve(&ndi_device(
+        "port = \"/dev/ttyUSB0\"",
+        "[devices.sim]\nmodel = \"vega\"",
+    ))
+    .unwrap();
+    let device = &d.devices[0];
+    let Driver::Ndi(ndi) = &device.driver else {
+        panic!("{:?}", device.driver)
+    };
+    assert_eq!(ndi.port, PathBuf::from("/dev/ttyUSB0"));
+    assert_eq!(
+        (ndi.baud, ndi.reply, ndi.marker_positions),
+        (115_200, NdiReply::Bx, true)
+    );
+    assert_eq!(ndi.realtime.fifo_priority, Some(60));
+    assert_eq!(device.sim.as_ref().unwrap().emulate, Some(NdiModel::Vega));
+    assert_eq!(d.emulated_devices().count(), 1);
+    assert!(!d.has_simulated_devices());
+    // A relative port lives in the namespace's runtime directory.
+    let d = resolve(&ndi_device("port = \"polaris\"", "")).unwrap();
+    let Driver::Ndi(ndi) = &d.devices[0].driver else {
+        unreachable!()
+    };
+    assert_eq!(ndi.port, runtime_dir().join("polaris"));
+    assert!(d.devices[0].sim.is_none());
+}
+
+#[test]
+fn bad_ndi_settings_are_refused_with_what_to_use_instead() {
+    let cases = [
+        (
+            ndi_device("port = \"/dev/ttyS0\"\nbaud = 14400", ""),
+            "Linux cannot set it",
+        ),
+        (
+            ndi_device("port = \"/dev/ttyS0\"\nbaud = 12345", ""),
+            "must be one of",
+        ),
+        (
+            ndi_device("port = \"/dev/ttyS0\"\nreply = \"gx\"", ""),
+            "reply \"gx\" is unknown",
+        ),
+        (ndi_device("port = \"\"", ""), "must not be empty"),
+        (
+            ndi_device("port = \"/dev/ttyS0\"", "[devices.sim]\nmodel = \"aurora\""),
+            "does not measure what kind says",
+        ),
+        (
+            ndi_device(
+                "port = \"/dev/ttyS0\"",
+                "[devices.sim]\nmodel = \"spectra\"",
+            ),
+            "is unknown",
+        ),
+        (
+            ndi_device("port = \"/dev/ttyS0\"\nbauds = 9600", ""),
+            "unknown field",
+        ),
+        (
+            minimal().replace("driver = \"sim\"", "driver = \"ndi\""),
+            "no [devices.ndi] table",
+        ),
+        (
+            format!(
+                "{}rom = \"no-such-tool.rom\"\n",
+                ndi_device("port = \"/dev/ttyS0\"", "")
+            ),
+            "no-such-tool.rom",
+        ),
+    ];
+    for (text, expected) in cases {
+        let err = resolve(&text).unwrap_err().to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+        assert!(err.starts_with("test.toml:"), "{err}");
+    }
+}

@@ -2,7 +2,7 @@
 //! `RUST_LOG` (default `info`), each line tagged with the process name.
 
 /// Installs the stderr logger. Call once, first thing in `main`.
-pub fn init(process: &'static str) {
+pub fn init(process: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let _ = tracing_subscriber::fmt()

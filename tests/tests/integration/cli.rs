@@ -81,8 +81,10 @@ fn malformed_or_unknown_configuration_exits_2_naming_file_line_and_column() {
 fn echo_prints_fused_poses_as_json_lines_and_list_shows_services_and_dead_nodes() {
     let _watchdog = Watchdog::start("echo and list", Duration::from_secs(90));
     let ns = Namespace::new("echo");
-    let mut sim = ns.spawn("posebus-sim", &[]);
-    let mut fusion = ns.spawn("posebus-fusion", &[]);
+    let config = ns.file("direct.toml", &posebus_tests::direct_default_deployment());
+    let config = config.to_str().unwrap();
+    let mut sim = ns.spawn("posebus-sim", &["--config", config]);
+    let mut fusion = ns.spawn("posebus-fusion", &["--config", config]);
 
     let mut echo = ns.spawn(
         "posebus",

@@ -37,12 +37,14 @@ fn dead_nodes(ns: &Namespace) -> usize {
 fn a_killed_simulator_invalidates_the_pose_after_k_and_a_restart_recovers_it() {
     let _watchdog = Watchdog::start("kill test", Duration::from_secs(120));
     let ns = Namespace::new("kill");
+    let config = ns.file("direct.toml", &posebus_tests::direct_default_deployment());
+    let config = config.to_str().unwrap();
     {
         let node = ns.node("test");
         let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
         let mut stats_sub = Subscriber::<EngineStats>::open(&node, ENGINE_STATS, 16).unwrap();
-        let mut sim = ns.spawn("posebus-sim", &[]);
-        let mut fusion = ns.spawn("posebus-fusion", &[]);
+        let mut sim = ns.spawn("posebus-sim", &["--config", config]);
+        let mut fusion = ns.spawn("posebus-fusion", &["--config", config]);
         let mut poses = Vec::new();
         assert!(
             wait_until(Duration::from_secs(20), || {
@@ -90,7 +92,7 @@ fn a_killed_simulator_invalidates_the_pose_after_k_and_a_restart_recovers_it() {
         );
 
         // A new simulator cleans up the dead one's resources and the pose turns valid again.
-        let mut sim2 = ns.spawn("posebus-sim", &[]);
+        let mut sim2 = ns.spawn("posebus-sim", &["--config", config]);
         let restarted = poses.len();
         assert!(
             wait_until(Duration::from_secs(10), || {

@@ -5,4 +5,5 @@
 mod calibrate;
 mod cli;
 mod faults;
+mod ndi;
 mod pipeline;

@@ -1,7 +1,7 @@
 //! `posebus up`: starts a deployment's processes as children and stops them all cleanly.
 //!
-//! The simulator (when a device has `driver = "sim"`), the fusion engine and each robot loop
-//! run as separate processes, found next to the `posebus` executable. They inherit this
+//! The simulator (when it plays or emulates a device), one `posebus-ndi` per NDI device, the
+//! fusion engine and each robot loop run as separate processes, found next to the `posebus` executable. They inherit this
 //! process's environment (so `POSEBUS_IPC_PREFIX` selects the namespace), get SIGTERM when
 //! `posebus up` ends (also if it is killed), and are given 5 s to stop before SIGKILL.
 
@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 
 use anyhow::Context as _;
-use posebus_config::Deployment;
+use posebus_config::{Deployment, Driver};
 use posebus_rt::{Shutdown, clock};
 use tracing::{error, info, warn};
 
@@ -65,8 +65,15 @@ fn plan(
         .map(|c| vec!["--config".into(), c.display().to_string()])
         .unwrap_or_default();
     let mut plan = Vec::new();
-    if deployment.has_simulated_devices() {
+    if deployment.has_simulated_devices() || deployment.emulated_devices().next().is_some() {
         plan.push(("sim".to_string(), "posebus-sim", config_args.clone()));
+    }
+    for device in &deployment.devices {
+        if matches!(device.driver, Driver::Ndi(_)) {
+            let mut args = config_args.clone();
+            args.extend(["--device".to_string(), device.name.clone()]);
+            plan.push((format!("ndi-{}", device.name), "posebus-ndi", args));
+        }
     }
     plan.push(("fusion".to_string(), "posebus-fusion", config_args.clone()));
     for r in &deployment.robot_loops {

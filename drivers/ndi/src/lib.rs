@@ -1,0 +1,14 @@
+//! `posebus-ndi`: the driver for NDI Combined API trackers (Polaris Spectra/Vicra/Vega optical,
+//! Aurora electromagnetic) on a serial line.
+//!
+//! [`session`] runs the CAPI session (probe, line rate, tools, tracking) over a [`link`];
+//! [`timestamps`] turns the device's frame counter into measurement times; [`driver`] is the
+//! acquisition loop that publishes each new device frame into shared memory and recovers
+//! from every failure by a full re-initialization. The wire format itself is in
+//! `posebus-ndi-capi`.
+#![deny(missing_docs)]
+
+pub mod driver;
+pub mod link;
+pub mod session;
+pub mod timestamps;

@@ -1,0 +1,233 @@
+//! The serial line to the device: one write per command, replies read until their end (`\r`
+//! for text, the length in the header for BX), every read bounded by a deadline.
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use posebus_ndi_capi::bx;
+use posebus_ndi_capi::command::Command;
+use posebus_rt::clock;
+use serialport::{ClearBuffer, SerialPort, TTYPort};
+use thiserror::Error;
+
+/// Longest text reply accepted (a TX reply with many handles is about 4 KiB).
+const MAX_TEXT_REPLY: usize = 8192;
+
+/// Why the line failed.
+#[derive(Debug, Error)]
+pub enum LinkError {
+    /// The port cannot be opened (absent, busy, not a terminal).
+    #[error("cannot open {path}: {source}")]
+    Open {
+        /// The port.
+        path: PathBuf,
+        /// Why.
+        source: serialport::Error,
+    },
+    /// The port went away (cable pulled, device powered off).
+    #[error("the line was lost: {0}")]
+    Lost(std::io::Error),
+    /// No complete reply before the deadline.
+    #[error("no complete reply within {timeout_ms} ms ({received} bytes received)")]
+    Timeout {
+        /// The timeout.
+        timeout_ms: u64,
+        /// Bytes that did arrive.
+        received: usize,
+    },
+    /// The line settings cannot be changed.
+    #[error("cannot set the line: {0}")]
+    Settings(serialport::Error),
+}
+
+/// The bytes of one reply and when they arrived.
+#[derive(Debug, Clone)]
+pub struct RawReply {
+    /// The reply: a text reply up to and including `\r`, or a whole BX reply.
+    pub bytes: Vec<u8>,
+    /// Whether it is a binary (BX) reply.
+    pub binary: bool,
+    /// Host time the last byte was read, ns.
+    pub t_last_byte_ns: u64,
+}
+
+/// An open serial line.
+pub struct Link {
+    port: TTYPort,
+    path: PathBuf,
+    baud: u32,
+    pending: Vec<u8>,
+}
+
+impl Link {
+    /// Opens `path` at `baud`, 8N1, no flow control, exclusive.
+    ///
+    /// # Errors
+    /// [`LinkError::Open`].
+    pub fn open(path: &Path, baud: u32) -> Result<Self, LinkError> {
+        let port = serialport::new(path.to_string_lossy(), baud)
+            .data_bits(serialport::DataBits::Eight)
+            .parity(serialport::Parity::None)
+            .stop_bits(serialport::StopBits::One)
+            .flow_control(serialport::FlowControl::None)
+            .timeout(Duration::from_millis(100))
+            .open_native()
+            .map_err(|source| LinkError::Open {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        Ok(Self {
+            port,
+            path: path.to_path_buf(),
+            baud,
+            pending: Vec::with_capacity(2048),
+        })
+    }
+
+    /// The port's path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The line rate, bits per second.
+    pub fn baud(&self) -> u32 {
+        self.baud
+    }
+
+    /// Time one byte takes on the line (start bit, 8 data bits, stop bit), ns.
+    pub fn byte_time_ns(&self) -> f64 {
+        10.0 * 1e9 / f64::from(self.baud)
+    }
+
+    /// Changes the line rate.
+    ///
+    /// # Errors
+    /// [`LinkError::Settings`].
+    pub fn set_baud(&mut self, baud: u32) -> Result<(), LinkError> {
+        self.port.set_baud_rate(baud).map_err(LinkError::Settings)?;
+        self.baud = baud;
+        Ok(())
+    }
+
+    /// Sends one command in a single write.
+    ///
+    /// # Errors
+    /// [`LinkError::Lost`].
+    pub fn send(&mut self, command: &Command, scratch: &mut Vec<u8>) -> Result<(), LinkError> {
+        scratch.clear();
+        command.encode(scratch);
+        self.port.write_all(scratch).map_err(LinkError::Lost)?;
+        Ok(())
+    }
+
+    /// Forgets everything received and not yet read, and what the terminal buffers.
+    pub fn discard_input(&mut self) {
+        self.pending.clear();
+        let _ = self.port.clear(ClearBuffer::Input);
+    }
+
+    /// Reads and drops bytes until the line has been quiet for `quiet_ns` (or `max_ns`
+    /// passed): after a corrupt reply, the rest of it must not be taken for the next one.
+    /// Returns the number of bytes dropped.
+    ///
+    /// # Errors
+    /// [`LinkError::Lost`].
+    pub fn drain(&mut self, quiet_ns: u64, max_ns: u64) -> Result<usize, LinkError> {
+        let mut dropped = self.pending.len();
+        self.pending.clear();
+        let start = clock::now_ns();
+        let mut buffer = [0u8; 512];
+        loop {
+            let now = clock::now_ns();
+            if now - start >= max_ns {
+                return Ok(dropped);
+            }
+            match self.read_some(&mut buffer, quiet_ns.min(max_ns - (now - start)))? {
+                0 => return Ok(dropped),
+                n => dropped += n,
+            }
+        }
+    }
+
+    /// Sends a serial break of `duration` (the device resets and answers `RESET` at 9600).
+    /// Returns false if the port cannot carry one: a pseudo-terminal (an emulator) accepts
+    /// the request and drops it.
+    pub fn send_break(&mut self, duration: Duration) -> bool {
+        let pseudo_terminal =
+            std::fs::canonicalize(&self.path).is_ok_and(|p| p.starts_with("/dev/pts"));
+        if pseudo_terminal || self.port.set_break().is_err() {
+            return false;
+        }
+        std::thread::sleep(duration);
+        self.port.clear_break().is_ok()
+    }
+
+    /// Reads one reply: binary if it starts with the BX magic, text up to `\r` otherwise.
+    ///
+    /// # Errors
+    /// [`LinkError::Timeout`] when no whole reply arrives within `timeout_ns`;
+    /// [`LinkError::Lost`]. A BX header with a bad CRC is returned as a reply of its 6 bytes
+    /// (the caller's decoder rejects it).
+    pub fn read_reply(&mut self, timeout_ns: u64) -> Result<RawReply, LinkError> {
+        let deadline = clock::now_ns() + timeout_ns;
+        let mut buffer = [0u8; 1024];
+        loop {
+            if let Some(reply) = self.take_reply() {
+                return Ok(reply);
+            }
+            let now = clock::now_ns();
+            if now >= deadline {
+                return Err(LinkError::Timeout {
+                    timeout_ms: timeout_ns / 1_000_000,
+                    received: self.pending.len(),
+                });
+            }
+            let n = self.read_some(&mut buffer, deadline - now)?;
+            self.pending.extend_from_slice(&buffer[..n]);
+        }
+    }
+
+    /// A whole reply at the start of the pending bytes, if there is one.
+    fn take_reply(&mut self) -> Option<RawReply> {
+        let binary = self.pending.starts_with(&[0xC4, 0xA5]);
+        let end = if binary {
+            let header: &[u8; bx::HEADER_LEN] =
+                self.pending.get(..bx::HEADER_LEN)?.try_into().ok()?;
+            match bx::reply_len(header) {
+                Ok(len) if self.pending.len() >= len => len,
+                Ok(_) => return None,
+                // A corrupt header: its length cannot be trusted.
+                Err(_) => bx::HEADER_LEN,
+            }
+        } else {
+            match self.pending.iter().position(|&b| b == b'\r') {
+                Some(i) => i + 1,
+                None if self.pending.len() > MAX_TEXT_REPLY => self.pending.len(),
+                None => return None,
+            }
+        };
+        let bytes: Vec<u8> = self.pending.drain(..end).collect();
+        Some(RawReply {
+            bytes,
+            binary,
+            t_last_byte_ns: clock::now_ns(),
+        })
+    }
+
+    /// Reads what is there, waiting at most `wait_ns`; 0 when nothing came.
+    fn read_some(&mut self, buffer: &mut [u8], wait_ns: u64) -> Result<usize, LinkError> {
+        let wait = Duration::from_nanos(wait_ns.max(1_000_000));
+        let _ = self.port.set_timeout(wait);
+        match self.port.read(buffer) {
+            Ok(0) => Err(LinkError::Lost(std::io::Error::new(
+                std::io::ErrorKind::UnexpectedEof,
+                "end of file on the port",
+            ))),
+            Ok(n) => Ok(n),
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => Ok(0),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => Ok(0),
+            Err(e) => Err(LinkError::Lost(e)),
+        }
+    }
+}

@@ -1,0 +1,495 @@
+//! One CAPI session with a device: probe, line rate, identification, tools, tracking, and
+//! the polling round trip.
+//!
+//! ```text
+//! open at 9600 -> INIT (also at the configured rate, then after a serial break)
+//!   -> COMM to the configured rate (OKAY at the old rate; switch 100 ms later) -> VER:0
+//!   -> passive tools: PHRQ, PVWR x 16 -> every occupied handle: PINIT, PENA:hhD -> TSTART
+//!   -> BX:080B (TX:0801) ... ; TSTOP at the end
+//! ```
+//!
+//! When a BX reply's system status says a port became occupied (a wired tool was plugged
+//! in), tracking stops, the new handles are initialized and enabled, and tracking resumes.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use posebus_config::{DeviceKind, NdiReply};
+use posebus_ndi_capi::bx::{self, BxReply};
+use posebus_ndi_capi::command::{CommSettings, Command, TrackingPriority, phsr_option};
+use posebus_ndi_capi::reply::{self, Family, ReplyError};
+use posebus_ndi_capi::rom::ToolDefinition;
+use posebus_ndi_capi::tx::{self, TxReply};
+use posebus_ndi_capi::{Baud, system_status};
+use thiserror::Error;
+use tracing::{info, warn};
+
+use crate::link::{Link, LinkError, RawReply};
+
+/// How long a device may take to answer `INIT`.
+const INIT_TIMEOUT_NS: u64 = 300_000_000;
+/// How long a device may take to answer `RESET` after a serial break.
+const RESET_TIMEOUT_NS: u64 = 5_000_000_000;
+/// The host waits this long after `COMM`'s `OKAY` before it switches its own rate.
+const COMM_SETTLE: Duration = Duration::from_millis(100);
+/// The BX options that some firmware refuses.
+const MARKER_OPTIONS: u16 = bx::options::TOOL_AND_MARKER_INFO | bx::options::MARKER_POSITIONS;
+/// Retries of a setup command whose reply was corrupted.
+const SETUP_RETRIES: usize = 3;
+
+/// A tool the driver expects on the device.
+#[derive(Debug, Clone)]
+pub struct ToolSpec {
+    /// Its name in the frames (the deployment's tool, or the EM sensor's name).
+    pub name: String,
+    /// Markers of its geometry (optical).
+    pub marker_count: usize,
+    /// Its tool definition (passive tools); `None`: wired, found by the device.
+    pub definition: Option<ToolDefinition>,
+}
+
+/// What the session needs to know.
+#[derive(Debug, Clone)]
+pub struct SessionConfig {
+    /// The serial port.
+    pub port: PathBuf,
+    /// The rate to negotiate.
+    pub baud: Baud,
+    /// What the device must be.
+    pub kind: DeviceKind,
+    /// Poll with BX or TX.
+    pub reply: NdiReply,
+    /// Ask for marker positions (optical devices, BX).
+    pub marker_positions: bool,
+    /// How long to wait for a reply.
+    pub reply_timeout_ns: u64,
+    /// The tools, in deployment order.
+    pub tools: Vec<ToolSpec>,
+}
+
+/// Why a session failed or a poll yielded nothing.
+#[derive(Debug, Error)]
+pub enum SessionError {
+    /// The line failed.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// The device does not answer `INIT` (at 9600, at the configured rate, nor after a
+    /// serial break).
+    #[error("the device does not answer INIT (tried 9600 and {0} baud, and a serial break)")]
+    Silent(u32),
+    /// A reply was corrupt or not what the command expects.
+    #[error("{command}: {error}")]
+    Reply {
+        /// The command.
+        command: &'static str,
+        /// What was wrong.
+        error: ReplyError,
+    },
+    /// The device is not the kind the deployment says.
+    #[error("the device on the port is {found:?}, the deployment says {expected:?}")]
+    WrongDevice {
+        /// What VER says.
+        found: Family,
+        /// What the deployment says.
+        expected: DeviceKind,
+    },
+    /// A tool could not be set up.
+    #[error("tool setup: {0}")]
+    Setup(String),
+}
+
+impl SessionError {
+    /// Whether the session can go on polling after this (a corrupt or refused reply), as
+    /// opposed to a lost line or a silent device.
+    pub fn is_recoverable(&self) -> bool {
+        matches!(self, SessionError::Reply { .. })
+    }
+}
+
+/// A port handle and the tool it tracks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Assigned {
+    /// The handle.
+    pub handle: u8,
+    /// Index in [`SessionConfig::tools`]; `None`: a handle the deployment has no tool for.
+    pub tool: Option<usize>,
+}
+
+/// A decoded tracking reply.
+#[derive(Debug, Clone)]
+pub enum Tracking {
+    /// From `BX`.
+    Bx(BxReply),
+    /// From `TX`.
+    Tx(TxReply),
+}
+
+/// One poll's result.
+#[derive(Debug, Clone)]
+pub struct Polled {
+    /// The reply.
+    pub tracking: Tracking,
+    /// When its last byte arrived, ns.
+    pub t_last_byte_ns: u64,
+    /// Its length, bytes.
+    pub len: usize,
+    /// The BX options it was asked with.
+    pub options: u16,
+}
+
+/// A live session: the device is tracking.
+pub struct Session {
+    link: Link,
+    config: SessionConfig,
+    /// The device family, from `VER`.
+    pub family: Family,
+    /// Handles and their tools.
+    pub handles: Vec<Assigned>,
+    options: u16,
+    scratch: Vec<u8>,
+    /// Handles added after a port became occupied.
+    pub redetections: u64,
+}
+
+impl Session {
+    /// Opens the port and brings the device from any state to tracking.
+    ///
+    /// # Errors
+    /// [`SessionError`]: the port cannot be opened, the device is silent or not the
+    /// expected kind, or a tool cannot be set up.
+    pub fn connect(config: &SessionConfig) -> Result<Self, SessionError> {
+        let link = Link::open(&config.port, Baud::B9600.bits_per_second())?;
+        let mut session = Self {
+            link,
+            config: config.clone(),
+            family: Family::Unknown,
+            handles: Vec::new(),
+            options: 0,
+            scratch: Vec::with_capacity(256),
+            redetections: 0,
+        };
+        session.probe()?;
+        session.negotiate_rate()?;
+        session.identify()?;
+        session.load_passive_tools()?;
+        session.enable_new_handles()?;
+        session.options = session.initial_options();
+        session.command(
+            &Command::Tstart {
+                reset_frame_counter: false,
+            },
+            "TSTART",
+        )?;
+        info!(
+            family = ?session.family,
+            baud = session.link.baud(),
+            handles = session.handles.len(),
+            options = format_args!("{:04X}", session.options),
+            "tracking"
+        );
+        Ok(session)
+    }
+
+    /// The line.
+    pub fn link(&self) -> &Link {
+        &self.link
+    }
+
+    /// The BX options in use.
+    pub fn options(&self) -> u16 {
+        self.options
+    }
+
+    fn initial_options(&self) -> u16 {
+        let mut options = bx::options::TRANSFORMS | bx::options::NOT_NORMALLY_REPORTED;
+        let optical = matches!(self.family, Family::Polaris | Family::Vega);
+        if optical && self.config.marker_positions {
+            options |= MARKER_OPTIONS;
+        }
+        options
+    }
+
+    /// Sends a command and returns the body of its text reply; retries corrupt replies.
+    fn command(&mut self, command: &Command, name: &'static str) -> Result<Vec<u8>, SessionError> {
+        let mut attempt = 0;
+        loop {
+            self.link.send(command, &mut self.scratch)?;
+            let reply = self.link.read_reply(self.config.reply_timeout_ns)?;
+            match reply::decode_text(&reply.bytes) {
+                Ok(body) => return Ok(body.to_vec()),
+                Err(error @ (ReplyError::BadCrc { .. } | ReplyError::Malformed(_)))
+                    if attempt < SETUP_RETRIES =>
+                {
+                    warn!("{name}: {error}; resending");
+                    attempt += 1;
+                    self.link.drain(20_000_000, 500_000_000)?;
+                }
+                Err(error) => {
+                    return Err(SessionError::Reply {
+                        command: name,
+                        error,
+                    });
+                }
+            }
+        }
+    }
+
+    fn expect_okay(&mut self, command: &Command, name: &'static str) -> Result<(), SessionError> {
+        let body = self.command(command, name)?;
+        reply::expect_okay(&body).map_err(|error| SessionError::Reply {
+            command: name,
+            error,
+        })
+    }
+
+    /// `INIT` at 9600; at the configured rate (a device left there by an earlier session);
+    /// after a serial break.
+    fn probe(&mut self) -> Result<(), SessionError> {
+        let configured = self.config.baud.bits_per_second();
+        for rate in [9600, configured] {
+            self.link.set_baud(rate)?;
+            self.link.discard_input();
+            if self.try_init(INIT_TIMEOUT_NS)? {
+                return Ok(());
+            }
+        }
+        self.link.set_baud(9600)?;
+        self.link.discard_input();
+        if self.link.send_break(Duration::from_millis(250)) {
+            match self.link.read_reply(RESET_TIMEOUT_NS) {
+                Ok(reply) if matches!(reply::decode_text(&reply.bytes), Err(ReplyError::Reset)) => {
+                    if self.try_init(INIT_TIMEOUT_NS)? {
+                        return Ok(());
+                    }
+                }
+                Ok(_) | Err(LinkError::Timeout { .. }) => {}
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Err(SessionError::Silent(configured))
+    }
+
+    fn try_init(&mut self, timeout_ns: u64) -> Result<bool, SessionError> {
+        self.link.send(&Command::Init, &mut self.scratch)?;
+        match self.link.read_reply(timeout_ns) {
+            Ok(RawReply { bytes, .. }) => match reply::decode_text(&bytes) {
+                Ok(body) => Ok(reply::expect_okay(body).is_ok()),
+                // A reset device answers RESET first, then INIT works.
+                Err(ReplyError::Reset) => {
+                    self.link.send(&Command::Init, &mut self.scratch)?;
+                    let again = self.link.read_reply(timeout_ns)?;
+                    Ok(reply::decode_text(&again.bytes)
+                        .is_ok_and(|b| reply::expect_okay(b).is_ok()))
+                }
+                Err(_) => {
+                    self.link.drain(10_000_000, 200_000_000)?;
+                    Ok(false)
+                }
+            },
+            Err(LinkError::Timeout { .. }) => {
+                self.link.drain(10_000_000, 200_000_000)?;
+                Ok(false)
+            }
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    fn negotiate_rate(&mut self) -> Result<(), SessionError> {
+        let target = self.config.baud;
+        // The configuration only allows rates the host can set; never ask for another.
+        debug_assert!(target.host_settable());
+        self.expect_okay(&Command::Comm(CommSettings::eight_n_one(target)), "COMM")?;
+        std::thread::sleep(COMM_SETTLE);
+        self.link.set_baud(target.bits_per_second())?;
+        self.link.discard_input();
+        Ok(())
+    }
+
+    fn identify(&mut self) -> Result<(), SessionError> {
+        let body = self.command(&Command::Ver(0), "VER")?;
+        let version = reply::parse_version(&body).map_err(|error| SessionError::Reply {
+            command: "VER",
+            error,
+        })?;
+        let matches = match self.config.kind {
+            DeviceKind::Optical => matches!(version.family, Family::Polaris | Family::Vega),
+            DeviceKind::Em => version.family == Family::Aurora,
+        };
+        if !matches {
+            return Err(SessionError::WrongDevice {
+                found: version.family,
+                expected: self.config.kind,
+            });
+        }
+        self.family = version.family;
+        info!(
+            version = version.text.lines().next().unwrap_or(""),
+            "device identified"
+        );
+        Ok(())
+    }
+
+    /// `PHRQ` a handle for every passive tool and upload its definition.
+    fn load_passive_tools(&mut self) -> Result<(), SessionError> {
+        for index in 0..self.config.tools.len() {
+            let Some(definition) = self.config.tools[index].definition.clone() else {
+                continue;
+            };
+            let body = self.command(&Command::Phrq, "PHRQ")?;
+            let handle = reply::parse_handle(&body).map_err(|error| SessionError::Reply {
+                command: "PHRQ",
+                error,
+            })?;
+            for chunk in definition.upload(handle) {
+                self.expect_okay(&chunk, "PVWR")?;
+            }
+            self.handles.push(Assigned {
+                handle,
+                tool: Some(index),
+            });
+        }
+        Ok(())
+    }
+
+    /// `PINIT` and `PENA` every occupied handle that is not initialized, and name the wired
+    /// ones: wired tools of the deployment in order, to handles in ascending order.
+    fn enable_new_handles(&mut self) -> Result<usize, SessionError> {
+        let body = self.command(&Command::Phsr(phsr_option::NOT_INITIALIZED), "PHSR")?;
+        let mut entries = reply::parse_phsr(&body).map_err(|error| SessionError::Reply {
+            command: "PHSR",
+            error,
+        })?;
+        entries.sort_by_key(|e| e.handle);
+        let mut added = 0;
+        for entry in entries {
+            self.expect_okay(&Command::Pinit(entry.handle), "PINIT")?;
+            self.expect_okay(
+                &Command::Pena(entry.handle, TrackingPriority::Dynamic),
+                "PENA",
+            )?;
+            if self.handles.iter().any(|a| a.handle == entry.handle) {
+                continue;
+            }
+            let tool = (0..self.config.tools.len()).find(|&t| {
+                self.config.tools[t].definition.is_none()
+                    && self.handles.iter().all(|a| a.tool != Some(t))
+            });
+            match tool {
+                Some(t) => info!(
+                    handle = format_args!("{:02X}", entry.handle),
+                    tool = self.config.tools[t].name,
+                    "wired tool"
+                ),
+                None => warn!(
+                    handle = format_args!("{:02X}", entry.handle),
+                    "a tool the deployment does not name; its data is not published"
+                ),
+            }
+            self.handles.push(Assigned {
+                handle: entry.handle,
+                tool,
+            });
+            added += 1;
+        }
+        Ok(added)
+    }
+
+    /// A port became occupied while tracking: stop, set up the new handles, resume.
+    fn redetect(&mut self) -> Result<(), SessionError> {
+        self.expect_okay(&Command::Tstop, "TSTOP")?;
+        let added = self.enable_new_handles()?;
+        self.expect_okay(
+            &Command::Tstart {
+                reset_frame_counter: false,
+            },
+            "TSTART",
+        )?;
+        self.redetections += added as u64;
+        info!(added, "re-detected wired tools");
+        Ok(())
+    }
+
+    /// One tracking round trip.
+    ///
+    /// # Errors
+    /// Recoverable [`SessionError::Reply`] for a corrupt or refused reply (the line is
+    /// drained so the next reply starts clean); [`SessionError::Link`] when the line is lost
+    /// or the device does not answer.
+    pub fn poll(&mut self) -> Result<Polled, SessionError> {
+        let (command, name) = match self.config.reply {
+            NdiReply::Bx => (Command::Bx(self.options), "BX"),
+            NdiReply::Tx => (
+                Command::Tx(tx::options::TRANSFORMS | tx::options::NOT_NORMALLY_REPORTED),
+                "TX",
+            ),
+        };
+        self.link.send(&command, &mut self.scratch)?;
+        let raw = match self.link.read_reply(self.config.reply_timeout_ns) {
+            Ok(raw) => raw,
+            Err(LinkError::Timeout {
+                timeout_ms,
+                received,
+            }) if received > 0 => {
+                // A reply that stopped short: drop what came, the next poll starts clean.
+                self.link.drain(10_000_000, 200_000_000)?;
+                return Err(SessionError::Reply {
+                    command: name,
+                    error: ReplyError::TooShort(received),
+                })
+                .inspect_err(|_| warn!(timeout_ms, "truncated reply"));
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let decoded = if raw.binary {
+            bx::decode(&raw.bytes, self.options).map(Tracking::Bx)
+        } else {
+            reply::decode_text(&raw.bytes).and_then(|body| match self.config.reply {
+                NdiReply::Tx => tx::decode(body).map(Tracking::Tx),
+                // A text answer to BX is an error reply (or garbage).
+                NdiReply::Bx => Err(ReplyError::Malformed("text reply to BX")),
+            })
+        };
+        let tracking = match decoded {
+            Ok(tracking) => tracking,
+            Err(ReplyError::Device(code)) if self.options & MARKER_OPTIONS != 0 => {
+                // Firmware that refuses the marker options: fall back to transforms only.
+                warn!(
+                    code = format_args!("{code:02X}"),
+                    "the device refuses BX:{:04X}; polling transforms only", self.options
+                );
+                self.options = bx::options::TRANSFORMS | bx::options::NOT_NORMALLY_REPORTED;
+                return Err(SessionError::Reply {
+                    command: name,
+                    error: ReplyError::Device(code),
+                });
+            }
+            Err(error) => {
+                self.link.drain(10_000_000, 200_000_000)?;
+                return Err(SessionError::Reply {
+                    command: name,
+                    error,
+                });
+            }
+        };
+        let status = match &tracking {
+            Tracking::Bx(r) => r.system_status,
+            Tracking::Tx(r) => r.system_status,
+        };
+        if status & system_status::PORT_OCCUPIED != 0 {
+            self.redetect()?;
+        }
+        Ok(Polled {
+            tracking,
+            t_last_byte_ns: raw.t_last_byte_ns,
+            len: raw.bytes.len(),
+            options: self.options,
+        })
+    }
+
+    /// Stops tracking (best effort: the session is ending).
+    pub fn stop(&mut self) {
+        if let Err(e) = self.expect_okay(&Command::Tstop, "TSTOP") {
+            warn!("TSTOP: {e}");
+        }
+    }
+}

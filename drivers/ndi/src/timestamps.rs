@@ -1,0 +1,351 @@
+//! Measurement times from the device's frame counter.
+//!
+//! A polled tracker's replies reach the host late by a varying amount: the time from the
+//! device's frame to the next poll, the serial transfer, the host's scheduling (and on these
+//! VMs, stalls of the whole machine). The frame counter is the device's own clock. Arrival
+//! time is a linear function of the frame number plus a delay that is never negative, so
+//! this filter fits a line `t = a + b * frame` over a sliding window of recent frames: the
+//! slope `b` (the device's frame period in host time, clock drift included) by least squares
+//! with one-sided outlier rejection, the intercept `a` by the lower envelope of the window
+//! (the smallest `t - b * frame`), which is where a sample lands when nothing delayed it.
+//!
+//! Every sample gets a time: gaps in the frame numbers are fine (the fit is in frame
+//! numbers), a 32-bit counter that wraps is unwrapped, and a counter that jumps backwards
+//! (the device was reset) or a sample far off the line (the host was suspended) restarts
+//! the fit. Times are strictly increasing and never later than the arrival.
+
+/// Frames in the fitting window (about 2 s at 60 Hz).
+pub const WINDOW: usize = 128;
+
+/// Fewer samples than this: the slope is the nominal period, not fitted.
+const MIN_FIT: usize = 8;
+
+/// A sample this far off the current line (either way) restarts the fit, ns.
+const RESTART_AFTER_NS: f64 = 500e6;
+
+/// What happened to one sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Event {
+    /// Fitted as usual.
+    Fitted,
+    /// The first sample, or the first after a restart: its time is its arrival.
+    Started,
+    /// The 32-bit frame counter wrapped around.
+    Wrapped,
+    /// The counter went backwards or the sample was far off the line: the fit restarted.
+    Restarted,
+}
+
+/// One filtered sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Filtered {
+    /// The device frame number, unwrapped to 64 bits.
+    pub frame: u64,
+    /// The filtered arrival time, ns (subtract the device latency for the measurement time).
+    pub t_ns: u64,
+    /// What happened.
+    pub event: Event,
+}
+
+/// The frame-counter time filter of one device. Allocation-free after construction.
+#[derive(Debug, Clone)]
+pub struct FrameClock {
+    nominal_period_ns: f64,
+    frames: [u64; WINDOW],
+    times: [u64; WINDOW],
+    len: usize,
+    next: usize,
+    last_raw: Option<u32>,
+    wraps: u64,
+    last_frame: u64,
+    last_out: u64,
+    restarts: u64,
+    scratch: [f64; WINDOW],
+}
+
+impl FrameClock {
+    /// A filter for a device whose frames are nominally `nominal_period_ns` apart.
+    pub fn new(nominal_period_ns: f64) -> Self {
+        Self {
+            nominal_period_ns,
+            frames: [0; WINDOW],
+            times: [0; WINDOW],
+            len: 0,
+            next: 0,
+            last_raw: None,
+            wraps: 0,
+            last_frame: 0,
+            last_out: 0,
+            restarts: 0,
+            scratch: [0.0; WINDOW],
+        }
+    }
+
+    /// How often the fit restarted (counter reset or a jump off the line).
+    pub fn restarts(&self) -> u64 {
+        self.restarts
+    }
+
+    /// The fitted frame period, ns (the nominal one until enough samples are in).
+    pub fn period_ns(&self) -> f64 {
+        self.fit().map_or(self.nominal_period_ns, |(_, b)| b)
+    }
+
+    /// Forgets everything (a new session with the device).
+    pub fn reset(&mut self) {
+        self.len = 0;
+        self.next = 0;
+        self.last_raw = None;
+        self.wraps = 0;
+    }
+
+    /// Filters one sample: the device's 32-bit frame number and the host arrival time.
+    /// A repeated frame number (polled faster than the device's frame rate) gets the time it
+    /// got before.
+    pub fn filter(&mut self, raw_frame: u32, arrival_ns: u64) -> Filtered {
+        let mut event = Event::Fitted;
+        let frame = match self.last_raw {
+            None => {
+                event = Event::Started;
+                u64::from(raw_frame)
+            }
+            Some(last) if raw_frame < last => {
+                if last - raw_frame > u32::MAX / 2 {
+                    self.wraps += 1;
+                    event = Event::Wrapped;
+                    (self.wraps << 32) | u64::from(raw_frame)
+                } else {
+                    // Backwards by less than half the range: the device restarted its counter.
+                    self.restart();
+                    event = Event::Restarted;
+                    u64::from(raw_frame)
+                }
+            }
+            Some(_) => (self.wraps << 32) | u64::from(raw_frame),
+        };
+        self.last_raw = Some(raw_frame);
+        if self.len > 0 && frame == self.last_frame {
+            return Filtered {
+                frame,
+                t_ns: self.last_out,
+                event,
+            };
+        }
+        if let Some(predicted) = self.predict(frame)
+            && (arrival_ns as f64 - predicted).abs() > RESTART_AFTER_NS
+        {
+            self.restart();
+            event = Event::Restarted;
+        }
+        self.push(frame, arrival_ns);
+        let fitted = match self.predict(frame) {
+            Some(t) if self.len >= 2 => t.round().max(0.0) as u64,
+            _ => arrival_ns,
+        };
+        // Never after the arrival; strictly after the previous output.
+        let mut t_ns = fitted.min(arrival_ns);
+        if self.len >= 2 && t_ns <= self.last_out {
+            t_ns = self.last_out + 1;
+        }
+        if self.len == 1 && event == Event::Fitted {
+            event = Event::Started;
+        }
+        self.last_frame = frame;
+        self.last_out = t_ns;
+        Filtered { frame, t_ns, event }
+    }
+
+    fn restart(&mut self) {
+        self.len = 0;
+        self.next = 0;
+        self.restarts += 1;
+    }
+
+    fn push(&mut self, frame: u64, t_ns: u64) {
+        self.frames[self.next] = frame;
+        self.times[self.next] = t_ns;
+        self.next = (self.next + 1) % WINDOW;
+        self.len = (self.len + 1).min(WINDOW);
+    }
+
+    /// The newest sample, the origin of the fit (keeps the numbers small).
+    fn origin(&self) -> (u64, u64) {
+        let newest = (self.next + WINDOW - 1) % WINDOW;
+        (self.frames[newest], self.times[newest])
+    }
+
+    fn predict(&self, frame: u64) -> Option<f64> {
+        let (a, b) = self.fit()?;
+        let (f0, t0) = self.origin();
+        Some(t0 as f64 + a + b * (frame as f64 - f0 as f64))
+    }
+
+    /// The line through the window, relative to [`Self::origin`]: `(intercept, slope)`.
+    fn fit(&self) -> Option<(f64, f64)> {
+        if self.len == 0 {
+            return None;
+        }
+        let (f0, t0) = self.origin();
+        let point = |i: usize| {
+            (
+                self.frames[i] as f64 - f0 as f64,
+                self.times[i] as f64 - t0 as f64,
+            )
+        };
+        let slope = if self.len < MIN_FIT {
+            self.nominal_period_ns
+        } else {
+            let first = least_squares(self.len, point, |_| true)?;
+            // Delays only make samples late: drop the samples far above the first line
+            // (three robust deviations, at least 1 ms), then fit again.
+            let residual = |i: usize| {
+                let (x, y) = point(i);
+                y - (first.0 + first.1 * x)
+            };
+            let mut scratch = self.scratch;
+            for (i, slot) in scratch.iter_mut().enumerate().take(self.len) {
+                *slot = residual(i);
+            }
+            let median = quantile(&mut scratch[..self.len], 0.5);
+            for slot in scratch.iter_mut().take(self.len) {
+                *slot = (*slot - median).abs();
+            }
+            let mad = quantile(&mut scratch[..self.len], 0.5);
+            let limit = median + (3.0 * 1.4826 * mad).max(1e6);
+            least_squares(self.len, point, |i| residual(i) <= limit).map_or(first.1, |(_, b)| b)
+        };
+        let intercept = (0..self.len)
+            .map(|i| {
+                let (x, y) = point(i);
+                y - slope * x
+            })
+            .fold(f64::INFINITY, f64::min);
+        Some((intercept, slope))
+    }
+}
+
+/// Least-squares line `y = a + b x` through the points `i < n` that `keep`.
+fn least_squares(
+    n: usize,
+    point: impl Fn(usize) -> (f64, f64),
+    keep: impl Fn(usize) -> bool,
+) -> Option<(f64, f64)> {
+    let (mut count, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for i in (0..n).filter(|&i| keep(i)) {
+        let (x, y) = point(i);
+        count += 1.0;
+        sx += x;
+        sy += y;
+    }
+    if count < 2.0 {
+        return None;
+    }
+    let (mx, my) = (sx / count, sy / count);
+    let (mut sxx, mut sxy) = (0.0, 0.0);
+    for i in (0..n).filter(|&i| keep(i)) {
+        let (x, y) = point(i);
+        sxx += (x - mx) * (x - mx);
+        sxy += (x - mx) * (y - my);
+    }
+    if sxx <= 0.0 {
+        return None;
+    }
+    let b = sxy / sxx;
+    Some((my - b * mx, b))
+}
+
+/// The `q` quantile of `values` (reorders them).
+fn quantile(values: &mut [f64], q: f64) -> f64 {
+    let k = ((values.len() - 1) as f64 * q).round() as usize;
+    *values.select_nth_unstable_by(k, |a, b| a.total_cmp(b)).1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PERIOD: f64 = 1e9 / 60.0;
+
+    /// A device at 60 Hz with a clock 50 ppm fast, polled every `poll` frames, with delays
+    /// from `delay(k)`.
+    fn run(
+        clock: &mut FrameClock,
+        frames: impl Iterator<Item = u32>,
+        delay: impl Fn(u32) -> f64,
+    ) -> Vec<(u32, Filtered, u64)> {
+        let t0 = 5e9;
+        frames
+            .map(|f| {
+                let exact = t0 + f as f64 * PERIOD * (1.0 - 50e-6);
+                let arrival = (exact + 2e6 + delay(f)) as u64;
+                (f, clock.filter(f, arrival), exact as u64)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn delays_and_stalls_are_filtered_out() {
+        let mut clock = FrameClock::new(PERIOD);
+        // Poll-phase delays up to one frame, and a 230 ms stall every 300 frames.
+        let out = run(&mut clock, (0..2000).step_by(2), |f| {
+            let phase = (f as f64 * 0.618).fract() * PERIOD;
+            if f % 300 == 0 { phase + 230e6 } else { phase }
+        });
+        // After the window filled, every time is within 1 ms of the exact frame time plus the
+        // 2 ms fixed delay (the arrivals spread over 17 ms, and 230 ms).
+        for (f, filtered, exact) in out.iter().skip(WINDOW) {
+            let error = filtered.t_ns as f64 - (*exact as f64 + 2e6);
+            assert!(error.abs() < 1e6, "frame {f}: {error} ns");
+        }
+        assert_eq!(clock.restarts(), 0);
+        // The fitted period is the device's, to a fraction of a percent over one window.
+        let relative = clock.period_ns() / (PERIOD * (1.0 - 50e-6)) - 1.0;
+        assert!(relative.abs() < 2e-3, "period off by {relative}");
+    }
+
+    #[test]
+    fn the_counter_wraps_without_a_restart() {
+        let mut clock = FrameClock::new(PERIOD);
+        let start = u32::MAX - 100;
+        let frames = (0..300u32).map(|k| start.wrapping_add(k));
+        let t0 = 1e9;
+        let mut last = 0;
+        let mut wrapped = 0;
+        for (k, f) in frames.enumerate() {
+            let out = clock.filter(f, (t0 + k as f64 * PERIOD) as u64 + 1_000_000);
+            if out.event == Event::Wrapped {
+                wrapped += 1;
+                assert_eq!(out.frame, 1 << 32);
+            }
+            assert!(out.t_ns > last);
+            last = out.t_ns;
+        }
+        assert_eq!((wrapped, clock.restarts()), (1, 0));
+    }
+
+    #[test]
+    fn a_counter_reset_restarts_and_keeps_every_sample() {
+        let mut clock = FrameClock::new(PERIOD);
+        let mut times = Vec::new();
+        for k in 0..100u32 {
+            times.push(clock.filter(1000 + k, 1_000_000_000 + u64::from(k) * 16_666_667));
+        }
+        // The device was re-initialized: frames start again at 0, a second later.
+        let restarted = clock.filter(0, 3_000_000_000);
+        assert_eq!(restarted.event, Event::Restarted);
+        assert_eq!(restarted.t_ns, 3_000_000_000);
+        for k in 1..50u32 {
+            let out = clock.filter(k, 3_000_000_000 + u64::from(k) * 16_666_667);
+            assert!(out.t_ns > restarted.t_ns);
+        }
+        assert_eq!(clock.restarts(), 1);
+    }
+
+    #[test]
+    fn a_repeated_frame_gets_the_same_time() {
+        let mut clock = FrameClock::new(PERIOD);
+        let a = clock.filter(10, 1_000_000_000);
+        let b = clock.filter(10, 1_005_000_000);
+        assert_eq!(a.t_ns, b.t_ns);
+    }
+}

@@ -1,0 +1,22 @@
+//! `Deployment::from_toml` on arbitrary text: never panics; a deployment it accepts has the
+//! properties the processes rely on without checking again.
+//!
+//! Seed it with real deployments so the fuzzer starts from valid files:
+//! `mkdir -p corpus/deployment && cp ../src/default.toml corpus/deployment/`
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+use posebus_config::Deployment;
+
+fuzz_target!(|data: &[u8]| {
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    if let Ok(deployment) = Deployment::from_toml(text, "fuzz.toml") {
+        assert!(deployment.engine.period_ns > 0);
+        for tool in &deployment.tools {
+            assert!(deployment.device(&tool.optical_device).is_some());
+            assert!(tool.marker_sigma_mm.is_finite() && tool.marker_sigma_mm > 0.0);
+        }
+    }
+});

@@ -1,0 +1,506 @@
+//! The NDI driver (`posebus-ndi`) against the device emulator (`posebus-sim`, `posebus-sim
+//! ndi`) over pseudo-terminals: whole CAPI sessions for every model, the frame rate the line
+//! allows, passive tool definitions, late-plugged wired tools, the frame counter's wrap,
+//! every injected line fault, and an emulator killed and restarted.
+
+use std::time::{Duration, Instant};
+
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use posebus_engine::geometry::fit_rigid;
+use posebus_shm_schema::{
+    EmFrame, Health, HealthState, OpticalFrame, em_flags, services, tool_flags,
+};
+use posebus_tests::ndi::{MARKERS, Setup, deployment, rom};
+use posebus_tests::{Namespace, Proc, Watchdog, wait_until};
+use posebus_transport::Subscriber;
+use serde_json::Value;
+
+/// What the test saw of one device's channel.
+#[derive(Default)]
+struct Seen {
+    frames: u64,
+    first_frame: Option<u64>,
+    last_frame: u64,
+    last_t_meas: u64,
+    /// Frames whose contents are inconsistent (a corrupt sample got through).
+    corrupt: Vec<String>,
+    /// Frames out of order (frame counter or measurement time not increasing).
+    disorder: u64,
+    /// Frames whose counter went back while time went on (the device restarted).
+    counter_resets: u64,
+    /// Tool names seen with a valid transform.
+    tracked: std::collections::BTreeSet<String>,
+    /// Frames seen per tool name.
+    per_tool: std::collections::BTreeMap<String, u64>,
+    max_device_frame: u64,
+}
+
+impl Seen {
+    fn stamp(&mut self, frame: u64, t_meas: u64) {
+        self.frames += 1;
+        self.first_frame.get_or_insert(frame);
+        if self.frames > 1 {
+            if t_meas <= self.last_t_meas || frame == self.last_frame {
+                self.disorder += 1;
+            } else if frame < self.last_frame {
+                self.counter_resets += 1;
+            }
+        }
+        self.last_frame = frame;
+        self.last_t_meas = t_meas;
+        self.max_device_frame = self.max_device_frame.max(frame);
+    }
+
+    /// Checks an optical frame against the tools' geometry: the visible markers must form
+    /// the rigid body (within noise), and the device's transform must map the geometry
+    /// onto them.
+    fn optical(&mut self, frame: &OpticalFrame) {
+        self.stamp(frame.stamp.device_frame, frame.stamp.t_meas_ns);
+        let model: Vec<Vector3<f64>> = MARKERS.iter().map(|m| Vector3::from(*m)).collect();
+        for tool in frame.tools() {
+            let name = tool.name.as_str().unwrap_or("?").to_string();
+            *self.per_tool.entry(name.clone()).or_default() += 1;
+            let measured: Vec<Vector3<f64>> = tool.markers_mm[..4]
+                .iter()
+                .map(|m| Vector3::from(*m))
+                .collect();
+            if tool.visible_count() >= 3 {
+                match fit_rigid(&model, &measured, tool.marker_visible) {
+                    Ok(fit) if fit.rms_mm < 1.5 => {}
+                    Ok(fit) => self.corrupt.push(format!(
+                        "{name}: markers off the geometry by {:.2} mm",
+                        fit.rms_mm
+                    )),
+                    Err(e) => self.corrupt.push(format!("{name}: {e}")),
+                }
+            }
+            if tool.flags & tool_flags::TRANSFORM_VALID != 0 {
+                self.tracked.insert(name.clone());
+                let p = tool.tracker_from_tool;
+                let [w, x, y, z] = p.orientation_wxyz;
+                let pose = Isometry3::from_parts(
+                    Translation3::from(Vector3::from(p.position_mm)),
+                    UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+                );
+                for (i, m) in model.iter().enumerate() {
+                    if tool.marker_visible & (1 << i) != 0 {
+                        let off = (pose * Point3::from(*m)).coords - measured[i];
+                        if off.norm() > 2.0 {
+                            self.corrupt.push(format!(
+                                "{name}: transform off marker {i} by {:.2} mm",
+                                off.norm()
+                            ));
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn em(&mut self, frame: &EmFrame) {
+        self.stamp(frame.stamp.device_frame, frame.stamp.t_meas_ns);
+        for sensor in frame.sensors() {
+            let name = sensor.name.as_str().unwrap_or("?").to_string();
+            *self.per_tool.entry(name.clone()).or_default() += 1;
+            if sensor.flags & em_flags::POSE_VALID != 0 {
+                self.tracked.insert(name.clone());
+                let p = sensor.tracker_from_sensor.position_mm;
+                // The coils move within a few hundred mm of the field generator's axis,
+                // 300 mm in front of it: a flipped exponent bit lands far away.
+                if p.iter().any(|v| v.abs() > 1000.0) {
+                    self.corrupt.push(format!("{name}: position {p:?}"));
+                }
+            }
+        }
+    }
+}
+
+/// Receives frames of both devices and the drivers' health until `until` says stop.
+struct Watcher {
+    optical: Subscriber<OpticalFrame>,
+    em: Subscriber<EmFrame>,
+    health: Subscriber<Health>,
+    seen_optical: Seen,
+    seen_em: Seen,
+    /// Health states of the optical driver, with when they were seen.
+    states: Vec<(Instant, HealthState, String)>,
+}
+
+impl Watcher {
+    fn open(ns: &Namespace, node: &posebus_transport::Node) -> Self {
+        let _ = ns;
+        Self {
+            optical: Subscriber::open(node, &services::device_frames("optical"), 128).unwrap(),
+            em: Subscriber::open(node, &services::device_frames("em"), 128).unwrap(),
+            health: Subscriber::open(node, &services::health("ndi-optical"), 16).unwrap(),
+            seen_optical: Seen::default(),
+            seen_em: Seen::default(),
+            states: Vec::new(),
+        }
+    }
+
+    fn drain(&mut self) {
+        while let Some(frame) = self.optical.receive().unwrap() {
+            self.seen_optical.optical(&frame);
+        }
+        while let Some(frame) = self.em.receive().unwrap() {
+            self.seen_em.em(&frame);
+        }
+        while let Some(report) = self.health.receive().unwrap() {
+            if let Some(state) = report.state()
+                && self.states.last().is_none_or(|(_, s, _)| *s != state)
+            {
+                self.states
+                    .push((Instant::now(), state, report.detail().to_string()));
+            }
+        }
+    }
+
+    fn watch(&mut self, duration: Duration) {
+        let end = Instant::now() + duration;
+        while Instant::now() < end {
+            self.drain();
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        self.drain();
+    }
+}
+
+fn driver(ns: &Namespace, config: &str, device: &str) -> Proc {
+    ns.spawn(
+        "posebus-ndi",
+        &["--config", config, "--device", device, "--summary"],
+    )
+}
+
+/// Stops a driver and returns its summary.
+fn summary(mut driver: Proc) -> Value {
+    assert!(
+        driver.terminate().success(),
+        "driver failed:\n{}",
+        driver.stderr()
+    );
+    serde_json::from_str(driver.stdout().trim())
+        .unwrap_or_else(|e| panic!("summary: {e}\n{}\n{}", driver.stdout(), driver.stderr()))
+}
+
+fn number(summary: &Value, key: &str) -> f64 {
+    summary[key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{key} missing in {summary}"))
+}
+
+/// The device frames in the window were published. These VMs stall every vCPU for tens of
+/// milliseconds several times a second (and the emulator, standing in for hardware that
+/// never stalls, stalls with them): each stall longer than a frame loses frames, so the
+/// bound leaves room for them (alone on a quiet machine 95-98 % are fetched).
+fn assert_full_rate(what: &str, seen: &Seen, rate_hz: f64, summary: &Value) {
+    let first = seen.first_frame.expect("frames") as f64;
+    let spanned = seen.last_frame as f64 - first + 1.0;
+    let fraction = seen.frames as f64 / spanned;
+    assert!(
+        fraction >= 0.8,
+        "{what}: {} of {spanned} device frames published; {summary}",
+        seen.frames
+    );
+    let streaming = number(summary, "streaming_s");
+    assert!(
+        number(summary, "rate_hz") >= 0.8 * rate_hz,
+        "{what}: {:.1} Hz over {streaming:.1} s, the device makes {rate_hz} Hz; {summary}",
+        number(summary, "rate_hz")
+    );
+}
+
+fn assert_clean(what: &str, seen: &Seen) {
+    assert!(
+        seen.corrupt.is_empty(),
+        "{what}: corrupt samples published: {:?}",
+        seen.corrupt
+    );
+    assert_eq!(seen.disorder, 0, "{what}: frames out of order");
+    assert_eq!(seen.counter_resets, 0, "{what}: frame counter went back");
+}
+
+#[test]
+fn every_model_streams_every_frame_at_115200_and_230400_baud() {
+    let _watchdog = Watchdog::start("ndi sessions", Duration::from_secs(240));
+    // The Aurora runs at the other rate of each pair, so it too gets both.
+    for (model, baud, reply) in [
+        ("polaris", 115_200, "bx"),
+        ("polaris", 230_400, "bx"),
+        ("vega", 115_200, "bx"),
+        ("vega", 230_400, "bx"),
+        ("polaris", 230_400, "tx"),
+    ] {
+        let ns = Namespace::new("ndimodel");
+        let setup = Setup {
+            optical_baud: baud,
+            em_baud: if baud == 115_200 { 230_400 } else { 115_200 },
+            reply,
+            ..Setup::default()
+        };
+        let config = ns.file("deployment.toml", &deployment(model, &setup));
+        let config = config.to_str().unwrap();
+        let node = ns.node("test");
+        let mut watcher = Watcher::open(&ns, &node);
+        let mut sim = ns.spawn("posebus-sim", &["--config", config]);
+        let optical = driver(&ns, config, "optical");
+        let em = driver(&ns, config, "em");
+        let what = format!("{model} at {baud} baud, {reply}");
+        assert!(
+            wait_until(Duration::from_secs(20), || {
+                watcher.drain();
+                watcher.seen_optical.frames > 10 && watcher.seen_em.frames > 10
+            }),
+            "{what}: no frames; optical driver:\n{}\nemulator:\n{}",
+            optical.stderr(),
+            sim.stderr()
+        );
+        // Count from here: the session is up.
+        watcher.seen_optical = Seen::default();
+        watcher.seen_em = Seen::default();
+        watcher.watch(Duration::from_secs(3));
+        let (optical, em) = (summary(optical), summary(em));
+        assert!(sim.terminate().success(), "{}", sim.stderr());
+        assert_clean(&what, &watcher.seen_optical);
+        assert_clean(&format!("{what}, aurora"), &watcher.seen_em);
+        assert_full_rate(&what, &watcher.seen_optical, 60.0, &optical);
+        assert_full_rate(&format!("{what}, aurora"), &watcher.seen_em, 40.0, &em);
+        assert!(watcher.seen_optical.tracked.contains("pointer"), "{what}");
+        assert!(watcher.seen_em.tracked.contains("pointer-coil"), "{what}");
+        if reply == "bx" {
+            // Marker positions came with the transforms.
+            assert!(number(&optical, "reply_bytes_p50") > 100.0, "{optical}");
+        }
+        for s in [&optical, &em] {
+            assert_eq!(number(s, "rejected_replies"), 0.0, "{what}: {s}");
+            assert_eq!(number(s, "timeouts"), 0.0, "{what}: {s}");
+        }
+        println!("{what}: optical {optical}\n  em {em}");
+    }
+}
+
+#[test]
+fn three_passive_tools_one_out_of_view_stream_at_the_full_rate() {
+    let _watchdog = Watchdog::start("three tools", Duration::from_secs(120));
+    let ns = Namespace::new("ndithree");
+    let setup = Setup {
+        tools: vec![
+            ("pointer", Some(rom("8700339.rom")), true),
+            ("reference", Some(rom("8700340.rom")), true),
+            ("probe", Some(rom("8700248.rom")), false),
+        ],
+        ..Setup::default()
+    };
+    let config = ns.file("deployment.toml", &deployment("polaris", &setup));
+    let config = config.to_str().unwrap();
+    let node = ns.node("test");
+    let mut watcher = Watcher::open(&ns, &node);
+    let mut sim = ns.spawn("posebus-sim", &["--config", config]);
+    let optical = driver(&ns, config, "optical");
+    assert!(
+        wait_until(Duration::from_secs(20), || {
+            watcher.drain();
+            watcher.seen_optical.frames > 10
+        }),
+        "no frames:\n{}",
+        optical.stderr()
+    );
+    watcher.seen_optical = Seen::default();
+    watcher.watch(Duration::from_secs(5));
+    let summary = summary(optical);
+    assert!(sim.terminate().success());
+    let seen = &watcher.seen_optical;
+    assert_clean("three tools", seen);
+    assert_full_rate("three tools at 230400 baud", seen, 60.0, &summary);
+    // Every frame lists all three; the one out of view is never tracked.
+    for tool in ["pointer", "reference", "probe"] {
+        assert_eq!(
+            seen.per_tool.get(tool),
+            Some(&seen.frames),
+            "{tool}: {:?}",
+            seen.per_tool
+        );
+    }
+    assert!(seen.tracked.contains("pointer") && seen.tracked.contains("reference"));
+    assert!(!seen.tracked.contains("probe"));
+    println!("three tools: {summary}");
+}
+
+#[test]
+fn a_late_wired_tool_is_found_and_the_frame_counter_wraps_without_a_restart() {
+    let _watchdog = Watchdog::start("late tool", Duration::from_secs(120));
+    let ns = Namespace::new("ndilate");
+    let setup = Setup {
+        tools: vec![("pointer", None, true), ("second", None, true)],
+        occlusion: false,
+        ..Setup::default()
+    };
+    let config = ns.file("deployment.toml", &deployment("polaris", &setup));
+    let config = config.to_str().unwrap();
+    let link = posebus_config::runtime_dir_for(&ns.prefix).join("optical-link");
+    let node = ns.node("test");
+    let mut watcher = Watcher::open(&ns, &node);
+    // 90 frames before the 32-bit counter wraps; the second tool is plugged in at 3 s.
+    let frame_start = (u32::MAX - 90).to_string();
+    let mut emulator = ns.spawn(
+        "posebus-sim",
+        &[
+            "ndi",
+            "--model",
+            "polaris",
+            "--link",
+            link.to_str().unwrap(),
+            "--device",
+            "optical",
+            "--config",
+            config,
+            "--frame-start",
+            &frame_start,
+            "--plug",
+            "second@3",
+        ],
+    );
+    let optical = driver(&ns, config, "optical");
+    watcher.watch(Duration::from_secs(6));
+    let summary = summary(optical);
+    assert!(emulator.terminate().success(), "{}", emulator.stderr());
+    let seen = &watcher.seen_optical;
+    assert_clean("late tool", seen);
+    assert!(
+        seen.max_device_frame > u64::from(u32::MAX),
+        "the counter did not wrap: {}",
+        seen.max_device_frame
+    );
+    assert_eq!(number(&summary, "clock_restarts"), 0.0, "{summary}");
+    assert!(number(&summary, "redetections") >= 1.0, "{summary}");
+    assert!(
+        seen.tracked.contains("second"),
+        "the late tool was never tracked: {:?}",
+        seen.per_tool
+    );
+    assert!(
+        seen.per_tool["second"] < seen.per_tool["pointer"],
+        "{:?}",
+        seen.per_tool
+    );
+}
+
+#[test]
+fn line_faults_are_counted_never_published_and_the_driver_recovers() {
+    let _watchdog = Watchdog::start("line faults", Duration::from_secs(150));
+    let ns = Namespace::new("ndifault");
+    let config = ns.file("deployment.toml", &deployment("polaris", &Setup::default()));
+    let config = config.to_str().unwrap();
+    let link = posebus_config::runtime_dir_for(&ns.prefix).join("optical-link");
+    let node = ns.node("test");
+    let mut watcher = Watcher::open(&ns, &node);
+    let faults = [
+        "bit-flip@2+1.5",
+        "drop-byte@4+1",
+        "truncate@5.5+1",
+        "garbage@7+1",
+        "silence@9+2",
+        "hang-up@13+1",
+    ];
+    let mut args = vec![
+        "ndi",
+        "--model",
+        "polaris",
+        "--link",
+        link.to_str().unwrap(),
+        "--config",
+        config,
+    ];
+    for fault in &faults {
+        args.extend(["--fault", fault]);
+    }
+    let mut emulator = ns.spawn("posebus-sim", &args);
+    let started = Instant::now();
+    let optical = driver(&ns, config, "optical");
+    watcher.watch(Duration::from_secs(18));
+    let frames_at_end = watcher.seen_optical.frames;
+    watcher.watch(Duration::from_secs(2));
+    let summary = summary(optical);
+    assert!(emulator.terminate().success(), "{}", emulator.stderr());
+    let seen = &watcher.seen_optical;
+    assert_clean("line faults", seen);
+    assert!(number(&summary, "rejected_replies") >= 10.0, "{summary}");
+    assert!(
+        number(&summary, "reconnects") >= 2.0,
+        "silence and hang-up each restart the session: {summary}"
+    );
+    assert!(
+        seen.frames - frames_at_end >= 60,
+        "streaming after the faults: {summary}"
+    );
+    // The silent device was reported faulted within 2 s of going silent, and streaming again
+    // after it spoke again.
+    let silence_start = started + Duration::from_secs(9);
+    let faulted = watcher
+        .states
+        .iter()
+        .find(|(at, state, _)| *at > silence_start && *state == HealthState::Faulted)
+        .unwrap_or_else(|| panic!("never faulted: {:?}", watcher.states));
+    assert!(
+        faulted.0 - silence_start < Duration::from_secs(2),
+        "faulted {:?} after the silence began",
+        faulted.0 - silence_start
+    );
+    assert!(
+        watcher
+            .states
+            .iter()
+            .any(|(at, state, _)| *at > faulted.0 && *state == HealthState::Streaming),
+        "{:?}",
+        watcher.states
+    );
+    println!("line faults: {summary}");
+}
+
+#[test]
+fn a_killed_emulator_is_reconnected_when_it_comes_back() {
+    let _watchdog = Watchdog::start("emulator restart", Duration::from_secs(120));
+    let ns = Namespace::new("ndikill");
+    let config = ns.file("deployment.toml", &deployment("polaris", &Setup::default()));
+    let config = config.to_str().unwrap();
+    let link = posebus_config::runtime_dir_for(&ns.prefix).join("optical-link");
+    let emulate = [
+        "ndi",
+        "--model",
+        "polaris",
+        "--link",
+        link.to_str().unwrap(),
+        "--config",
+        config,
+    ];
+    let node = ns.node("test");
+    let mut watcher = Watcher::open(&ns, &node);
+    let mut emulator = ns.spawn("posebus-sim", &emulate);
+    let optical = driver(&ns, config, "optical");
+    watcher.watch(Duration::from_secs(3));
+    let before = watcher.seen_optical.frames;
+    assert!(before > 60, "{}", optical.stderr());
+    emulator.kill9();
+    watcher.watch(Duration::from_secs(2));
+    let during = watcher.seen_optical.frames - before;
+    // A new device at power-on: 9600 baud, nothing set up.
+    let mut emulator = ns.spawn("posebus-sim", &emulate);
+    assert!(
+        wait_until(Duration::from_secs(15), || {
+            watcher.drain();
+            watcher.seen_optical.frames > before + during + 60
+        }),
+        "no frames after the restart:\n{}",
+        optical.stderr()
+    );
+    let summary = summary(optical);
+    assert!(emulator.terminate().success());
+    assert!(during <= 2, "{during} frames while the device was gone");
+    assert!(number(&summary, "reconnects") >= 1.0, "{summary}");
+    // The new device counts its frames from 0 again; time goes on.
+    let seen = &mut watcher.seen_optical;
+    assert_eq!(seen.counter_resets, 1, "the restarted device's counter");
+    seen.counter_resets = 0;
+    assert_clean("restart", seen);
+}

@@ -367,6 +367,28 @@ impl ToolFilter {
         p
     }
 
+    /// A frame with the device's own pose and no marker positions (TX replies, BX without
+    /// marker data) is fused as the markers that pose places where the geometry says: the
+    /// same update, with the marker noise standing for the device's fit.
+    fn with_device_markers(&self, o: &OpticalObservation) -> OpticalObservation {
+        let Some(pose) = o
+            .device_pose
+            .filter(|_| o.visible & self.all_markers() == 0)
+        else {
+            return *o;
+        };
+        let mut virtual_markers = *o;
+        for (slot, m) in virtual_markers
+            .markers_mm
+            .iter_mut()
+            .zip(&self.geometry[..self.marker_count])
+        {
+            *slot = (pose * Point3::from(*m)).coords;
+        }
+        virtual_markers.visible = self.all_markers();
+        virtual_markers
+    }
+
     /// Notes when an occlusion begins and ends (after an optical frame was fused).
     fn track_occlusion(&self, core: &mut Core, t_ns: u64) {
         if core.optical_used == self.all_markers() {
@@ -605,7 +627,8 @@ fn em_pose_covariance(
 
 impl PoseEstimator for ToolFilter {
     fn optical(&mut self, observation: &OpticalObservation) {
-        self.ingest(Observation::Optical(*observation));
+        let observation = self.with_device_markers(observation);
+        self.ingest(Observation::Optical(observation));
     }
 
     fn em(&mut self, observation: &EmObservation) {
@@ -687,6 +710,26 @@ mod tests {
             t_meas_ns: t,
             tracker_from_sensor: noisy,
             error_rms_mm: 0.0,
+        }
+    }
+
+    #[test]
+    fn frames_with_only_the_device_pose_are_tracked() {
+        // TX replies carry the device's transform and no markers: the filter follows them.
+        let geometry = pointer();
+        let mut filter = ToolFilter::new(&geometry, FilterSettings::new(0.3, None));
+        let mut noise = Noise::new(5);
+        for k in 0..300u64 {
+            let t = k * 16_666_667;
+            let truth = smooth_pose(t as f64 * 1e-9);
+            let mut o = observe(&geometry, &truth, t, 0, 0.0, &mut noise);
+            o.device_pose = Some(truth);
+            filter.optical(&o);
+            let estimate = filter.estimate(t).expect("tracked from the first frame");
+            assert_eq!(estimate.source, Source::FullOptical);
+            let error =
+                (estimate.tracker_from_tool.translation.vector - truth.translation.vector).norm();
+            assert!(error < 0.5, "frame {k}: {error} mm");
         }
     }
 

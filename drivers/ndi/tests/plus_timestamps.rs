@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 
 use posebus_ndi::timestamps::{FrameClock, WINDOW};
+use posebus_seqfile::Sequence;
 
 struct Frame {
     number: u32,
@@ -12,41 +13,28 @@ struct Frame {
     plus_filtered_s: f64,
 }
 
-/// The per-frame fields of a PLUS sequence file's text header.
+/// The frame numbers and both timestamps of every frame of the recording.
 fn read_frames() -> Vec<Frame> {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../../shared/data/plus/TimestampFilteringTest.igs.mha");
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let header_end = bytes
-        .windows(15)
-        .position(|w| w == b"ElementDataFile")
-        .expect("a sequence file header");
-    let header = std::str::from_utf8(&bytes[..header_end]).expect("an ASCII header");
-    let mut frames: Vec<(u32, f64, f64)> = Vec::new();
-    for line in header.lines() {
-        let Some(rest) = line.strip_prefix("Seq_Frame") else {
-            continue;
-        };
-        let (index, field) = rest.split_once('_').expect("Seq_FrameNNNN_Field");
-        let index: usize = index.parse().expect("frame index");
-        let (name, value) = field.split_once(" = ").expect("Field = value");
-        if frames.len() <= index {
-            frames.resize(index + 1, (0, f64::NAN, f64::NAN));
-        }
-        let value = value.trim();
-        match name {
-            "FrameNumber" => frames[index].0 = value.parse().expect("frame number"),
-            "UnfilteredTimestamp" => frames[index].1 = value.parse().expect("timestamp"),
-            "Timestamp" => frames[index].2 = value.parse().expect("timestamp"),
-            _ => {}
-        }
-    }
-    frames
-        .into_iter()
-        .map(|(number, unfiltered_s, plus_filtered_s)| Frame {
-            number,
-            unfiltered_s,
-            plus_filtered_s,
+    let sequence = Sequence::read(&path).unwrap_or_else(|e| panic!("{e}"));
+    sequence
+        .frames()
+        .iter()
+        .enumerate()
+        .map(|(i, frame)| {
+            let number = frame
+                .frame_number()
+                .unwrap_or_else(|| panic!("frame {i} number"));
+            Frame {
+                number: u32::try_from(number).expect("a 32-bit frame number"),
+                unfiltered_s: frame
+                    .unfiltered_timestamp_s()
+                    .unwrap_or_else(|| panic!("frame {i} arrival time")),
+                plus_filtered_s: frame
+                    .timestamp_s()
+                    .unwrap_or_else(|| panic!("frame {i} filtered time")),
+            }
         })
         .collect()
 }

@@ -26,12 +26,17 @@ use posebus_transport::{HealthReporter, Node, Publisher};
 use serde::Serialize;
 use tracing::{debug, info, warn};
 
+use crate::pacing::PollPhase;
 use crate::session::{Polled, Session, SessionConfig, SessionError, ToolSpec, Tracking};
-use crate::timestamps::FrameClock;
+use crate::timestamps::{Event, FrameClock};
 
 /// Consecutive failed polls after which the device counts as silent and the session is
 /// restarted from scratch.
 const MAX_FAILED_POLLS: u32 = 3;
+/// Length of a tracking command (`BX:080BXXXX` or `TX:0801XXXX` and CR), bytes.
+const COMMAND_BYTES: f64 = 12.0;
+/// What a poll may take beyond its bytes' time on the line (device and host latency), ns.
+const POLL_SLACK_NS: f64 = 2_000_000.0;
 /// Consecutive refused or corrupt replies after which the session is restarted.
 const MAX_BAD_REPLIES: u32 = 50;
 /// Back-off between connection attempts.
@@ -93,6 +98,7 @@ pub struct NdiDriver {
     output: Output,
     health: HealthReporter,
     clock: FrameClock,
+    pacing: PollPhase,
     last_frame: Option<u64>,
     summary: Summary,
     latency_ns: Histogram<u64>,
@@ -149,6 +155,8 @@ impl NdiDriver {
             output,
             health,
             clock: FrameClock::new(period_ns),
+            // Probe a quarter millisecond early while the frame start is not pinned down.
+            pacing: PollPhase::new(250_000.0),
             last_frame: None,
             latency_ns: Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("valid bounds"),
             reply_bytes: Histogram::new_with_bounds(1, 1_000_000, 3).expect("valid bounds"),
@@ -256,6 +264,8 @@ impl NdiDriver {
             let asked = clock::now_ns();
             let result = session.poll();
             let took = clock::now_ns() - asked;
+            // When the command's last byte reached the device.
+            let reached_ns = asked + (COMMAND_BYTES * byte_time_ns) as u64;
             if took as f64 > 2.0 * self.period_ns {
                 self.summary.stalled_polls += 1;
                 debug!(took_ms = took / 1_000_000, "stalled poll");
@@ -265,7 +275,7 @@ impl NdiDriver {
                     failed_polls = 0;
                     bad_replies = 0;
                     self.summary.polls += 1;
-                    next_poll_ns = self.handle(session, &polled, byte_time_ns);
+                    next_poll_ns = self.handle(session, &polled, byte_time_ns, reached_ns, took);
                 }
                 Err(e) if e.is_recoverable() => {
                     self.summary.rejected_replies += 1;
@@ -292,7 +302,15 @@ impl NdiDriver {
     }
 
     /// Publishes a new frame; returns when to poll next.
-    fn handle(&mut self, session: &Session, polled: &Polled, byte_time_ns: f64) -> u64 {
+    /// Publishes a new frame; returns when to send the next poll.
+    fn handle(
+        &mut self,
+        session: &Session,
+        polled: &Polled,
+        byte_time_ns: f64,
+        reached_ns: u64,
+        took_ns: u64,
+    ) -> u64 {
         let Some(raw_frame) = frame_number(&polled.tracking) else {
             // Nothing enabled reports a frame number: poll again a frame later.
             return polled.t_last_byte_ns + self.period_ns as u64;
@@ -302,10 +320,27 @@ impl NdiDriver {
         let arrival = polled.t_last_byte_ns;
         let sent = arrival.saturating_sub(transfer_ns);
         let filtered = self.clock.filter(raw_frame, sent);
+        if matches!(filtered.event, Event::Started | Event::Restarted) {
+            self.pacing.reset();
+        }
+        let command_ns = COMMAND_BYTES * byte_time_ns;
+        let next_poll = |pacing: &PollPhase, frame: u64, period_ns: f64| {
+            pacing
+                .aim(frame, period_ns)
+                .map_or(0, |reach| (reach - command_ns).max(0.0) as u64)
+        };
         if self.last_frame == Some(filtered.frame) {
-            // Asked a little early: ask again shortly.
+            // Asked a little early: the next frame did not exist yet.
             self.summary.repeated_frames += 1;
-            return clock::now_ns() + (self.period_ns / 16.0) as u64;
+            self.pacing.repeated(filtered.frame, reached_ns);
+            return next_poll(&self.pacing, filtered.frame + 1, self.period_ns);
+        }
+        // A poll that took longer than its bytes need was stalled somewhere (often the host
+        // between taking the time and writing the command): when it reached the device is
+        // unknown, and a wrong upper bound would aim every poll early for a while.
+        let line_ns = (COMMAND_BYTES + polled.len as f64) * byte_time_ns;
+        if (took_ns as f64) < line_ns + POLL_SLACK_NS {
+            self.pacing.fetched(filtered.frame, reached_ns);
         }
         if let Some(last) = self.last_frame
             && filtered.frame > last + 1
@@ -333,14 +368,10 @@ impl NdiDriver {
             let _ = self.latency_ns.record((done - arrival).max(1));
             let _ = self.reply_bytes.record(polled.len as u64);
         }
-        // A reply that takes a quarter of a frame period or more: poll back to back, every
-        // frame is still fetched (the polls are less than a period apart). Shorter replies:
-        // sleep until just before the next frame exists, so the line is not flooded.
-        if transfer_ns as f64 >= self.period_ns / 4.0 {
-            return 0;
-        }
-        let command_ns = (12.0 * byte_time_ns) as u64;
-        (filtered.t_ns + self.clock.period_ns() as u64).saturating_sub(command_ns + 500_000)
+        // The next poll reaches the device just after the next frame exists (at once if
+        // that is already past: a long reply). Aimed with the nominal period: the fitted
+        // one follows the polls' own timing while the aim converges.
+        next_poll(&self.pacing, filtered.frame + 1, self.period_ns)
     }
 
     fn publish(&mut self, session: &Session, tracking: &Tracking, stamp: Stamp) -> bool {

@@ -10,5 +10,6 @@
 
 pub mod driver;
 pub mod link;
+pub mod pacing;
 pub mod session;
 pub mod timestamps;

@@ -54,6 +54,10 @@ pub fn direct(deployment: &str) -> String {
         .and_then(toml::Value::as_array_mut)
         .expect("the default deployment has devices");
     for device in devices.iter_mut().filter_map(toml::Value::as_table_mut) {
+        if device.get("kind").and_then(toml::Value::as_str) == Some("ultrasound") {
+            // Video devices keep their own driver.
+            continue;
+        }
         device.insert("driver".into(), "sim".into());
         device.remove("ndi");
         if let Some(sim) = device.get_mut("sim").and_then(toml::Value::as_table_mut) {

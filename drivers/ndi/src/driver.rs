@@ -141,6 +141,7 @@ impl NdiDriver {
             DeviceKind::Em => {
                 Output::Em(Publisher::open(node, &service)?, Box::new(EmFrame::EMPTY))
             }
+            DeviceKind::Ultrasound => anyhow::bail!("device {name:?} is not a tracker"),
         };
         let health = HealthReporter::open(node, &process_name(name))?;
         let period_ns = 1e9 / device.rate_hz;
@@ -169,7 +170,8 @@ impl NdiDriver {
     pub fn apply_realtime(&self) -> posebus_rt::realtime::RealtimeSetup {
         match &self.device.driver {
             Driver::Ndi(ndi) => posebus_rt::realtime::apply(&ndi.realtime),
-            Driver::Sim => posebus_rt::realtime::apply(&Default::default()),
+            // `open` accepts NDI devices only.
+            Driver::Sim | Driver::Us(_) => posebus_rt::realtime::apply(&Default::default()),
         }
     }
 
@@ -547,7 +549,7 @@ fn tools_of(deployment: &Deployment, device: &Device) -> anyhow::Result<Vec<Tool
                     });
                 }
             }
-            DeviceKind::Optical => {}
+            DeviceKind::Optical | DeviceKind::Ultrasound => {}
         }
     }
     Ok(tools)

@@ -314,6 +314,7 @@ impl Session {
         let matches = match self.config.kind {
             DeviceKind::Optical => matches!(version.family, Family::Polaris | Family::Vega),
             DeviceKind::Em => version.family == Family::Aurora,
+            DeviceKind::Ultrasound => false,
         };
         if !matches {
             return Err(SessionError::WrongDevice {

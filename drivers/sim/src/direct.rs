@@ -83,6 +83,8 @@ impl DirectSim {
             let publisher = match model.kind {
                 DeviceKind::Optical => DevicePublisher::Optical(Publisher::open(node, &service)?),
                 DeviceKind::Em => DevicePublisher::Em(Publisher::open(node, &service)?),
+                // Video devices have no simulator model (the configuration refuses one).
+                DeviceKind::Ultrasound => continue,
             };
             info!(device = model.name, %service, rate_hz = model.rate_hz, "simulating device");
             devices.push(DeviceState {

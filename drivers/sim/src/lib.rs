@@ -13,3 +13,5 @@ pub mod direct;
 pub mod ndi;
 pub mod scene;
 pub mod trajectory;
+pub mod watertank;
+pub mod watertank_files;

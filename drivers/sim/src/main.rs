@@ -12,6 +12,8 @@ use posebus_config::{Deployment, Driver, NdiModel};
 use posebus_rt::{Shutdown, clock};
 use posebus_sim::direct::{DirectSim, PROCESS};
 use posebus_sim::ndi::{self, EmulatorOptions, Fault};
+use posebus_sim::watertank::WaterTank;
+use posebus_sim::watertank_files::write_session;
 use tracing::error;
 
 /// The posebus scene simulator.
@@ -32,6 +34,48 @@ struct Args {
 enum Command {
     /// Emulate one NDI device (Polaris, Vega, Aurora) on a pseudo-terminal.
     Ndi(NdiArgs),
+    /// Write a simulated water-tank ultrasound session (tracker and video with a known
+    /// video latency) as PLUS sequence files and an FFV1 video, then print what it wrote
+    /// as JSON.
+    Watertank(WatertankArgs),
+}
+
+#[derive(clap::Args)]
+struct WatertankArgs {
+    /// The folder to write tracker.igs.mha, video.igs.mha and video.mkv into.
+    #[arg(long)]
+    out: PathBuf,
+    /// Seconds of motion.
+    #[arg(long, default_value_t = 15.0)]
+    seconds: f64,
+    /// The video's latency behind the probe's motion, ms.
+    #[arg(long, default_value_t = 40.0)]
+    latency_ms: f64,
+    /// Video frames per second.
+    #[arg(long, default_value_t = 25.0)]
+    fps: f64,
+    /// Tracker samples per second.
+    #[arg(long, default_value_t = 60.0)]
+    tracker_hz: f64,
+    /// Image size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "720x576", value_parser = parse_size)]
+    size: (u32, u32),
+    /// Seed of the noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+fn parse_size(text: &str) -> Result<(u32, u32), String> {
+    let (w, h) = text
+        .split_once('x')
+        .ok_or_else(|| format!("{text:?}: expected WIDTHxHEIGHT"))?;
+    let side = |v: &str| {
+        v.parse::<u32>()
+            .ok()
+            .filter(|n| (16..=4096).contains(n))
+            .ok_or_else(|| format!("{text:?}: sides of 16 to 4096 pixels"))
+    };
+    Ok((side(w)?, side(h)?))
 }
 
 #[derive(clap::Args)]
@@ -79,9 +123,12 @@ fn parse_plug(text: &str) -> Result<(String, f64), String> {
 fn main() -> ExitCode {
     posebus_rt::logging::init(PROCESS);
     let args = Args::parse();
+    if let Some(Command::Watertank(tank)) = &args.command {
+        return posebus_rt::exit::from_run(watertank(tank));
+    }
     let config = match &args.command {
         Some(Command::Ndi(ndi)) => ndi.scene.as_ref().or(args.config.as_ref()),
-        None => args.config.as_ref(),
+        Some(Command::Watertank(_)) | None => args.config.as_ref(),
     };
     let deployment = match Deployment::load_for_main(config.map(PathBuf::as_path)) {
         Ok(deployment) => deployment,
@@ -90,6 +137,7 @@ fn main() -> ExitCode {
     let until = args.duration.map(|s| clock::now_ns() + (s * 1e9) as u64);
     posebus_rt::exit::from_run(match args.command {
         Some(Command::Ndi(ndi)) => emulate_one(&deployment, ndi, until),
+        Some(Command::Watertank(_)) => unreachable!("handled above"),
         None => run(&deployment, until),
     })
 }
@@ -166,5 +214,41 @@ fn emulate_one(deployment: &Deployment, args: NdiArgs, until: Option<u64>) -> an
         scene_t0_ns: clock::now_ns(),
     };
     ndi::run(deployment, &options, &shutdown, until)?;
+    Ok(())
+}
+
+fn watertank(args: &WatertankArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.seconds.is_finite() && args.seconds > 0.0,
+        "--seconds must be positive"
+    );
+    anyhow::ensure!(
+        args.latency_ms.is_finite() && args.latency_ms.abs() < 10_000.0,
+        "--latency-ms must be finite and below 10 s"
+    );
+    anyhow::ensure!(
+        args.fps > 0.0 && args.fps <= 240.0 && args.tracker_hz > 0.0 && args.tracker_hz <= 1000.0,
+        "--fps must be in (0, 240] and --tracker-hz in (0, 1000]"
+    );
+    let tank = WaterTank {
+        width: args.size.0,
+        height: args.size.1,
+        fps: args.fps,
+        tracker_hz: args.tracker_hz,
+        latency_s: args.latency_ms * 1e-3,
+        seed: args.seed,
+        ..WaterTank::default()
+    };
+    let files = write_session(&tank, args.seconds, &args.out)?;
+    let summary = serde_json::json!({
+        "latency_s": tank.latency_s,
+        "tool": "ProbeToTracker",
+        "tracker": files.tracker,
+        "video": files.video,
+        "video_file": files.video_file,
+        "tracker_samples": files.tracker_samples,
+        "video_frames": files.video_frames,
+    });
+    println!("{summary}");
     Ok(())
 }

@@ -108,6 +108,8 @@ pub enum DeviceKind {
     Optical,
     /// An electromagnetic tracker: coil poses.
     Em,
+    /// An ultrasound scanner's video (or any video source): frames.
+    Ultrasound,
 }
 
 /// A tracking device.
@@ -143,6 +145,72 @@ pub enum Driver {
     Sim,
     /// `posebus-ndi` drives an NDI Combined API device over a serial line.
     Ndi(NdiDevice),
+    /// `posebus-us` grabs video frames through OpenCV.
+    Us(UsDevice),
+}
+
+/// A video source read by `posebus-us`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UsDevice {
+    /// Where the frames come from.
+    pub source: VideoSource,
+    /// Frame width, pixels (asked of a V4L2 device; a file's frames must have it).
+    pub width: u32,
+    /// Frame height, pixels.
+    pub height: u32,
+    /// The pixel layout published (gray for B-mode ultrasound).
+    pub format: PixelFormat,
+    /// Pixel spacing (x, y), mm; 0 when not calibrated.
+    pub spacing_mm: [f64; 2],
+    /// The driver's scheduling (default: `SCHED_FIFO` 50 when permitted, so that grabbing
+    /// keeps up with the source on a loaded host; memory is not locked, the frame pool is
+    /// large).
+    pub realtime: RealtimeRequest,
+}
+
+/// Where `posebus-us` reads frames.
+#[derive(Debug, Clone, PartialEq)]
+pub enum VideoSource {
+    /// A V4L2 capture device (a USB frame grabber): `/dev/videoN`.
+    V4l2(PathBuf),
+    /// A video file played live at the device's `rate_hz` (a recorded session, or the
+    /// simulator's water tank); `looped` restarts it at the end.
+    File {
+        /// The file (relative paths are relative to the deployment file).
+        path: PathBuf,
+        /// Play it again from the start when it ends.
+        looped: bool,
+    },
+    /// Frames drawn by the driver itself (a moving test pattern with the frame number):
+    /// exercises the whole path without a device or file.
+    Synthetic,
+}
+
+/// Pixel layouts of published video frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PixelFormat {
+    /// 8-bit gray.
+    Gray8,
+    /// 8-bit blue, green, red.
+    Bgr8,
+}
+
+impl PixelFormat {
+    /// The schema's value ([`posebus_shm_schema::pixel_format`]).
+    pub fn schema_value(self) -> u32 {
+        match self {
+            PixelFormat::Gray8 => posebus_shm_schema::pixel_format::GRAY8,
+            PixelFormat::Bgr8 => posebus_shm_schema::pixel_format::BGR8,
+        }
+    }
+
+    /// Bytes per pixel.
+    pub fn bytes_per_pixel(self) -> usize {
+        match self {
+            PixelFormat::Gray8 => 1,
+            PixelFormat::Bgr8 => 3,
+        }
+    }
 }
 
 /// An NDI Combined API device (Polaris, Vega, Aurora) on a serial line.

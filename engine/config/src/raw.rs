@@ -47,6 +47,20 @@ pub struct Device {
     pub latency_ms: Option<Spanned<f64>>,
     pub sim: Option<SimDevice>,
     pub ndi: Option<NdiDevice>,
+    pub us: Option<UsDevice>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UsDevice {
+    pub source: Spanned<String>,
+    pub width: Option<Spanned<i64>>,
+    pub height: Option<Spanned<i64>>,
+    pub format: Option<Spanned<String>>,
+    #[serde(rename = "loop")]
+    pub looped: Option<bool>,
+    pub spacing_mm: Option<Spanned<Vec<f64>>>,
+    pub realtime: Option<Realtime>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -358,16 +358,18 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
         let kind = match d.kind.get_ref().as_str() {
             "optical" => DeviceKind::Optical,
             "em" => DeviceKind::Em,
+            "ultrasound" => DeviceKind::Ultrasound,
             other => {
                 return Err(c.at(
                     d.kind.span(),
-                    format!("{key}.kind {other:?} is unknown (known: \"optical\", \"em\")"),
+                    format!("{key}.kind {other:?} is unknown (known: \"optical\", \"em\", \"ultrasound\")"),
                 ));
             }
         };
         let default_rate = match kind {
             DeviceKind::Optical => 60.0,
             DeviceKind::Em => 40.0,
+            DeviceKind::Ultrasound => 25.0,
         };
         let rate_hz = c.optional(
             &d.rate_hz,
@@ -405,7 +407,34 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             }
             None => None,
         };
+        let is_video = kind == DeviceKind::Ultrasound;
+        if is_video != (d.driver.get_ref() == "us") {
+            return Err(c.at(
+                d.driver.span(),
+                format!("{key}: kind = \"ultrasound\" goes with driver = \"us\", and only it"),
+            ));
+        }
+        if let (Some(us), false) = (&d.us, is_video) {
+            return Err(c.at(us.source.span(), format!("{key}.us is for driver = \"us\"")));
+        }
+        if is_video && d.sim.is_some() {
+            return Err(c.at(
+                d.driver.span(),
+                format!("{key}.sim: the simulator does not play video devices (use a file source)"),
+            ));
+        }
         let driver = match d.driver.get_ref().as_str() {
+            "us" => {
+                let Some(us) = &d.us else {
+                    return Err(c.at(
+                        d.driver.span(),
+                        format!(
+                            "{key} has driver = \"us\" but no [devices.us] table with its source"
+                        ),
+                    ));
+                };
+                Driver::Us(resolve_us(c, us, &key)?)
+            }
             "sim" => {
                 if let Some(ndi) = &d.ndi {
                     return Err(c.at(
@@ -435,12 +464,12 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             other => {
                 return Err(c.at(
                     d.driver.span(),
-                    format!("{key}.driver {other:?} is unknown (known: \"sim\", \"ndi\")"),
+                    format!("{key}.driver {other:?} is unknown (known: \"sim\", \"ndi\", \"us\")"),
                 ));
             }
         };
         let sim = match (&d.sim, &driver) {
-            (None, Driver::Ndi(_)) => None,
+            (None, Driver::Ndi(_) | Driver::Us(_)) => None,
             (sim, _) => Some(resolve_sim_model(c, sim.as_ref(), kind, &key, emulate)?),
         };
         devices.push(Device {
@@ -472,7 +501,7 @@ fn resolve_sim_model(
         }
         None => match kind {
             DeviceKind::Optical => [0.25, 0.25, 0.25],
-            DeviceKind::Em => [0.5, 0.5, 0.5],
+            DeviceKind::Em | DeviceKind::Ultrasound => [0.5, 0.5, 0.5],
         },
     };
     let noise_deg = c.optional(
@@ -492,6 +521,92 @@ fn resolve_sim_model(
         noise_rad: noise_deg.to_radians(),
         clock_drift_ppm,
         emulate,
+    })
+}
+
+fn resolve_us(c: &Checker, us: &raw::UsDevice, key: &str) -> Result<UsDevice, ConfigError> {
+    let text = us.source.get_ref();
+    let source = if text == "synthetic" {
+        VideoSource::Synthetic
+    } else if let Some(device) = text.strip_prefix("v4l2:") {
+        VideoSource::V4l2(PathBuf::from(device))
+    } else if let Some(path) = text.strip_prefix("file:") {
+        let path = c.beside_file(path);
+        if !path.is_file() {
+            return Err(c.at(
+                us.source.span(),
+                format!("{key}.us.source: no video file {}", path.display()),
+            ));
+        }
+        VideoSource::File {
+            path,
+            looped: us.looped.unwrap_or(false),
+        }
+    } else {
+        return Err(c.at(
+            us.source.span(),
+            format!(
+                "{key}.us.source {text:?} is unknown (known: \"v4l2:/dev/videoN\", \"file:PATH\", \"synthetic\")"
+            ),
+        ));
+    };
+    if us.looped.is_some() && !matches!(source, VideoSource::File { .. }) {
+        return Err(c.at(
+            us.source.span(),
+            format!("{key}.us.loop is for file sources"),
+        ));
+    }
+    let side = |value: &Option<Spanned<i64>>, default: u32, name: &str| match value {
+        None => Ok(default),
+        Some(v) => match u32::try_from(*v.get_ref()) {
+            Ok(n) if (1..=posebus_shm_schema::MAX_IMAGE_SIDE).contains(&n) => Ok(n),
+            _ => Err(c.at(
+                v.span(),
+                format!(
+                    "{key}.us.{name} must be between 1 and {} pixels",
+                    posebus_shm_schema::MAX_IMAGE_SIDE
+                ),
+            )),
+        },
+    };
+    let width = side(&us.width, 720, "width")?;
+    let height = side(&us.height, 576, "height")?;
+    let format = match us.format.as_ref().map(|f| f.get_ref().as_str()) {
+        None | Some("gray") => PixelFormat::Gray8,
+        Some("bgr") => PixelFormat::Bgr8,
+        Some(other) => {
+            return Err(c.at(
+                us.format.as_ref().map(|f| f.span()).unwrap_or_default(),
+                format!("{key}.us.format {other:?} is unknown (known: \"gray\", \"bgr\")"),
+            ));
+        }
+    };
+    let spacing_mm = match &us.spacing_mm {
+        None => [0.0; 2],
+        Some(v) => match v.get_ref().as_slice() {
+            [x, y] if x.is_finite() && y.is_finite() && *x >= 0.0 && *y >= 0.0 => [*x, *y],
+            _ => {
+                return Err(c.at(
+                    v.span(),
+                    format!("{key}.us.spacing_mm must be two non-negative numbers (x, y)"),
+                ));
+            }
+        },
+    };
+    let realtime = match &us.realtime {
+        Some(_) => c.realtime(&us.realtime, &format!("{key}.us.realtime"))?,
+        None => RealtimeRequest {
+            fifo_priority: Some(50),
+            ..RealtimeRequest::default()
+        },
+    };
+    Ok(UsDevice {
+        source,
+        width,
+        height,
+        format,
+        spacing_mm,
+        realtime,
     })
 }
 
@@ -705,6 +820,7 @@ fn resolve_tools(
                     .count(),
                 MAX_EM_SENSORS,
             ),
+            DeviceKind::Ultrasound => continue,
         };
         if count > max {
             return Err(c.whole(format!(

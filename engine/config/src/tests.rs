@@ -26,8 +26,9 @@ fn the_embedded_default_resolves() {
     let d = Deployment::embedded_default();
     assert_eq!(d.engine.period_ns, 1_000_000);
     assert_eq!(d.engine.valid_for_ns, 50_000_000);
-    assert_eq!(d.devices.len(), 2);
+    assert_eq!(d.devices.len(), 3);
     assert_eq!(d.device("em").unwrap().latency_ns, 8_000_000);
+    assert_eq!(d.device("us").unwrap().kind, DeviceKind::Ultrasound);
     assert_eq!(d.tools[0].em.as_ref().unwrap().sensor, "pointer-coil");
     assert_eq!(d.robot_loops[0].name, "robot-loop");
     let scene = d.scene.unwrap();
@@ -329,5 +330,98 @@ fn bad_ndi_settings_are_refused_with_what_to_use_instead() {
         let err = resolve(&text).unwrap_err().to_string();
         assert!(err.contains(expected), "{expected:?} not in {err}");
         assert!(err.starts_with("test.toml:"), "{err}");
+    }
+}
+
+fn video_device(us: &str) -> String {
+    format!(
+        r#"
+[[devices]]
+name = "us"
+kind = "ultrasound"
+driver = "us"
+latency_ms = 38.5
+[devices.us]
+{us}
+"#
+    )
+}
+
+#[test]
+fn a_video_device_resolves_with_defaults() {
+    let d = resolve(&video_device("source = \"v4l2:/dev/video0\"")).unwrap();
+    let device = &d.devices[0];
+    assert_eq!((device.rate_hz, device.latency_ns), (25.0, 38_500_000));
+    let Driver::Us(us) = &device.driver else {
+        panic!("{:?}", device.driver)
+    };
+    assert_eq!(us.source, VideoSource::V4l2(PathBuf::from("/dev/video0")));
+    assert_eq!(
+        (us.width, us.height, us.format),
+        (720, 576, PixelFormat::Gray8)
+    );
+    assert!(!d.has_simulated_devices());
+    let d = resolve(&video_device(
+        "source = \"synthetic\"\nwidth = 1920\nheight = 1080\nformat = \"bgr\"\nspacing_mm = [0.1, 0.12]",
+    ))
+    .unwrap();
+    let Driver::Us(us) = &d.devices[0].driver else {
+        unreachable!()
+    };
+    assert_eq!(
+        (us.source.clone(), us.format),
+        (VideoSource::Synthetic, PixelFormat::Bgr8)
+    );
+    assert_eq!(us.spacing_mm, [0.1, 0.12]);
+}
+
+#[test]
+fn bad_video_settings_are_refused_with_what_to_use_instead() {
+    let cases = [
+        (video_device("source = \"camera\""), "is unknown"),
+        (
+            video_device("source = \"file:/no/such/video.mkv\""),
+            "no video file",
+        ),
+        (
+            video_device("source = \"synthetic\"\nloop = true"),
+            "for file sources",
+        ),
+        (
+            video_device("source = \"synthetic\"\nwidth = 0"),
+            "between 1 and 8192",
+        ),
+        (
+            video_device("source = \"synthetic\"\nheight = 9000"),
+            "between 1 and 8192",
+        ),
+        (
+            video_device("source = \"synthetic\"\nformat = \"rgb16\""),
+            "is unknown",
+        ),
+        (
+            video_device("source = \"synthetic\"\nspacing_mm = [0.1]"),
+            "two non-negative",
+        ),
+        (
+            video_device("source = \"synthetic\"\nfps = 30"),
+            "unknown field",
+        ),
+        (
+            video_device("source = \"synthetic\"").replace("driver = \"us\"", "driver = \"sim\""),
+            "goes with driver = \"us\"",
+        ),
+        (
+            video_device("").replace("[devices.us]\n", ""),
+            "no [devices.us] table",
+        ),
+        (
+            minimal().replace("driver = \"sim\"", "driver = \"us\""),
+            "goes with driver = \"us\"",
+        ),
+    ];
+    for (text, expected) in cases {
+        let err = resolve(&text).unwrap_err().to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
     }
 }

@@ -162,6 +162,8 @@ impl Fusion {
                     Port::Optical(Subscriber::open(node, &service, INPUT_BUFFER)?)
                 }
                 DeviceKind::Em => Port::Em(Subscriber::open(node, &service, INPUT_BUFFER)?),
+                // The configuration ties tools to optical and EM devices only.
+                DeviceKind::Ultrasound => anyhow::bail!("device {device} has no poses"),
             };
             inputs.push(Input {
                 port,

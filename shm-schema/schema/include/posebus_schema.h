@@ -53,6 +53,9 @@
 // so the C header can name it).
 #define POSEBUS_COVARIANCE_LEN 144
 
+// The largest frame side a header may announce, pixels (8K video).
+#define POSEBUS_MAX_IMAGE_SIDE 8192
+
 // The life-cycle states of a posebus process (the values of [`Health::state`]).
 enum PosebusHealthState
 #if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
@@ -454,6 +457,43 @@ typedef struct PosebusTruthFrame {
   uint32_t reserved;
 } PosebusTruthFrame;
 
+// The header of one ultrasound frame (service `posebus/<device>/frames`, payload `[u8]`).
+//
+// The payload holds `height` rows of `stride_bytes` bytes each; a row's first
+// `width * bytes_per_pixel` bytes are pixels.
+//
+// # Example
+// ```
+// use posebus_shm_schema::{Name, UsFrameHeader, pixel_format};
+// let mut header = UsFrameHeader::EMPTY;
+// header.device = Name::new("us").unwrap();
+// header.width = 720;
+// header.height = 576;
+// header.stride_bytes = 720;
+// header.format = pixel_format::GRAY8;
+// assert_eq!(header.payload_len(), Some(720 * 576));
+// ```
+typedef struct PosebusUsFrameHeader {
+  // Time stamps and counters. `t_arrival_ns` is the host clock right after the grab;
+  // `t_meas_ns` is that minus the video latency (calibrated); `device_frame` counts
+  // the frames the source delivered, so a gap in it is a frame the driver lost.
+  struct PosebusStamp stamp;
+  // Pixel spacing (x along a row, y down the columns), mm; 0 when not calibrated.
+  double spacing_mm[2];
+  // Frames the driver knows were lost before this one, since it started.
+  uint64_t dropped_total;
+  // The device's name (as in the deployment file).
+  struct PosebusName device;
+  // Width, pixels.
+  uint32_t width;
+  // Height, pixels (rows).
+  uint32_t height;
+  // Bytes from one row to the next (at least `width * bytes_per_pixel`).
+  uint32_t stride_bytes;
+  // A [`pixel_format`] value.
+  uint32_t format;
+} PosebusUsFrameHeader;
+
 /* Flag bits (the Rust modules tool_flags, em_flags, status, rt_flags). */
 #define POSEBUS_TOOL_FLAG_TRANSFORM_VALID 0x1u
 #define POSEBUS_TOOL_FLAG_MISSING 0x2u
@@ -478,6 +518,8 @@ typedef struct PosebusTruthFrame {
 #define POSEBUS_RT_FLAG_FIFO 0x2u
 #define POSEBUS_RT_FLAG_MEMORY_LOCKED 0x4u
 #define POSEBUS_RT_FLAG_INPUT_DRIVEN 0x8u
+#define POSEBUS_PIXEL_FORMAT_GRAY8 0x1u
+#define POSEBUS_PIXEL_FORMAT_BGR8 0x2u
 
 /* iceoryx2 type names of the samples and their parts. */
 #define POSEBUS_TYPE_NAME_NAME "posebus.Name.v1"
@@ -495,5 +537,6 @@ typedef struct PosebusTruthFrame {
 #define POSEBUS_TYPE_NAME_HEALTH "posebus.Health.v1"
 #define POSEBUS_TYPE_NAME_TRUTH_TOOL "posebus.TruthTool.v1"
 #define POSEBUS_TYPE_NAME_TRUTH_FRAME "posebus.TruthFrame.v1"
+#define POSEBUS_TYPE_NAME_US_FRAME_HEADER "posebus.UsFrameHeader.v1"
 
 #endif  /* POSEBUS_SCHEMA_H */

@@ -39,6 +39,7 @@ mod optical;
 pub mod services;
 mod stats;
 mod truth;
+mod us;
 mod validate;
 
 pub use common::{Name, NameError, Pose, Stamp};
@@ -49,6 +50,7 @@ pub use histogram::LatencyHistogram;
 pub use optical::{OpticalFrame, OpticalTool, tool_flags};
 pub use stats::{EngineStats, InputStats, ToolStats, rt_flags};
 pub use truth::{TruthFrame, TruthTool};
+pub use us::{MAX_IMAGE_SIDE, UsFrameHeader, pixel_format};
 pub use validate::InvalidSample;
 
 /// Version of the sample layouts. It is part of every iceoryx2 type name (`...v1`), so

@@ -18,7 +18,9 @@ use core::fmt::Debug;
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::{EmFrame, EngineStats, FusedPose, Health, InvalidSample, OpticalFrame, TruthFrame};
+use crate::{
+    EmFrame, EngineStats, FusedPose, Health, InvalidSample, OpticalFrame, TruthFrame, UsFrameHeader,
+};
 
 /// Every posebus service name starts with this.
 pub const PREFIX: &str = "posebus/";
@@ -200,4 +202,17 @@ topic!(
         ..STREAM_QOS
     },
     own
+);
+// Video frames are large (up to 6 MB): the publisher's pool holds a sample for every slot
+// a subscriber may queue or borrow, so queues are short. A recorder keeps up at 60 Hz with
+// a queue of 8 (133 ms); a display reads the newest frame.
+topic!(
+    UsFrameHeader,
+    PubSubQos {
+        max_subscribers: 6,
+        subscriber_max_buffer_size: 8,
+        subscriber_max_borrowed_samples: 2,
+        ..STREAM_QOS
+    },
+    stamped
 );

@@ -212,6 +212,20 @@ fn layouts() -> Vec<Layout> {
             "PosebusTruthFrame",
             [stamp, tools, tool_count, reserved]
         ),
+        layout!(
+            UsFrameHeader,
+            "PosebusUsFrameHeader",
+            [
+                stamp,
+                spacing_mm,
+                dropped_total,
+                device,
+                width,
+                height,
+                stride_bytes,
+                format
+            ]
+        ),
     ]
 }
 
@@ -332,6 +346,11 @@ fn flag_defines() -> Vec<(&'static str, u32)> {
         "POSEBUS_RT_FLAG_",
         [PINNED, FIFO, MEMORY_LOCKED, INPUT_DRIVEN]
     ));
+    // Values, not bits.
+    all.extend([
+        ("POSEBUS_PIXEL_FORMAT_GRAY8", pixel_format::GRAY8),
+        ("POSEBUS_PIXEL_FORMAT_BGR8", pixel_format::BGR8),
+    ]);
     all
 }
 

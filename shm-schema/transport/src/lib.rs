@@ -29,6 +29,10 @@
 //! ```
 #![deny(missing_docs)]
 
+mod frames;
+
+pub use frames::{FrameHeader, FramePublishError, FramePublisher, FrameSubscriber, ReceivedFrame};
+
 use core::time::Duration;
 
 use iceoryx2::port::listener::Listener;
@@ -163,7 +167,7 @@ fn build_node(name: &str, config: &Config) -> Result<Node, TransportError> {
         })
 }
 
-fn service_name(name: &str) -> Result<ServiceName, TransportError> {
+pub(crate) fn service_name(name: &str) -> Result<ServiceName, TransportError> {
     ServiceName::new(name).map_err(|e| TransportError::InvalidName {
         name: name.to_string(),
         reason: format!("{e:?}"),
@@ -190,30 +194,44 @@ pub fn open_service<T: Topic>(
         .subscriber_max_borrowed_samples(qos.subscriber_max_borrowed_samples)
         .enable_safe_overflow(qos.safe_overflow)
         .open_or_create()
-        .map_err(|e| {
-            use iceoryx2::service::builder::publish_subscribe::{
-                PublishSubscribeCreateError as Create, PublishSubscribeOpenError as Open,
-                PublishSubscribeOpenOrCreateError as Either,
-            };
-            let hint = match e {
-                Either::PublishSubscribeOpenError(Open::IncompatibleTypes) => {
-                    " (another process uses a different sample layout: rebuild every process from one schema version)"
-                }
-                _ => "",
-            };
-            let transient = matches!(
-                e,
-                Either::PublishSubscribeOpenError(
-                    Open::DoesNotExist | Open::HangsInCreation | Open::IsMarkedForDestruction | Open::ServiceInCorruptedState
-                ) | Either::PublishSubscribeCreateError(
-                    Create::AlreadyExists | Create::IsBeingCreatedByAnotherInstance | Create::HangsInCreation
-                ) | Either::SystemInFlux
-            );
-            TransportError::Service { service: name.to_string(), reason: format!("{e:?}{hint}"), transient }
-        })
+        .map_err(|e| service_error(name, e))
 }
 
-fn open_event(
+fn service_error(
+    name: &str,
+    e: iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
+) -> TransportError {
+    use iceoryx2::service::builder::publish_subscribe::{
+        PublishSubscribeCreateError as Create, PublishSubscribeOpenError as Open,
+        PublishSubscribeOpenOrCreateError as Either,
+    };
+    let hint = match e {
+        Either::PublishSubscribeOpenError(Open::IncompatibleTypes) => {
+            " (another process uses a different sample layout: rebuild every process from one schema version)"
+        }
+        _ => "",
+    };
+    let transient = matches!(
+        e,
+        Either::PublishSubscribeOpenError(
+            Open::DoesNotExist
+                | Open::HangsInCreation
+                | Open::IsMarkedForDestruction
+                | Open::ServiceInCorruptedState
+        ) | Either::PublishSubscribeCreateError(
+            Create::AlreadyExists
+                | Create::IsBeingCreatedByAnotherInstance
+                | Create::HangsInCreation
+        ) | Either::SystemInFlux
+    );
+    TransportError::Service {
+        service: name.to_string(),
+        reason: format!("{e:?}{hint}"),
+        transient,
+    }
+}
+
+pub(crate) fn open_event(
     node: &Node,
     name: &str,
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, TransportError> {
@@ -232,7 +250,7 @@ fn open_event(
 
 /// A notifier or listener that could not be created: usually a port of a process that is
 /// exiting, so worth retrying.
-fn event_port_error(
+pub(crate) fn event_port_error(
     port: &'static str,
     service: &str,
     error: impl core::fmt::Debug,
@@ -344,6 +362,23 @@ pub struct ReceiveCounters {
     pub last_rejection: Option<InvalidSample>,
 }
 
+/// Counts the samples lost between the last one seen and this one, and publisher restarts.
+pub(crate) fn track_sequence(
+    last: &mut Option<(iceoryx2::identifiers::UniquePublisherId, u64)>,
+    counters: &mut ReceiveCounters,
+    publisher: iceoryx2::identifiers::UniquePublisherId,
+    seq: u64,
+) {
+    match *last {
+        Some((last_publisher, last_seq)) if last_publisher == publisher && seq > last_seq => {
+            counters.lost += seq - last_seq - 1;
+        }
+        Some(_) => counters.restarts += 1,
+        None => {}
+    }
+    *last = Some((publisher, seq));
+}
+
 /// A subscriber of a channel that validates every sample and tracks sequence gaps.
 pub struct Subscriber<T: Topic> {
     service: PubSubFactory<ipc::Service, T, ()>,
@@ -402,22 +437,16 @@ impl<T: Topic> Subscriber<T> {
                 self.counters.last_rejection = Some(why);
                 continue;
             }
-            self.track_sequence(sample.origin(), sample.seq());
+            track_sequence(
+                &mut self.last,
+                &mut self.counters,
+                sample.origin(),
+                sample.seq(),
+            );
             self.counters.received += 1;
             return Ok(Some(sample));
         }
         Ok(None)
-    }
-
-    fn track_sequence(&mut self, publisher: iceoryx2::identifiers::UniquePublisherId, seq: u64) {
-        match self.last {
-            Some((last_publisher, last_seq)) if last_publisher == publisher && seq > last_seq => {
-                self.counters.lost += seq - last_seq - 1;
-            }
-            Some(_) => self.counters.restarts += 1,
-            None => {}
-        }
-        self.last = Some((publisher, seq));
     }
 
     /// Sleeps until the publisher signals new data or `timeout` passes (whichever first).

@@ -7,3 +7,4 @@ mod cli;
 mod faults;
 mod ndi;
 mod pipeline;
+mod us;

@@ -34,6 +34,9 @@ pub enum Calibration {
     HandEye(HandEyeArgs),
     /// Pivot calibration of a tool's tip.
     Pivot(PivotArgs),
+    /// The time offset between two streams (tracker and ultrasound video, or two pose
+    /// streams) from PLUS sequence files; prints JSON with `lag_s`.
+    Temporal(crate::temporal::TemporalArgs),
 }
 
 /// Live collection from the running channels.
@@ -132,6 +135,10 @@ pub fn run(calibration: &Calibration) -> ExitCode {
     let result = match calibration {
         Calibration::HandEye(args) => hand_eye(args),
         Calibration::Pivot(args) => pivot_calibration(args),
+        Calibration::Temporal(args) => crate::temporal::run(args).map_err(|f| match f {
+            crate::temporal::Failure::Input(message) => Failure::Input(message),
+            crate::temporal::Failure::Runtime(e) => Failure::Runtime(e),
+        }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -12,6 +12,7 @@ mod evaluate;
 mod json;
 mod list;
 mod status;
+mod temporal;
 mod up;
 
 use std::path::PathBuf;

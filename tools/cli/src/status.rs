@@ -4,12 +4,16 @@
 
 use posebus_config::{Deployment, DeviceKind};
 use posebus_rt::clock;
-use posebus_shm_schema::{EmFrame, EngineStats, FusedPose, Health, OpticalFrame, services, status};
-use posebus_transport::{Node, Subscriber, TransportError};
+use posebus_shm_schema::services::Topic;
+use posebus_shm_schema::{
+    EmFrame, EngineStats, FusedPose, Health, OpticalFrame, UsFrameHeader, services, status,
+};
+use posebus_transport::{FrameSubscriber, Node, Subscriber, TransportError};
 
 enum DeviceSubscriber {
     Optical(Subscriber<OpticalFrame>),
     Em(Subscriber<EmFrame>),
+    Video(FrameSubscriber<UsFrameHeader>),
 }
 
 struct DeviceWatch {
@@ -82,6 +86,11 @@ impl StatusBoard {
                     DeviceSubscriber::Optical(Subscriber::open(node, &d.service(), 128)?)
                 }
                 DeviceKind::Em => DeviceSubscriber::Em(Subscriber::open(node, &d.service(), 128)?),
+                DeviceKind::Ultrasound => DeviceSubscriber::Video(FrameSubscriber::open(
+                    node,
+                    &d.service(),
+                    UsFrameHeader::QOS.subscriber_max_buffer_size,
+                )?),
             };
             devices.push(DeviceWatch {
                 name: d.name.clone(),
@@ -129,6 +138,11 @@ impl StatusBoard {
                     DeviceSubscriber::Em(s) => {
                         s.receive().ok().flatten().map(|f| f.stamp.t_meas_ns)
                     }
+                    DeviceSubscriber::Video(s) => s
+                        .receive()
+                        .ok()
+                        .flatten()
+                        .map(|f| f.user_header().stamp.t_meas_ns),
                 };
                 let Some(t_meas) = t_meas else { break };
                 d.count += 1;

@@ -69,10 +69,15 @@ fn plan(
         plan.push(("sim".to_string(), "posebus-sim", config_args.clone()));
     }
     for device in &deployment.devices {
-        if matches!(device.driver, Driver::Ndi(_)) {
+        let driver = match device.driver {
+            Driver::Ndi(_) => Some(("ndi", "posebus-ndi")),
+            Driver::Us(_) => Some(("us", "posebus-us")),
+            Driver::Sim => None,
+        };
+        if let Some((prefix, exe)) = driver {
             let mut args = config_args.clone();
             args.extend(["--device".to_string(), device.name.clone()]);
-            plan.push((format!("ndi-{}", device.name), "posebus-ndi", args));
+            plan.push((format!("{prefix}-{}", device.name), exe, args));
         }
     }
     plan.push(("fusion".to_string(), "posebus-fusion", config_args.clone()));

@@ -1,0 +1,71 @@
+//! `posebus-us`: drives one video device of a deployment and publishes its frames.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context as _;
+use clap::Parser;
+use posebus_config::{Deployment, Driver};
+use posebus_rt::{Shutdown, clock};
+use posebus_us::driver::{UsDriver, process_name};
+
+/// The posebus video driver (ultrasound through OpenCV: V4L2 grabbers, files, synthetic).
+#[derive(Parser)]
+#[command(version)]
+struct Args {
+    /// Deployment file (default: the embedded default deployment).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The device to drive (default: the deployment's only video device).
+    #[arg(long)]
+    device: Option<String>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Print a JSON summary of the run on stdout when stopping.
+    #[arg(long)]
+    summary: bool,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let deployment = match Deployment::load_for_main(args.config.as_deref()) {
+        Ok(deployment) => deployment,
+        Err(code) => return code,
+    };
+    let video: Vec<&str> = deployment
+        .devices
+        .iter()
+        .filter(|d| matches!(d.driver, Driver::Us(_)))
+        .map(|d| d.name.as_str())
+        .collect();
+    let device = match (&args.device, video.as_slice()) {
+        (Some(name), _) => name.clone(),
+        (None, [only]) => only.to_string(),
+        (None, _) => {
+            eprintln!(
+                "posebus-us: {} has {} video devices: choose one with --device ({})",
+                deployment.origin,
+                video.len(),
+                video.join(", ")
+            );
+            return ExitCode::from(posebus_rt::exit::USAGE);
+        }
+    };
+    posebus_rt::logging::init(&process_name(&device));
+    posebus_rt::exit::from_run(run(&deployment, &device, &args))
+}
+
+fn run(deployment: &Deployment, device: &str, args: &Args) -> anyhow::Result<()> {
+    let shutdown = Shutdown::install()?;
+    let node = posebus_transport::create_node(&process_name(device))?;
+    let mut driver = UsDriver::open(&node, deployment, device)?;
+    // Kept alive for the run: it holds the process's real-time requests.
+    let _realtime = driver.apply_realtime();
+    let until = args.duration.map(|s| clock::now_ns() + (s * 1e9) as u64);
+    let summary = driver.run(&shutdown, until);
+    if args.summary {
+        println!("{}", serde_json::to_string(&summary).context("summary")?);
+    }
+    Ok(())
+}

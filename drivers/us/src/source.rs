@@ -1,0 +1,387 @@
+//! Video sources through OpenCV: a V4L2 grabber, a file played live, or frames drawn here.
+//!
+//! A frame is taken in two steps, as OpenCV does: [`VideoInput::grab`] waits for the next
+//! frame and stamps its arrival right after the grab; [`VideoInput::retrieve_into`] decodes
+//! or converts it straight into the caller's memory (the loaned shared-memory slice).
+//!
+//! Copies per frame, in order:
+//! - V4L2 or file, BGR published: the device's buffer (or FFmpeg's decoded picture) is
+//!   converted by OpenCV into the shared-memory slice: one write.
+//! - V4L2 or file, gray published: OpenCV's BGR picture (`decoded`), then one conversion
+//!   into the shared-memory slice: two writes, the second a third of the size.
+//! - Synthetic: drawn in the shared-memory slice: no copy.
+//! - A frame whose size differs from the configured one is resized first (one more write).
+
+use std::mem::MaybeUninit;
+
+use opencv::core::{Mat, Scalar, Size};
+use opencv::prelude::*;
+use opencv::{imgproc, videoio};
+use posebus_config::{PixelFormat, UsDevice, VideoSource};
+use posebus_rt::clock;
+
+/// Why a source failed.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    /// The device or file could not be opened.
+    #[error("cannot open {what}: {why}")]
+    Open {
+        /// The device or file.
+        what: String,
+        /// What OpenCV said, or that it opened nothing.
+        why: String,
+    },
+    /// The source stopped delivering frames (device gone, file unreadable).
+    #[error("{what} stopped delivering frames")]
+    Lost {
+        /// The device or file.
+        what: String,
+    },
+    /// A frame could not be decoded or converted.
+    #[error("frame {frame}: {why}")]
+    Frame {
+        /// The source frame number.
+        frame: u64,
+        /// What went wrong.
+        why: String,
+    },
+}
+
+/// One grabbed frame, before retrieval.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Grabbed {
+    /// Host clock right after the grab.
+    pub t_arrival_ns: u64,
+    /// When the source captured it: a paced source's due time (it may be grabbed later,
+    /// from the backlog), else the arrival time.
+    pub t_capture_ns: u64,
+    /// The source's frame number (0 for its first frame; counts skipped frames too).
+    pub source_frame: u64,
+    /// Frames lost between the previous grab and this one.
+    pub dropped: u64,
+}
+
+/// Frames a source keeps for a driver that fell behind: a paced source plays a device with
+/// this many capture buffers, and V4L2 devices are asked for as many (OpenCV's default is
+/// 4; 8 ride out the stalls of a shared host at 25 fps).
+pub const BACKLOG_FRAMES: u64 = 8;
+
+enum Input {
+    Capture(videoio::VideoCapture),
+    Synthetic,
+}
+
+/// An open video source.
+pub struct VideoInput {
+    input: Input,
+    what: String,
+    config: UsDevice,
+    /// Live pacing of files and synthetic frames: frame k is due at `start_ns + k * period`.
+    paced: bool,
+    looped: bool,
+    period_ns: u64,
+    start_ns: u64,
+    /// The next source frame number.
+    next_frame: u64,
+    first_arrival_ns: Option<u64>,
+    decoded: Mat,
+    resized: Mat,
+    grabbed: Option<Grabbed>,
+    /// Frames that arrived in another size than configured (resized).
+    pub resized_frames: u64,
+}
+
+impl VideoInput {
+    /// Opens the device's source; `rate_hz` paces files and synthetic frames.
+    ///
+    /// # Errors
+    /// [`SourceError::Open`] when the device or file does not open.
+    pub fn open(config: &UsDevice, rate_hz: f64) -> Result<Self, SourceError> {
+        let (input, what, paced, looped) = match &config.source {
+            VideoSource::V4l2(path) => {
+                let what = path.display().to_string();
+                let capture = open_capture(&what, videoio::CAP_V4L2, |c| {
+                    c.set(videoio::CAP_PROP_FRAME_WIDTH, f64::from(config.width))?;
+                    c.set(videoio::CAP_PROP_FRAME_HEIGHT, f64::from(config.height))?;
+                    c.set(videoio::CAP_PROP_FPS, rate_hz)?;
+                    c.set(videoio::CAP_PROP_BUFFERSIZE, BACKLOG_FRAMES as f64)?;
+                    Ok(())
+                })?;
+                (Input::Capture(capture), what, false, false)
+            }
+            VideoSource::File { path, looped } => {
+                let what = path.display().to_string();
+                let capture = open_capture(&what, videoio::CAP_FFMPEG, |_| Ok(()))?;
+                (Input::Capture(capture), what, true, *looped)
+            }
+            VideoSource::Synthetic => (Input::Synthetic, "synthetic frames".into(), true, false),
+        };
+        Ok(Self {
+            input,
+            what,
+            config: config.clone(),
+            paced,
+            looped,
+            period_ns: (1e9 / rate_hz).round() as u64,
+            start_ns: 0,
+            next_frame: 0,
+            first_arrival_ns: None,
+            decoded: Mat::default(),
+            resized: Mat::default(),
+            grabbed: None,
+            resized_frames: 0,
+        })
+    }
+
+    /// The source, for messages.
+    pub fn describe(&self) -> &str {
+        &self.what
+    }
+
+    /// Bytes of one published frame (rows without padding).
+    pub fn frame_bytes(&self) -> usize {
+        self.row_bytes() * self.config.height as usize
+    }
+
+    /// Bytes of one row.
+    pub fn row_bytes(&self) -> usize {
+        self.config.width as usize * self.config.format.bytes_per_pixel()
+    }
+
+    /// Waits for the next frame and grabs it. `Ok(None)`: the file ended (and does not
+    /// loop), or `stop` asked to stop while waiting.
+    ///
+    /// A paced source behaves like a capture device with [`BACKLOG_FRAMES`] buffers: a
+    /// driver that falls behind (a stalled host) gets the buffered frames at once, and only
+    /// frames older than the backlog are lost (counted as dropped), as the device would
+    /// have overwritten them.
+    ///
+    /// # Errors
+    /// [`SourceError::Lost`] when the device stops delivering.
+    pub fn grab(&mut self, stop: &impl Fn() -> bool) -> Result<Option<Grabbed>, SourceError> {
+        self.grabbed = None;
+        if stop() {
+            return Ok(None);
+        }
+        let mut dropped = 0;
+        if self.paced {
+            if self.start_ns == 0 {
+                self.start_ns = clock::now_ns();
+            }
+            let (start_ns, period_ns) = (self.start_ns, self.period_ns);
+            let due = |frame: u64| start_ns + frame * period_ns;
+            while clock::now_ns() >= due(self.next_frame + BACKLOG_FRAMES) {
+                // A capture device's buffers are full: this frame was overwritten.
+                if !self.advance()? {
+                    return Ok(None);
+                }
+                dropped += 1;
+            }
+            if clock::sleep_until_ns(due(self.next_frame), stop).is_err() {
+                return Ok(None);
+            }
+        }
+        if !self.grab_one()? {
+            return Ok(None);
+        }
+        let t_arrival_ns = clock::now_ns();
+        if !self.paced {
+            // A live device delivers one frame per period: frames the elapsed time calls for
+            // that never came were lost (counted over the whole run, so a burst of buffered
+            // frames after a stall is not mistaken for a loss). The device clock's drift
+            // against the host's (tens of ppm) makes this count slowly wrong over hours.
+            let first = *self.first_arrival_ns.get_or_insert(t_arrival_ns);
+            let expected = ((t_arrival_ns - first) as f64 / self.period_ns as f64).round() as u64;
+            if expected > self.next_frame {
+                dropped += expected - self.next_frame;
+                self.next_frame = expected;
+            }
+        }
+        let t_capture_ns = if self.paced {
+            self.start_ns + self.next_frame * self.period_ns
+        } else {
+            t_arrival_ns
+        };
+        let grabbed = Grabbed {
+            t_arrival_ns,
+            t_capture_ns,
+            source_frame: self.next_frame,
+            dropped,
+        };
+        self.next_frame += 1;
+        self.grabbed = Some(grabbed);
+        Ok(Some(grabbed))
+    }
+
+    /// Skips one frame of a paced source; false at the end of a file.
+    fn advance(&mut self) -> Result<bool, SourceError> {
+        if !self.grab_one()? {
+            return Ok(false);
+        }
+        self.next_frame += 1;
+        Ok(true)
+    }
+
+    /// Grabs one frame from the capture (restarting a looped file at its end).
+    fn grab_one(&mut self) -> Result<bool, SourceError> {
+        let Input::Capture(capture) = &mut self.input else {
+            return Ok(true);
+        };
+        if capture.grab().unwrap_or(false) {
+            return Ok(true);
+        }
+        if !self.paced {
+            return Err(SourceError::Lost {
+                what: self.what.clone(),
+            });
+        }
+        if !self.looped {
+            return Ok(false);
+        }
+        let restarted = capture
+            .set(videoio::CAP_PROP_POS_FRAMES, 0.0)
+            .unwrap_or(false)
+            && capture.grab().unwrap_or(false);
+        if restarted {
+            Ok(true)
+        } else {
+            Err(SourceError::Lost {
+                what: self.what.clone(),
+            })
+        }
+    }
+
+    /// Decodes or draws the grabbed frame into `dst`, which must hold
+    /// [`frame_bytes`](Self::frame_bytes). Writes every byte of `dst` when it returns `Ok`.
+    ///
+    /// # Errors
+    /// [`SourceError::Frame`] when nothing was grabbed or the frame cannot be converted.
+    pub fn retrieve_into(&mut self, dst: &mut [MaybeUninit<u8>]) -> Result<(), SourceError> {
+        let grabbed = self.grabbed.ok_or(SourceError::Frame {
+            frame: self.next_frame,
+            why: "no frame grabbed".into(),
+        })?;
+        let frame = grabbed.source_frame;
+        let fail = |e: opencv::Error| SourceError::Frame {
+            frame,
+            why: e.message,
+        };
+        if dst.len() != self.frame_bytes() {
+            return Err(SourceError::Frame {
+                frame,
+                why: format!("{} bytes given for {}", dst.len(), self.frame_bytes()),
+            });
+        }
+        let (rows, cols) = (self.config.height as i32, self.config.width as i32);
+        let typ = match self.config.format {
+            PixelFormat::Gray8 => opencv::core::CV_8UC1,
+            PixelFormat::Bgr8 => opencv::core::CV_8UC3,
+        };
+        // SAFETY: `dst` is a live, exclusively borrowed buffer of exactly rows * row_bytes
+        // bytes (checked above) that outlives `out`; OpenCV writes into it and never frees
+        // it (a Mat over user data does not own it).
+        let mut out = unsafe {
+            Mat::new_rows_cols_with_data_unsafe(
+                rows,
+                cols,
+                typ,
+                dst.as_mut_ptr().cast(),
+                self.row_bytes(),
+            )
+        }
+        .map_err(fail)?;
+        let data = out.data();
+        match &mut self.input {
+            Input::Synthetic => draw_synthetic(&mut out, frame).map_err(fail)?,
+            Input::Capture(capture) => {
+                if !capture.retrieve(&mut self.decoded, 0).map_err(fail)? || self.decoded.empty() {
+                    return Err(SourceError::Frame {
+                        frame,
+                        why: "the frame did not decode".into(),
+                    });
+                }
+                let mut source = &self.decoded;
+                if self.decoded.size().map_err(fail)? != Size::new(cols, rows) {
+                    imgproc::resize_def(&self.decoded, &mut self.resized, Size::new(cols, rows))
+                        .map_err(fail)?;
+                    self.resized_frames += 1;
+                    source = &self.resized;
+                }
+                convert(source, &mut out, self.config.format).map_err(fail)?;
+            }
+        }
+        // OpenCV reallocates an output whose size or type does not fit instead of failing:
+        // then the pixels are not in `dst` and the frame must not be published.
+        if out.data() != data {
+            return Err(SourceError::Frame {
+                frame,
+                why: "OpenCV wrote the frame elsewhere".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+fn open_capture(
+    what: &str,
+    api: i32,
+    configure: impl FnOnce(&mut videoio::VideoCapture) -> opencv::Result<()>,
+) -> Result<videoio::VideoCapture, SourceError> {
+    let error = |why: String| SourceError::Open {
+        what: what.to_string(),
+        why,
+    };
+    let mut capture = videoio::VideoCapture::from_file(what, api).map_err(|e| error(e.message))?;
+    // OpenCV reports a missing device or unreadable file as a capture that is not open.
+    if !capture.is_opened().map_err(|e| error(e.message))? {
+        return Err(error(
+            "OpenCV opened nothing (no such device, or not a video)".into(),
+        ));
+    }
+    configure(&mut capture).map_err(|e| error(e.message))?;
+    Ok(capture)
+}
+
+/// Converts a decoded picture (BGR, or gray from some backends) into `out`'s format.
+fn convert(source: &Mat, out: &mut Mat, format: PixelFormat) -> opencv::Result<()> {
+    let code = match (source.channels(), format) {
+        (3, PixelFormat::Gray8) => Some(imgproc::COLOR_BGR2GRAY),
+        (1, PixelFormat::Bgr8) => Some(imgproc::COLOR_GRAY2BGR),
+        (4, PixelFormat::Gray8) => Some(imgproc::COLOR_BGRA2GRAY),
+        (4, PixelFormat::Bgr8) => Some(imgproc::COLOR_BGRA2BGR),
+        _ => None,
+    };
+    match code {
+        Some(code) => imgproc::cvt_color_def(source, out, code),
+        None => source.copy_to(out),
+    }
+}
+
+/// The synthetic picture of frame `frame`: a dark field, a bright horizontal band that
+/// moves up and down (like the water-tank bottom), and the frame number in the first
+/// eight bytes of the first row (little-endian), so a consumer can check that a frame's
+/// pixels belong to its header.
+fn draw_synthetic(out: &mut Mat, frame: u64) -> opencv::Result<()> {
+    let rows = out.rows();
+    let cols = out.cols();
+    out.set_to(&Scalar::all(20.0), &opencv::core::no_array())?;
+    let phase = frame as f64 * 0.08;
+    let y = (f64::from(rows) * (0.5 + 0.3 * phase.sin())) as i32;
+    imgproc::rectangle(
+        out,
+        opencv::core::Rect::new(0, y, cols, (rows / 60).max(2)),
+        Scalar::all(220.0),
+        imgproc::FILLED,
+        imgproc::LINE_8,
+        0,
+    )?;
+    let bytes = out.data_bytes_mut()?;
+    let n = bytes.len().min(8);
+    bytes[..n].copy_from_slice(&frame.to_le_bytes()[..n]);
+    Ok(())
+}
+
+/// The frame number a synthetic frame carries in its first eight bytes.
+pub fn synthetic_frame_number(pixels: &[u8]) -> Option<u64> {
+    Some(u64::from_le_bytes(pixels.get(..8)?.try_into().ok()?))
+}

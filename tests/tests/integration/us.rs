@@ -1,0 +1,323 @@
+//! Ultrasound: the simulated water-tank session (`posebus-sim watertank`), its temporal
+//! calibration (`posebus calibrate temporal`), and the video driver (`posebus-us`) playing
+//! the session's video live, a synthetic 1080p60 stream, and sources that fail.
+
+use std::time::{Duration, Instant};
+
+use posebus_seqfile::Sequence;
+use posebus_shm_schema::{Health, HealthState, UsFrameHeader, pixel_format, services};
+use posebus_tests::{Namespace, Proc, Watchdog, bin_dir, wait_until};
+use posebus_transport::FrameSubscriber;
+use posebus_us::source::synthetic_frame_number;
+use serde_json::Value;
+
+fn deployment(ns: &Namespace, source: &str, extra: &str, rate_hz: f64) -> String {
+    let text = format!(
+        "[[devices]]\nname = \"us\"\nkind = \"ultrasound\"\ndriver = \"us\"\nrate_hz = {rate_hz}\nlatency_ms = 40\n[devices.us]\nsource = \"{source}\"\n{extra}\n"
+    );
+    ns.file("us.toml", &text).display().to_string()
+}
+
+fn json(process: &Proc) -> Value {
+    serde_json::from_str(process.stdout().trim())
+        .unwrap_or_else(|e| panic!("{e}: {}\n{}", process.stdout(), process.stderr()))
+}
+
+/// What a test consumer saw of the frame channel.
+#[derive(Default, Debug)]
+struct Seen {
+    frames: u64,
+    first_device_frame: Option<u64>,
+    last_device_frame: u64,
+    device_frame_gaps: u64,
+    last_t_meas: u64,
+    disorder: u64,
+    first_at: Option<Instant>,
+    last_at: Option<Instant>,
+}
+
+impl Seen {
+    fn frame(&mut self, header: &UsFrameHeader) {
+        let frame = header.stamp.device_frame;
+        if self.first_device_frame.is_some() {
+            if frame != self.last_device_frame + 1 {
+                self.device_frame_gaps += 1;
+            }
+            if header.stamp.t_meas_ns <= self.last_t_meas {
+                self.disorder += 1;
+            }
+        } else {
+            self.first_device_frame = Some(frame);
+            self.first_at = Some(Instant::now());
+        }
+        self.last_at = Some(Instant::now());
+        self.last_device_frame = frame;
+        self.last_t_meas = header.stamp.t_meas_ns;
+        self.frames += 1;
+    }
+
+    /// Frames per second of the consumer's clock over the run.
+    fn rate_hz(&self) -> f64 {
+        let span = match (self.first_at, self.last_at) {
+            (Some(a), Some(b)) => (b - a).as_secs_f64(),
+            _ => 0.0,
+        };
+        self.frames.saturating_sub(1) as f64 / span.max(1e-9)
+    }
+}
+
+#[test]
+fn the_water_tank_latency_is_recovered_and_its_video_streams_at_rate_without_loss() {
+    let _watchdog = Watchdog::start("water tank", Duration::from_secs(240));
+    let ns = Namespace::new("us_tank");
+    let dir = bin_dir()
+        .join("test-files")
+        .join(format!("{}tank", ns.prefix));
+    let _ = std::fs::remove_dir_all(&dir);
+    // 11 s of PAL video at 25 fps, 31.5 ms behind the probe.
+    let mut sim = ns.spawn(
+        "posebus-sim",
+        &[
+            "watertank",
+            "--out",
+            dir.to_str().unwrap(),
+            "--seconds",
+            "11",
+            "--latency-ms",
+            "31.5",
+        ],
+    );
+    assert!(
+        sim.wait_timeout(Duration::from_secs(120))
+            .unwrap()
+            .success(),
+        "{}",
+        sim.stderr()
+    );
+    let session = json(&sim);
+    assert_eq!(session["video_frames"], 275);
+
+    // The calibration finds the injected latency.
+    let plot = dir.join("lag.png");
+    let mut calibrate = ns.spawn(
+        "posebus",
+        &[
+            "calibrate",
+            "temporal",
+            "--tracker",
+            dir.join("tracker.igs.mha").to_str().unwrap(),
+            "--tool",
+            "ProbeToTracker",
+            "--video",
+            dir.join("video.igs.mha").to_str().unwrap(),
+            "--plot",
+            plot.to_str().unwrap(),
+        ],
+    );
+    assert!(
+        calibrate
+            .wait_timeout(Duration::from_secs(60))
+            .unwrap()
+            .success(),
+        "{}",
+        calibrate.stderr()
+    );
+    let result = json(&calibrate);
+    let lag_s = result["lag_s"].as_f64().unwrap();
+    assert!((lag_s - 0.0315).abs() < 0.001, "{result}");
+    assert!(result["quality"].as_f64().unwrap() > 0.95, "{result}");
+    assert_eq!(result["second"]["details"]["frames_without_line"], 0);
+    assert!(std::fs::metadata(&plot).unwrap().len() > 10_000);
+
+    // The driver plays the FFV1 file live: every frame, in order, at 25 Hz, and each
+    // frame's pixels are exactly the simulator's (FFV1 is lossless).
+    let config = deployment(
+        &ns,
+        &format!("file:{}", dir.join("video.mkv").display()),
+        "width = 720\nheight = 576",
+        25.0,
+    );
+    let node = ns.node("tank-test");
+    let mut subscriber =
+        FrameSubscriber::<UsFrameHeader>::open(&node, &services::device_frames("us"), 8).unwrap();
+    let reference = Sequence::read(dir.join("video.igs.mha")).unwrap();
+    let mut driver = ns.spawn(
+        "posebus-us",
+        &["--config", &config, "--duration", "10", "--summary"],
+    );
+    let mut seen = Seen::default();
+    let mut compared = 0;
+    let mut mismatched = Vec::new();
+    let end = Instant::now() + Duration::from_secs(30);
+    while driver.running() && Instant::now() < end {
+        let _ = subscriber.wait(Duration::from_millis(50));
+        while let Some(frame) = subscriber.receive().unwrap() {
+            let header = *frame.user_header();
+            assert_eq!((header.width, header.height), (720, 576));
+            assert_eq!(header.format, pixel_format::GRAY8);
+            seen.frame(&header);
+            if header.stamp.device_frame % 10 == 0 {
+                let index = header.stamp.device_frame as usize;
+                compared += 1;
+                if reference.image(index) != Some(frame.payload()) {
+                    mismatched.push(index);
+                }
+            }
+        }
+    }
+    assert!(
+        driver
+            .wait_timeout(Duration::from_secs(10))
+            .unwrap()
+            .success()
+    );
+    let summary = json(&driver);
+    assert!(
+        mismatched.is_empty(),
+        "frames differ from the simulator's: {mismatched:?}"
+    );
+    assert!(compared >= 20, "{compared} frames compared");
+    // 10 s at 25 Hz, none lost anywhere: not by the driver, not in the channel.
+    assert!((245..=255).contains(&seen.frames), "{seen:?}\n{summary}");
+    assert_eq!(summary["frames_dropped"], 0, "{summary}");
+    assert_eq!(summary["frames_rejected"], 0, "{summary}");
+    assert_eq!(seen.device_frame_gaps, 0, "{seen:?}");
+    assert_eq!(seen.disorder, 0, "{seen:?}");
+    assert_eq!(subscriber.counters().lost, 0);
+    assert_eq!(subscriber.counters().rejected, 0);
+    assert!((24.0..26.0).contains(&seen.rate_hz()), "{seen:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_1080p60_stream_is_published_at_rate_and_every_frame_is_whole() {
+    let _watchdog = Watchdog::start("1080p60", Duration::from_secs(120));
+    let ns = Namespace::new("us_1080");
+    let config = deployment(
+        &ns,
+        "synthetic",
+        "width = 1920\nheight = 1080\nformat = \"bgr\"",
+        60.0,
+    );
+    let node = ns.node("hd-test");
+    let mut subscriber =
+        FrameSubscriber::<UsFrameHeader>::open(&node, &services::device_frames("us"), 8).unwrap();
+    let mut driver = ns.spawn(
+        "posebus-us",
+        &["--config", &config, "--duration", "6", "--summary"],
+    );
+    let mut seen = Seen::default();
+    let mut torn = 0;
+    let end = Instant::now() + Duration::from_secs(30);
+    while driver.running() && Instant::now() < end {
+        let _ = subscriber.wait(Duration::from_millis(50));
+        while let Some(frame) = subscriber.receive().unwrap() {
+            let header = *frame.user_header();
+            assert_eq!(frame.payload().len(), 1920 * 1080 * 3);
+            // The synthetic source writes the frame number into the pixels themselves.
+            if synthetic_frame_number(frame.payload()) != Some(header.stamp.device_frame) {
+                torn += 1;
+            }
+            seen.frame(&header);
+        }
+    }
+    assert!(
+        driver
+            .wait_timeout(Duration::from_secs(10))
+            .unwrap()
+            .success()
+    );
+    let summary = json(&driver);
+    assert_eq!(torn, 0);
+    assert_eq!(subscriber.counters().lost, 0, "{summary}");
+    assert_eq!(subscriber.counters().rejected, 0);
+    assert_eq!(seen.disorder, 0);
+    // Frames the driver could not keep are counted, never hidden: what the channel shows
+    // as gaps in the device frame counter is exactly what the driver reports as dropped.
+    let spanned = seen.last_device_frame - seen.first_device_frame.unwrap() + 1;
+    let dropped = summary["frames_dropped"].as_u64().unwrap();
+    assert!(spanned - seen.frames <= dropped, "{seen:?}\n{summary}");
+    // These VMs stall for up to a few hundred ms; a 4-frame backlog rides most of them out.
+    assert!(seen.rate_hz() > 54.0, "{seen:?}\n{summary}");
+    assert!(
+        seen.frames as f64 >= 0.95 * spanned as f64,
+        "{seen:?}\n{summary}"
+    );
+}
+
+#[test]
+fn missing_and_corrupt_sources_are_reported_and_retried_and_a_truncated_file_plays_its_frames() {
+    let _watchdog = Watchdog::start("bad sources", Duration::from_secs(120));
+    let ns = Namespace::new("us_bad");
+    let node = ns.node("bad-test");
+    let mut health =
+        posebus_transport::Subscriber::<Health>::open(&node, &services::health("us-us"), 16)
+            .unwrap();
+    let garbage = ns.file("garbage.mkv", &"not a video at all ".repeat(5000));
+    for source in [
+        "v4l2:/dev/video-posebus-none".to_string(),
+        format!("file:{}", garbage.display()),
+    ] {
+        let config = deployment(&ns, &source, "", 25.0);
+        let mut driver = ns.spawn("posebus-us", &["--config", &config, "--summary"]);
+        let mut reported = None;
+        assert!(
+            wait_until(Duration::from_secs(20), || {
+                while let Some(h) = health.receive().unwrap() {
+                    if h.state() == Some(HealthState::Connecting)
+                        && h.detail().contains("cannot open")
+                    {
+                        reported = Some(h.detail().to_string());
+                    }
+                }
+                reported.is_some()
+            }),
+            "{source}: no health report\n{}",
+            driver.stderr()
+        );
+        // It keeps trying instead of exiting.
+        std::thread::sleep(Duration::from_millis(500));
+        assert!(driver.running(), "{source}");
+        assert!(driver.terminate().success());
+        assert_eq!(json(&driver)["frames_published"], 0);
+    }
+    // A file cut in the middle plays the frames before the cut, then ends cleanly.
+    let dir = bin_dir()
+        .join("test-files")
+        .join(format!("{}cut", ns.prefix));
+    let mut sim = ns.spawn(
+        "posebus-sim",
+        &[
+            "watertank",
+            "--out",
+            dir.to_str().unwrap(),
+            "--seconds",
+            "2",
+            "--size",
+            "320x240",
+        ],
+    );
+    assert!(sim.wait_timeout(Duration::from_secs(60)).unwrap().success());
+    let video = dir.join("video.mkv");
+    let bytes = std::fs::read(&video).unwrap();
+    let cut = dir.join("cut.mkv");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let config = deployment(
+        &ns,
+        &format!("file:{}", cut.display()),
+        "width = 320\nheight = 240",
+        50.0,
+    );
+    let mut driver = ns.spawn("posebus-us", &["--config", &config, "--summary"]);
+    assert!(
+        driver
+            .wait_timeout(Duration::from_secs(30))
+            .unwrap()
+            .success(),
+        "{}",
+        driver.stderr()
+    );
+    let published = json(&driver)["frames_published"].as_u64().unwrap();
+    assert!((10..50).contains(&published), "{published} of 50 frames");
+    let _ = std::fs::remove_dir_all(&dir);
+}

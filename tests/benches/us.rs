@@ -23,6 +23,7 @@ use posebus_rt::clock;
 use posebus_shm_schema::UsFrameHeader;
 use posebus_tests::{Namespace, Proc};
 use posebus_transport::FrameSubscriber;
+use posebus_transport::iceoryx2;
 use posebus_transport::iceoryx2::prelude::*;
 
 const BARE_SERVICE: &str = "bench/bare/frames";
@@ -144,22 +145,8 @@ fn posebus_round(width: u32, height: u32, bpp: u32, fps: f64, seconds: u64) -> (
 
 fn bare_round(bytes: usize, fps: f64, seconds: u64) -> (f64, f64, usize) {
     let ns = Namespace::new("bench_us_bare");
-    let mut config = Config::default();
-    config.global.prefix = FileName::new(ns.prefix.as_bytes()).expect("prefix");
-    let node = NodeBuilder::new()
-        .config(&config)
-        .create::<ipc::Service>()
-        .expect("node");
+    let (node, service) = bare_service(&ns.prefix);
     let name = ServiceName::new(BARE_SERVICE).expect("name");
-    let service = node
-        .service_builder(&name)
-        .publish_subscribe::<[u8]>()
-        .max_publishers(1)
-        .subscriber_max_buffer_size(8)
-        .history_size(1)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .expect("service");
     let subscriber = service
         .subscriber_builder()
         .buffer_size(8)
@@ -203,22 +190,8 @@ fn bare_publisher(prefix: &str, bytes: usize, fps: f64, seconds: u64) {
         fifo_priority: Some(50),
         ..Default::default()
     });
-    let mut config = Config::default();
-    config.global.prefix = FileName::new(prefix.as_bytes()).expect("prefix");
-    let node = NodeBuilder::new()
-        .config(&config)
-        .create::<ipc::Service>()
-        .expect("node");
+    let (node, service) = bare_service(prefix);
     let name = ServiceName::new(BARE_SERVICE).expect("name");
-    let service = node
-        .service_builder(&name)
-        .publish_subscribe::<[u8]>()
-        .max_publishers(1)
-        .subscriber_max_buffer_size(8)
-        .history_size(1)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .expect("service");
     let publisher = service
         .publisher_builder()
         .initial_max_slice_len(bytes)
@@ -251,4 +224,30 @@ fn bare_publisher(prefix: &str, bytes: usize, fps: f64, seconds: u64) {
         let _ = notifier.notify();
         k += 1;
     }
+}
+
+/// The bare side's node and frame service in namespace `prefix` (the settings posebus's
+/// ultrasound channel has where they matter: one publisher, queues of 8, safe overflow).
+fn bare_service(
+    prefix: &str,
+) -> (
+    iceoryx2::node::Node<ipc::Service>,
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>,
+) {
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix.as_bytes()).expect("prefix");
+    let node = NodeBuilder::new()
+        .config(&config)
+        .create::<ipc::Service>()
+        .expect("node");
+    let service = node
+        .service_builder(&ServiceName::new(BARE_SERVICE).expect("name"))
+        .publish_subscribe::<[u8]>()
+        .max_publishers(1)
+        .subscriber_max_buffer_size(8)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .expect("service");
+    (node, service)
 }

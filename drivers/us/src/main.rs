@@ -33,25 +33,14 @@ fn main() -> ExitCode {
         Ok(deployment) => deployment,
         Err(code) => return code,
     };
-    let video: Vec<&str> = deployment
-        .devices
-        .iter()
-        .filter(|d| matches!(d.driver, Driver::Us(_)))
-        .map(|d| d.name.as_str())
-        .collect();
-    let device = match (&args.device, video.as_slice()) {
-        (Some(name), _) => name.clone(),
-        (None, [only]) => only.to_string(),
-        (None, _) => {
-            eprintln!(
-                "posebus-us: {} has {} video devices: choose one with --device ({})",
-                deployment.origin,
-                video.len(),
-                video.join(", ")
-            );
-            return ExitCode::from(posebus_rt::exit::USAGE);
-        }
-    };
+    let device =
+        match deployment.driven_device(args.device.as_deref(), |d| matches!(d, Driver::Us(_))) {
+            Ok(device) => device,
+            Err(advice) => {
+                eprintln!("posebus-us: {advice}");
+                return ExitCode::from(posebus_rt::exit::USAGE);
+            }
+        };
     posebus_rt::logging::init(&process_name(&device));
     posebus_rt::exit::from_run(run(&deployment, &device, &args))
 }

@@ -570,6 +570,37 @@ impl Deployment {
         }
     }
 
+    /// The device a driver process drives: `asked` (its `--device`), else the deployment's
+    /// only device whose driver `drives` accepts.
+    ///
+    /// # Errors
+    /// When nothing was asked and the deployment has none or several such devices: what to
+    /// pass instead, for the process to print.
+    pub fn driven_device(
+        &self,
+        asked: Option<&str>,
+        drives: impl Fn(&Driver) -> bool,
+    ) -> Result<String, String> {
+        if let Some(name) = asked {
+            return Ok(name.to_string());
+        }
+        let candidates: Vec<&str> = self
+            .devices
+            .iter()
+            .filter(|d| drives(&d.driver))
+            .map(|d| d.name.as_str())
+            .collect();
+        match candidates.as_slice() {
+            [only] => Ok(only.to_string()),
+            _ => Err(format!(
+                "{} has {} devices for this driver: choose one with --device ({})",
+                self.origin,
+                candidates.len(),
+                candidates.join(", ")
+            )),
+        }
+    }
+
     /// For a binary's `main`: [`load_or_default`](Self::load_or_default), or the error logged
     /// and the exit code for bad configuration (2).
     ///

@@ -267,11 +267,11 @@ impl<H: FrameHeader> FrameSubscriber<H> {
         &self,
         timeout: Duration,
     ) -> Result<(), iceoryx2::port::listener::ListenerWaitError> {
-        if self.subscriber.has_samples().unwrap_or(false) {
-            self.listener.try_wait(|_| {})?;
-            return Ok(());
-        }
-        self.listener.timed_wait(|_| {}, timeout).map(|_| ())
+        crate::wait_on(
+            &self.listener,
+            self.subscriber.has_samples().unwrap_or(false),
+            timeout,
+        )
     }
 
     /// The counters so far.

@@ -362,6 +362,20 @@ pub struct ReceiveCounters {
     pub last_rejection: Option<InvalidSample>,
 }
 
+/// Sleeps on `listener` until a wake-up or `timeout`; returns at once when samples are
+/// already queued, consuming the pending wake-ups so that the next wait sleeps.
+pub(crate) fn wait_on(
+    listener: &Listener<ipc::Service>,
+    queued: bool,
+    timeout: Duration,
+) -> Result<(), iceoryx2::port::listener::ListenerWaitError> {
+    if queued {
+        listener.try_wait(|_| {})?;
+        return Ok(());
+    }
+    listener.timed_wait(|_| {}, timeout).map(|_| ())
+}
+
 /// Counts the samples lost between the last one seen and this one, and publisher restarts.
 pub(crate) fn track_sequence(
     last: &mut Option<(iceoryx2::identifiers::UniquePublisherId, u64)>,
@@ -458,12 +472,11 @@ impl<T: Topic> Subscriber<T> {
         &self,
         timeout: Duration,
     ) -> Result<(), iceoryx2::port::listener::ListenerWaitError> {
-        if self.subscriber.has_samples().unwrap_or(false) {
-            // Consume pending wake-ups so the next wait sleeps.
-            self.listener.try_wait(|_| {})?;
-            return Ok(());
-        }
-        self.listener.timed_wait(|_| {}, timeout).map(|_| ())
+        wait_on(
+            &self.listener,
+            self.subscriber.has_samples().unwrap_or(false),
+            timeout,
+        )
     }
 
     /// The counters so far.

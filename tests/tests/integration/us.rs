@@ -148,23 +148,19 @@ fn the_water_tank_latency_is_recovered_and_its_video_streams_at_rate_without_los
     let mut seen = Seen::default();
     let mut compared = 0;
     let mut mismatched = Vec::new();
-    let end = Instant::now() + Duration::from_secs(30);
-    while driver.running() && Instant::now() < end {
-        let _ = subscriber.wait(Duration::from_millis(50));
-        while let Some(frame) = subscriber.receive().unwrap() {
-            let header = *frame.user_header();
-            assert_eq!((header.width, header.height), (720, 576));
-            assert_eq!(header.format, pixel_format::GRAY8);
-            seen.frame(&header);
-            if header.stamp.device_frame % 10 == 0 {
-                let index = header.stamp.device_frame as usize;
-                compared += 1;
-                if reference.image(index) != Some(frame.payload()) {
-                    mismatched.push(index);
-                }
+    receive_until_exit(&mut driver, &mut subscriber, |frame| {
+        let header = *frame.user_header();
+        assert_eq!((header.width, header.height), (720, 576));
+        assert_eq!(header.format, pixel_format::GRAY8);
+        seen.frame(&header);
+        if header.stamp.device_frame % 10 == 0 {
+            let index = header.stamp.device_frame as usize;
+            compared += 1;
+            if reference.image(index) != Some(frame.payload()) {
+                mismatched.push(index);
             }
         }
-    }
+    });
     assert!(
         driver
             .wait_timeout(Duration::from_secs(10))
@@ -208,19 +204,15 @@ fn a_1080p60_stream_is_published_at_rate_and_every_frame_is_whole() {
     );
     let mut seen = Seen::default();
     let mut torn = 0;
-    let end = Instant::now() + Duration::from_secs(30);
-    while driver.running() && Instant::now() < end {
-        let _ = subscriber.wait(Duration::from_millis(50));
-        while let Some(frame) = subscriber.receive().unwrap() {
-            let header = *frame.user_header();
-            assert_eq!(frame.payload().len(), 1920 * 1080 * 3);
-            // The synthetic source writes the frame number into the pixels themselves.
-            if synthetic_frame_number(frame.payload()) != Some(header.stamp.device_frame) {
-                torn += 1;
-            }
-            seen.frame(&header);
+    receive_until_exit(&mut driver, &mut subscriber, |frame| {
+        let header = *frame.user_header();
+        assert_eq!(frame.payload().len(), 1920 * 1080 * 3);
+        // The synthetic source writes the frame number into the pixels themselves.
+        if synthetic_frame_number(frame.payload()) != Some(header.stamp.device_frame) {
+            torn += 1;
         }
-    }
+        seen.frame(&header);
+    });
     assert!(
         driver
             .wait_timeout(Duration::from_secs(10))
@@ -320,4 +312,19 @@ fn missing_and_corrupt_sources_are_reported_and_retried_and_a_truncated_file_pla
     let published = json(&driver)["frames_published"].as_u64().unwrap();
     assert!((10..50).contains(&published), "{published} of 50 frames");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Receives frames until the driver exits (30 s at most), handing each to `each`.
+fn receive_until_exit(
+    driver: &mut Proc,
+    subscriber: &mut FrameSubscriber<UsFrameHeader>,
+    mut each: impl FnMut(&posebus_transport::ReceivedFrame<UsFrameHeader>),
+) {
+    let end = Instant::now() + Duration::from_secs(30);
+    while driver.running() && Instant::now() < end {
+        let _ = subscriber.wait(Duration::from_millis(50));
+        while let Some(frame) = subscriber.receive().unwrap() {
+            each(&frame);
+        }
+    }
 }

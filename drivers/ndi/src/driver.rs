@@ -35,7 +35,8 @@ use crate::timestamps::{Event, FrameClock};
 const MAX_FAILED_POLLS: u32 = 3;
 /// Length of a tracking command (`BX:080BXXXX` or `TX:0801XXXX` and CR), bytes.
 const COMMAND_BYTES: f64 = 12.0;
-/// What a poll may take beyond its bytes' time on the line (device and host latency), ns.
+/// What a poll may take beyond the quickest one before it says nothing about when it
+/// reached the device, ns.
 const POLL_SLACK_NS: f64 = 2_000_000.0;
 /// Consecutive refused or corrupt replies after which the session is restarted.
 const MAX_BAD_REPLIES: u32 = 50;
@@ -61,6 +62,8 @@ pub struct Summary {
     /// Polls whose round trip took longer than two frame periods: the host, the line or the
     /// device stalled (each such stall costs frames).
     pub stalled_polls: u64,
+    /// Fetches too slow to tell when the poll reached the device (not used for pacing).
+    pub stalled_bounds: u64,
     /// Frames published per second of streaming.
     pub rate_hz: f64,
     /// Replies rejected: bad CRC, malformed, truncated, refused.
@@ -99,6 +102,8 @@ pub struct NdiDriver {
     health: HealthReporter,
     clock: FrameClock,
     pacing: PollPhase,
+    /// The least a poll has taken beyond its bytes' time on the line, ns.
+    quickest_overhead_ns: f64,
     last_frame: Option<u64>,
     summary: Summary,
     latency_ns: Histogram<u64>,
@@ -157,7 +162,8 @@ impl NdiDriver {
             health,
             clock: FrameClock::new(period_ns),
             // Probe a quarter millisecond early while the frame start is not pinned down.
-            pacing: PollPhase::new(250_000.0),
+            pacing: PollPhase::new(period_ns, 250_000.0),
+            quickest_overhead_ns: f64::INFINITY,
             last_frame: None,
             latency_ns: Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("valid bounds"),
             reply_bytes: Histogram::new_with_bounds(1, 1_000_000, 3).expect("valid bounds"),
@@ -326,23 +332,30 @@ impl NdiDriver {
             self.pacing.reset();
         }
         let command_ns = COMMAND_BYTES * byte_time_ns;
-        let next_poll = |pacing: &PollPhase, frame: u64, period_ns: f64| {
+        let next_poll = |pacing: &PollPhase, frame: u64| {
             pacing
-                .aim(frame, period_ns)
+                .aim(frame)
                 .map_or(0, |reach| (reach - command_ns).max(0.0) as u64)
         };
         if self.last_frame == Some(filtered.frame) {
             // Asked a little early: the next frame did not exist yet.
             self.summary.repeated_frames += 1;
             self.pacing.repeated(filtered.frame, reached_ns);
-            return next_poll(&self.pacing, filtered.frame + 1, self.period_ns);
+            return next_poll(&self.pacing, filtered.frame + 1);
         }
         // A poll that took longer than its bytes need was stalled somewhere (often the host
         // between taking the time and writing the command): when it reached the device is
         // unknown, and a wrong upper bound would aim every poll early for a while.
-        let line_ns = (COMMAND_BYTES + polled.len as f64) * byte_time_ns;
-        if (took_ns as f64) < line_ns + POLL_SLACK_NS {
+        // The slack is counted from the quickest poll yet, so a device that always takes
+        // a while to answer still gives bounds.
+        let overhead_ns =
+            (took_ns as f64 - (COMMAND_BYTES + polled.len as f64) * byte_time_ns).max(0.0);
+        let quickest_ns = self.quickest_overhead_ns.min(overhead_ns);
+        self.quickest_overhead_ns = quickest_ns;
+        if overhead_ns < quickest_ns + POLL_SLACK_NS {
             self.pacing.fetched(filtered.frame, reached_ns);
+        } else {
+            self.summary.stalled_bounds += 1;
         }
         if let Some(last) = self.last_frame
             && filtered.frame > last + 1
@@ -373,7 +386,7 @@ impl NdiDriver {
         // The next poll reaches the device just after the next frame exists (at once if
         // that is already past: a long reply). Aimed with the nominal period: the fitted
         // one follows the polls' own timing while the aim converges.
-        next_poll(&self.pacing, filtered.frame + 1, self.period_ns)
+        next_poll(&self.pacing, filtered.frame + 1)
     }
 
     fn publish(&mut self, session: &Session, tracking: &Tracking, stamp: Stamp) -> bool {

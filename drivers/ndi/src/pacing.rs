@@ -28,15 +28,19 @@ pub struct PollPhase {
     lower: VecDeque<(u64, u64)>,
     /// How much earlier than the tightest upper bound to probe, ns.
     probe_ns: f64,
+    /// The device's nominal frame period, ns.
+    period_ns: f64,
 }
 
 impl PollPhase {
-    /// A phase tracker that probes `probe_ns` early while the bounds are loose.
-    pub fn new(probe_ns: f64) -> Self {
+    /// A phase tracker for frames `period_ns` apart that probes `probe_ns` early while the
+    /// bounds are loose.
+    pub fn new(period_ns: f64, probe_ns: f64) -> Self {
         Self {
             upper: VecDeque::with_capacity(UPPER_WINDOW as usize + 1),
             lower: VecDeque::with_capacity(LOWER_WINDOW as usize + 1),
             probe_ns,
+            period_ns,
         }
     }
 
@@ -50,6 +54,14 @@ impl PollPhase {
     /// A poll that reached the device at `arrived_ns` returned `frame` again.
     pub fn repeated(&mut self, frame: u64, arrived_ns: u64) {
         push(&mut self.lower, frame, arrived_ns, LOWER_WINDOW);
+        // Frame + 1 did not exist at `arrived_ns`: an upper bound that says it did was
+        // moved forward with a period shorter than the device's (its clock runs slow
+        // against the host's). Without this, the aim would stay on it, and every poll
+        // would repeat, until it aged out of the window.
+        let period_ns = self.period_ns;
+        self.upper.retain(|&(f, t)| {
+            t as f64 + (frame + 1 - f.min(frame + 1)) as f64 * period_ns > arrived_ns as f64
+        });
     }
 
     /// Forgets everything (a new session, a restarted frame counter).
@@ -58,9 +70,10 @@ impl PollPhase {
         self.lower.clear();
     }
 
-    /// When a poll should reach the device to fetch `frame`, given the frame period;
-    /// `None` before any frame was fetched.
-    pub fn aim(&self, frame: u64, period_ns: f64) -> Option<f64> {
+    /// When a poll should reach the device to fetch `frame`; `None` before any frame was
+    /// fetched (or after a repeat contradicted every bound).
+    pub fn aim(&self, frame: u64) -> Option<f64> {
+        let period_ns = self.period_ns;
         let at =
             |(f, t): (u64, u64), target: u64| t as f64 + (target as f64 - f as f64) * period_ns;
         let upper = self
@@ -81,7 +94,7 @@ impl PollPhase {
             // The start is pinned down: aim at the known upper bound.
             Some(upper)
         } else {
-            Some((upper - self.probe_ns).max(lower + self.probe_ns / 2.0))
+            Some(upper - self.probe_ns)
         }
     }
 }
@@ -102,17 +115,19 @@ mod tests {
 
     const PERIOD: f64 = 16_666_667.0;
 
-    /// A device whose frame k starts at `phase + k * period`, polled as `PollPhase` aims
-    /// (with some late wake-ups): counts repeats and how late each fetch was.
-    fn simulate(phase_ns: f64, frames: u64) -> (u64, f64) {
-        let mut pacing = PollPhase::new(250_000.0);
+    /// A device whose frame k starts at `phase + k * period * (1 + drift)`, polled as
+    /// `PollPhase` aims (with some late wake-ups): counts repeats and how late each fetch
+    /// was.
+    fn simulate(phase_ns: f64, drift: f64, frames: u64) -> (u64, f64) {
+        let device_period = PERIOD * (1.0 + drift);
+        let mut pacing = PollPhase::new(PERIOD, 250_000.0);
         let mut repeats = 0;
         let mut worst_late: f64 = 0.0;
         let mut arrive = phase_ns + 5e6;
         let mut fetched = 0u64;
         let mut next = 0u64;
         while fetched < frames {
-            let current = ((arrive - phase_ns) / PERIOD).floor() as u64;
+            let current = ((arrive - phase_ns) / device_period).floor() as u64;
             if current < next {
                 repeats += 1;
                 pacing.repeated(current, arrive as u64);
@@ -121,7 +136,7 @@ mod tests {
             }
             pacing.fetched(current, arrive as u64);
             if fetched > 200 {
-                worst_late = worst_late.max(arrive - (phase_ns + current as f64 * PERIOD));
+                worst_late = worst_late.max(arrive - (phase_ns + current as f64 * device_period));
             }
             fetched += 1;
             next = current + 1;
@@ -131,33 +146,38 @@ mod tests {
             } else {
                 0.0
             };
-            arrive = pacing.aim(next, PERIOD).unwrap() + late;
+            arrive = pacing.aim(next).unwrap_or(arrive + 1e6) + late;
         }
         (repeats, worst_late)
     }
 
     #[test]
     fn the_aim_converges_on_the_frame_start_with_few_repeats() {
-        for phase in [0.0, 3e6, 11.5e6] {
-            let (repeats, worst_late) = simulate(phase, 3000);
-            assert!(repeats <= 60, "phase {phase}: {repeats} repeats");
-            assert!(
-                worst_late < 1.2e6,
-                "phase {phase}: fetched {worst_late} ns late"
-            );
+        // Device clocks 100 ppm slow or fast against the host's, and exact. A slow one
+        // costs a repeat every second or so (its bounds, moved on with the nominal period,
+        // come out early until a repeat contradicts them): 62 in 3000 frames here.
+        for drift in [-100e-6, 0.0, 100e-6] {
+            for phase in [0.0, 3e6, 11.5e6] {
+                let (repeats, worst_late) = simulate(phase, drift, 3000);
+                assert!(
+                    repeats <= 80,
+                    "phase {phase}, drift {drift}: {repeats} repeats"
+                );
+                assert!(
+                    worst_late < 1.2e6,
+                    "phase {phase}, drift {drift}: fetched {worst_late} ns late"
+                );
+            }
         }
     }
 
     #[test]
     fn nothing_to_aim_at_before_the_first_frame() {
-        let mut pacing = PollPhase::new(250_000.0);
-        assert_eq!(pacing.aim(1, PERIOD), None);
+        let mut pacing = PollPhase::new(PERIOD, 250_000.0);
+        assert_eq!(pacing.aim(1), None);
         pacing.fetched(10, 1_000_000_000);
-        assert_eq!(
-            pacing.aim(11, PERIOD),
-            Some(1_000_000_000.0 + PERIOD - 250_000.0)
-        );
+        assert_eq!(pacing.aim(11), Some(1_000_000_000.0 + PERIOD - 250_000.0));
         pacing.reset();
-        assert_eq!(pacing.aim(11, PERIOD), None);
+        assert_eq!(pacing.aim(11), None);
     }
 }

@@ -115,7 +115,8 @@ impl WaterTank {
             .collect()
     }
 
-    /// The time stamps of the video frames of `duration_s` seconds.
+    /// The time stamps of the video frames of `duration_s` seconds: frame k is captured at
+    /// `k / fps` and stamped with jitter around that.
     pub fn frame_times_s(&self, duration_s: f64) -> Vec<f64> {
         let mut rng = StdRng::seed_from_u64(self.seed ^ 0x5eed);
         let jitter = Normal::new(0.0, self.stamp_jitter_s.max(1e-12)).expect("finite sigma");
@@ -125,12 +126,13 @@ impl WaterTank {
             .collect()
     }
 
-    /// Renders video frame `index`, stamped `t_s`, into `out` (gray, `width * height`
-    /// bytes, rows top to bottom): it shows the tank as it was at `t_s - latency_s`.
+    /// Renders video frame `index` into `out` (gray, `width * height` bytes, rows top to
+    /// bottom): captured at `index / fps`, it shows the tank as it was `latency_s` before.
     ///
     /// # Panics
     /// If `out` does not have `width * height` bytes.
-    pub fn render(&self, index: u64, t_s: f64, out: &mut [u8]) {
+    pub fn render(&self, index: u64, out: &mut [u8]) {
+        let t_s = index as f64 / self.fps;
         let (w, h) = (self.width as usize, self.height as usize);
         assert_eq!(out.len(), w * h, "frame buffer size");
         let mut rng =
@@ -194,7 +196,7 @@ mod tests {
             ..WaterTank::default()
         };
         let mut frame = vec![0u8; 160 * 400];
-        tank.render(0, 1.0, &mut frame);
+        tank.render(25, &mut frame);
         let expected = tank.bottom_row(1.0 - tank.latency_s);
         // Mean brightness of each row over the middle columns; the brightest row below the
         // near field is the line.

@@ -84,7 +84,7 @@ pub fn write_session(
     let mut pixels = vec![0u8; w as usize * h as usize];
     let times = tank.frame_times_s(duration_s);
     for (k, &t_s) in times.iter().enumerate() {
-        tank.render(k as u64, t_s, &mut pixels);
+        tank.render(k as u64, &mut pixels);
         let mut frame = Frame::new();
         frame.set_timestamp_s(t_s).set_frame_number(k as u64);
         video.push_image_frame(frame, &pixels)?;

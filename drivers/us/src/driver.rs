@@ -67,7 +67,8 @@ pub struct UsDriver {
     health: HealthReporter,
     summary: Summary,
     latency_ns: Histogram<u64>,
-    dropped_total: u64,
+    /// Frames lost by earlier openings of the source, and frames grabbed but not published.
+    lost_before: u64,
 }
 
 impl UsDriver {
@@ -106,7 +107,7 @@ impl UsDriver {
             publisher,
             health,
             latency_ns: Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("valid bounds"),
-            dropped_total: 0,
+            lost_before: 0,
         })
     }
 
@@ -146,7 +147,6 @@ impl UsDriver {
                 self.health.counters().reconnects += 1;
             }
             opened += 1;
-            backoff = BACKOFF_MIN;
             self.summary.source = input.describe().to_string();
             info!(
                 device = self.device.name,
@@ -166,6 +166,14 @@ impl UsDriver {
             let result = self.stream(&mut input, shutdown, until_ns);
             streaming_ns += clock::now_ns() - started;
             self.summary.frames_resized += input.resized_frames;
+            // Counted here, not per frame: drops right before the end of a file reach no
+            // frame header.
+            self.summary.frames_dropped += input.dropped_total();
+            self.lost_before += input.dropped_total();
+            if clock::now_ns() - started > 1_000_000_000 {
+                // It streamed for a while: a fresh failure, retried soon.
+                backoff = BACKOFF_MIN;
+            }
             match result {
                 Ok(()) => break,
                 Err(e) => {
@@ -173,6 +181,7 @@ impl UsDriver {
                     self.health.counters().errors += 1;
                     self.health.set_state(HealthState::Faulted, &e.to_string());
                     sleep_unless(shutdown, backoff);
+                    backoff = (backoff * 2).min(BACKOFF_MAX);
                 }
             }
         }
@@ -202,8 +211,6 @@ impl UsDriver {
             let Some(grabbed) = input.grab(&stop)? else {
                 return Ok(());
             };
-            self.dropped_total += grabbed.dropped;
-            self.summary.frames_dropped += grabbed.dropped;
             let header = UsFrameHeader {
                 stamp: posebus_shm_schema::Stamp {
                     t_meas_ns: grabbed.t_capture_ns.saturating_sub(self.device.latency_ns),
@@ -212,7 +219,7 @@ impl UsDriver {
                     ..posebus_shm_schema::Stamp::ZERO
                 },
                 spacing_mm: self.config.spacing_mm,
-                dropped_total: self.dropped_total,
+                dropped_total: self.lost_before + input.dropped_total(),
                 device: self.name,
                 width: self.config.width,
                 height: self.config.height,
@@ -235,11 +242,14 @@ impl UsDriver {
                         .record((clock::now_ns() - grabbed.t_arrival_ns).max(1));
                 }
                 Err(FramePublishError::Fill(e)) => {
+                    // A frame the readers will never see: lost as far as they know.
+                    self.lost_before += 1;
                     self.summary.frames_rejected += 1;
                     self.health.counters().rejected += 1;
                     warn!("{}: {e}", self.device.name);
                 }
                 Err(e) => {
+                    self.lost_before += 1;
                     self.summary.publish_errors += 1;
                     self.health.counters().errors += 1;
                     warn!("{}: {e}", self.device.name);

@@ -89,6 +89,7 @@ pub struct VideoInput {
     grabbed: Option<Grabbed>,
     /// Frames that arrived in another size than configured (resized).
     pub resized_frames: u64,
+    dropped_total: u64,
 }
 
 impl VideoInput {
@@ -105,6 +106,22 @@ impl VideoInput {
                     c.set(videoio::CAP_PROP_FRAME_HEIGHT, f64::from(config.height))?;
                     c.set(videoio::CAP_PROP_FPS, rate_hz)?;
                     c.set(videoio::CAP_PROP_BUFFERSIZE, BACKLOG_FRAMES as f64)?;
+                    // Devices refuse settings by ignoring them: say what they chose.
+                    let (w, h, fps) = (
+                        c.get(videoio::CAP_PROP_FRAME_WIDTH)?,
+                        c.get(videoio::CAP_PROP_FRAME_HEIGHT)?,
+                        c.get(videoio::CAP_PROP_FPS)?,
+                    );
+                    if (w, h) != (f64::from(config.width), f64::from(config.height))
+                        || (fps - rate_hz).abs() > 0.01 * rate_hz
+                    {
+                        tracing::warn!(
+                            "{}: the device delivers {w}x{h} at {fps} fps, not the configured {}x{} at {rate_hz} (frames are resized; loss counts assume the configured rate)",
+                            path.display(),
+                            config.width,
+                            config.height
+                        );
+                    }
                     Ok(())
                 })?;
                 (Input::Capture(capture), what, false, false)
@@ -130,6 +147,7 @@ impl VideoInput {
             resized: Mat::default(),
             grabbed: None,
             resized_frames: 0,
+            dropped_total: 0,
         })
     }
 
@@ -168,32 +186,49 @@ impl VideoInput {
             if self.start_ns == 0 {
                 self.start_ns = clock::now_ns();
             }
-            let (start_ns, period_ns) = (self.start_ns, self.period_ns);
-            let due = |frame: u64| start_ns + frame * period_ns;
-            while clock::now_ns() >= due(self.next_frame + BACKLOG_FRAMES) {
-                // A capture device's buffers are full: this frame was overwritten.
-                if !self.advance()? {
+            let due = |input: &Self, frame: u64| input.start_ns + frame * input.period_ns;
+            let mut skipped = 0;
+            while clock::now_ns() >= due(self, self.next_frame + BACKLOG_FRAMES) {
+                if stop() {
                     return Ok(None);
                 }
+                if skipped == BACKLOG_FRAMES {
+                    // Decoding cannot keep up with the rate: play on from now, slower
+                    // than the rate, instead of chasing a deadline that runs away.
+                    let behind = (clock::now_ns() - due(self, self.next_frame)) / self.period_ns;
+                    self.start_ns += behind * self.period_ns;
+                    break;
+                }
+                // A capture device's buffers are full: this frame was overwritten.
+                let more = self.advance()?;
                 dropped += 1;
+                self.dropped_total += 1;
+                skipped += 1;
+                if !more {
+                    return Ok(None);
+                }
             }
-            if clock::sleep_until_ns(due(self.next_frame), stop).is_err() {
+            if clock::sleep_until_ns(due(self, self.next_frame), stop).is_err() || stop() {
                 return Ok(None);
             }
         }
+        let asked_ns = clock::now_ns();
         if !self.grab_one()? {
             return Ok(None);
         }
         let t_arrival_ns = clock::now_ns();
         if !self.paced {
-            // A live device delivers one frame per period: frames the elapsed time calls for
-            // that never came were lost (counted over the whole run, so a burst of buffered
-            // frames after a stall is not mistaken for a loss). The device clock's drift
-            // against the host's (tens of ppm) makes this count slowly wrong over hours.
+            // A live device delivers one frame per period. A grab that had to wait got a
+            // frame that just arrived, so its number follows from the time since the first
+            // one; a grab that returned at once took a buffered frame, the next in line
+            // (a burst after a stall is not a loss). The device clock's drift against the
+            // host's (tens of ppm) makes this count slowly wrong over hours.
             let first = *self.first_arrival_ns.get_or_insert(t_arrival_ns);
+            let waited = t_arrival_ns - asked_ns > self.period_ns / 4;
             let expected = ((t_arrival_ns - first) as f64 / self.period_ns as f64).round() as u64;
-            if expected > self.next_frame {
+            if waited && expected > self.next_frame {
                 dropped += expected - self.next_frame;
+                self.dropped_total += expected - self.next_frame;
                 self.next_frame = expected;
             }
         }
@@ -213,6 +248,12 @@ impl VideoInput {
         Ok(Some(grabbed))
     }
 
+    /// Frames lost since the source was opened (including those skipped right before the
+    /// end of a file).
+    pub fn dropped_total(&self) -> u64 {
+        self.dropped_total
+    }
+
     /// Skips one frame of a paced source; false at the end of a file.
     fn advance(&mut self) -> Result<bool, SourceError> {
         if !self.grab_one()? {
@@ -227,8 +268,16 @@ impl VideoInput {
         let Input::Capture(capture) = &mut self.input else {
             return Ok(true);
         };
-        if capture.grab().unwrap_or(false) {
-            return Ok(true);
+        match capture.grab() {
+            Ok(true) => return Ok(true),
+            Ok(false) => {}
+            // OpenCV raised: the device or the file failed, not the end of the stream.
+            Err(e) => {
+                return Err(SourceError::Frame {
+                    frame: self.next_frame,
+                    why: e.message,
+                });
+            }
         }
         if !self.paced {
             return Err(SourceError::Lost {

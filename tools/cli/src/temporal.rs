@@ -5,8 +5,9 @@
 //! The tracker signal is the probe's position on its principal motion axis; the video
 //! signal is the depth of the tank bottom, detected in every frame. `lag_s` is how much
 //! later the same motion appears in the second stream's timestamps than in the first's:
-//! subtract it from the second stream's timestamps to align them (and set it as that
-//! device's `latency_ms` in the deployment).
+//! subtract it from the second stream's timestamps to align them. When the recording's
+//! stamps had no latency subtracted (and the first stream's own latency is compensated),
+//! it is the second device's `latency_ms`; otherwise add it to the latency already set.
 
 use std::path::{Path, PathBuf};
 
@@ -243,8 +244,10 @@ fn video_signal(
     let params = LineParams::default();
     let mut samples = Vec::new();
     let (mut no_line, mut not_ok) = (0usize, 0usize);
+    let mut no_image = 0usize;
     for (i, frame) in sequence.frames().iter().enumerate() {
         let Some(pixels) = sequence.image(i) else {
+            no_image += 1;
             continue;
         };
         if frame.image_status().is_some_and(|s| s != ImageStatus::Ok) {
@@ -272,7 +275,7 @@ fn video_signal(
     let signal = Signal::new(t, depth).map_err(|e| e.to_string())?;
     Ok((
         signal,
-        json!({ "frames": sequence.image_count(), "frames_without_line": no_line, "frames_not_ok": not_ok, "duplicate_times": dropped }),
+        json!({ "frames": sequence.image_count(), "frames_without_line": no_line, "frames_not_ok": not_ok, "frames_without_image": no_image, "duplicate_times": dropped }),
     ))
 }
 

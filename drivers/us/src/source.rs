@@ -218,19 +218,16 @@ impl VideoInput {
         }
         let t_arrival_ns = clock::now_ns();
         if !self.paced {
-            // A live device delivers one frame per period. A grab that had to wait got a
-            // frame that just arrived, so its number follows from the time since the first
-            // one; a grab that returned at once took a buffered frame, the next in line
-            // (a burst after a stall is not a loss). The device clock's drift against the
-            // host's (tens of ppm) makes this count slowly wrong over hours.
             let first = *self.first_arrival_ns.get_or_insert(t_arrival_ns);
-            let waited = t_arrival_ns - asked_ns > self.period_ns / 4;
-            let expected = ((t_arrival_ns - first) as f64 / self.period_ns as f64).round() as u64;
-            if waited && expected > self.next_frame {
-                dropped += expected - self.next_frame;
-                self.dropped_total += expected - self.next_frame;
-                self.next_frame = expected;
-            }
+            let lost = live_frames_lost(
+                self.next_frame,
+                t_arrival_ns - first,
+                t_arrival_ns - asked_ns,
+                self.period_ns,
+            );
+            dropped += lost;
+            self.dropped_total += lost;
+            self.next_frame += lost;
         }
         let t_capture_ns = if self.paced {
             self.start_ns + self.next_frame * self.period_ns
@@ -371,6 +368,23 @@ impl VideoInput {
     }
 }
 
+/// Frames a live device delivered that were lost before the one just grabbed, which the
+/// driver would number `next_frame`: `since_first_ns` after the first frame arrived, from a
+/// grab that waited `waited_ns`.
+///
+/// A live device delivers one frame per period. A grab that had to wait got a frame that
+/// just arrived, so its number follows from the time since the first one; a grab that
+/// returned at once took a buffered frame, the next in line (a burst after a stall is not
+/// a loss). The device clock's drift against the host's (tens of ppm) makes the count
+/// slowly wrong over hours.
+fn live_frames_lost(next_frame: u64, since_first_ns: u64, waited_ns: u64, period_ns: u64) -> u64 {
+    if waited_ns <= period_ns / 4 {
+        return 0;
+    }
+    let expected = (since_first_ns as f64 / period_ns as f64).round() as u64;
+    expected.saturating_sub(next_frame)
+}
+
 fn open_capture(
     what: &str,
     api: i32,
@@ -433,4 +447,34 @@ fn draw_synthetic(out: &mut Mat, frame: u64) -> opencv::Result<()> {
 /// The frame number a synthetic frame carries in its first eight bytes.
 pub fn synthetic_frame_number(pixels: &[u8]) -> Option<u64> {
     Some(u64::from_le_bytes(pixels.get(..8)?.try_into().ok()?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PERIOD: u64 = 40_000_000;
+
+    #[test]
+    fn a_burst_of_buffered_frames_after_a_stall_is_no_loss() {
+        // Frames 0..=10 on time, then a stall until 610 ms: frames 11..=15 come buffered
+        // at once, and frame 16 is waited for at 640 ms.
+        let mut next = 11;
+        for k in 0..5u64 {
+            assert_eq!(
+                live_frames_lost(next, 610_000_000 + k * 100_000, 50_000, PERIOD),
+                0
+            );
+            next += 1;
+        }
+        assert_eq!(live_frames_lost(next, 640_000_000, 30_000_000, PERIOD), 0);
+    }
+
+    #[test]
+    fn frames_that_never_came_are_lost() {
+        // After frame 10 the next grab waits until 560 ms: frames 11..=13 never came.
+        assert_eq!(live_frames_lost(11, 560_000_000, 150_000_000, PERIOD), 3);
+        // On time: nothing lost.
+        assert_eq!(live_frames_lost(11, 440_000_000, 39_000_000, PERIOD), 0);
+    }
 }

@@ -53,7 +53,8 @@ pub struct Grabbed {
     /// Host clock right after the grab.
     pub t_arrival_ns: u64,
     /// When the source captured it: a paced source's due time (it may be grabbed later,
-    /// from the backlog), else the arrival time.
+    /// from the backlog), a V4L2 frame's kernel time stamp when it is one of this host's
+    /// clock, else the arrival time.
     pub t_capture_ns: u64,
     /// The source's frame number (0 for its first frame; counts skipped frames too).
     pub source_frame: u64,
@@ -232,7 +233,7 @@ impl VideoInput {
         let t_capture_ns = if self.paced {
             self.start_ns + self.next_frame * self.period_ns
         } else {
-            t_arrival_ns
+            self.device_stamp_ns(t_arrival_ns).unwrap_or(t_arrival_ns)
         };
         let grabbed = Grabbed {
             t_arrival_ns,
@@ -243,6 +244,22 @@ impl VideoInput {
         self.next_frame += 1;
         self.grabbed = Some(grabbed);
         Ok(Some(grabbed))
+    }
+
+    /// The capture time the device stamped on the frame just grabbed, when it is one of
+    /// this host's clock: OpenCV's V4L2 backend reports the kernel's buffer time stamp
+    /// (`CLOCK_MONOTONIC` for UVC grabbers) as the position in milliseconds. Anything not
+    /// within the two seconds before arrival is not such a stamp.
+    fn device_stamp_ns(&self, t_arrival_ns: u64) -> Option<u64> {
+        let Input::Capture(capture) = &self.input else {
+            return None;
+        };
+        let ms = capture.get(videoio::CAP_PROP_POS_MSEC).ok()?;
+        if !(ms.is_finite() && ms > 0.0) {
+            return None;
+        }
+        let stamp_ns = (ms * 1e6) as u64;
+        (stamp_ns <= t_arrival_ns && t_arrival_ns - stamp_ns < 2_000_000_000).then_some(stamp_ns)
     }
 
     /// Frames lost since the source was opened (including those skipped right before the

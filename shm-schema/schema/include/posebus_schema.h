@@ -475,8 +475,10 @@ typedef struct PosebusTruthFrame {
 // ```
 typedef struct PosebusUsFrameHeader {
   // Time stamps and counters. `t_arrival_ns` is the host clock right after the grab;
-  // `t_meas_ns` is that minus the video latency (calibrated); `device_frame` counts
-  // the frames the source delivered, so a gap in it is a frame the driver lost.
+  // `t_meas_ns` is the capture time (the device's own stamp where it has one on this
+  // host's clock, else the arrival) minus the video latency (calibrated);
+  // `device_frame` counts the frames the source delivered, so a gap in it is a frame
+  // the driver lost.
   struct PosebusStamp stamp;
   // Pixel spacing (x along a row, y down the columns), mm; 0 when not calibrated.
   double spacing_mm[2];

@@ -51,8 +51,10 @@ pub const MAX_IMAGE_SIDE: u32 = 8192;
 #[type_name("posebus.UsFrameHeader.v1")]
 pub struct UsFrameHeader {
     /// Time stamps and counters. `t_arrival_ns` is the host clock right after the grab;
-    /// `t_meas_ns` is that minus the video latency (calibrated); `device_frame` counts
-    /// the frames the source delivered, so a gap in it is a frame the driver lost.
+    /// `t_meas_ns` is the capture time (the device's own stamp where it has one on this
+    /// host's clock, else the arrival) minus the video latency (calibrated);
+    /// `device_frame` counts the frames the source delivered, so a gap in it is a frame
+    /// the driver lost.
     pub stamp: Stamp,
     /// Pixel spacing (x along a row, y down the columns), mm; 0 when not calibrated.
     pub spacing_mm: [f64; 2],

@@ -5,6 +5,7 @@
 mod calibrate;
 mod cli;
 mod faults;
+mod igtl;
 mod ndi;
 mod pipeline;
 mod us;

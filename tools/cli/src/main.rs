@@ -9,6 +9,7 @@
 mod calibrate;
 mod echo;
 mod evaluate;
+mod igtl;
 mod json;
 mod list;
 mod status;
@@ -42,6 +43,8 @@ enum Command {
     /// Reproduce the thesis' evaluation on simulated data.
     #[command(subcommand)]
     Evaluate(evaluate::Experiment),
+    /// Serve fused poses and ultrasound frames over OpenIGTLink (3D Slicer).
+    Igtl(igtl::Args),
     /// Check a deployment file without starting anything.
     Check {
         /// Deployment file (default: the embedded default deployment).
@@ -58,6 +61,7 @@ fn main() -> ExitCode {
         Command::Echo(args) => echo::run(&args),
         Command::Evaluate(experiment) => evaluate::run(&experiment),
         Command::Calibrate(calibration) => calibrate::run(&calibration),
+        Command::Igtl(args) => igtl::run(&args),
         Command::Check { config } => check(config),
     }
 }

@@ -3,7 +3,7 @@
 //! an announced body above the maximum is refused as soon as its header is complete, before
 //! any of the body is buffered.
 
-use crate::header::{HEADER_LEN, Header};
+use crate::header::{HEADER_LEN, Header, HeaderDecodeError, HeaderVersion};
 use crate::message::{DecodeError, Message};
 
 /// A streaming OpenIGTLink decoder.
@@ -99,6 +99,14 @@ impl Decoder {
         let header = match self.header {
             Some(header) => header,
             None => {
+                // A stream that does not start with a header version is garbage as soon as
+                // its first two bytes are in (an HTTP request is shorter than a header).
+                if let Some(&[hi, lo]) = available.first_chunk::<2>() {
+                    let version = u16::from_be_bytes([hi, lo]);
+                    if HeaderVersion::from_wire(version).is_none() {
+                        return Some(Err(self.poison(HeaderDecodeError::Version(version).into())));
+                    }
+                }
                 let bytes = available.first_chunk::<HEADER_LEN>()?;
                 match Header::decode(bytes, self.max_body_size) {
                     Ok(header) => *self.header.insert(header),

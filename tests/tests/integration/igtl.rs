@@ -236,3 +236,71 @@ fn clients_receive_the_fused_poses_and_images_and_a_garbage_client_is_closed() {
     assert_eq!(summary["clients_accepted"], 3, "{summary}");
     assert_eq!(summary["clients_closed_for_garbage"], 1, "{summary}");
 }
+
+#[test]
+fn connect_disconnect_storms_and_a_client_that_never_reads_leave_the_others_served() {
+    let _watchdog = Watchdog::start("igtl storm", Duration::from_secs(120));
+    let ns = Namespace::new("igtl_storm");
+    let config = ns.file("direct.toml", &posebus_tests::direct_default_deployment());
+    let config = config.to_str().unwrap();
+    let _sim = ns.spawn("posebus-sim", &["--config", config]);
+    let _fusion = ns.spawn("posebus-fusion", &["--config", config]);
+    let _us = ns.spawn("posebus-us", &["--config", config]);
+    let port = free_port();
+    let mut server = ns.spawn(
+        "posebus",
+        &[
+            "igtl",
+            "--config",
+            config,
+            "--port",
+            &port.to_string(),
+            "--summary",
+        ],
+    );
+    let mut good = connect(port);
+    let mut decoder = Decoder::new(1 << 24);
+    // Wait until poses flow.
+    assert!(
+        wait_until(Duration::from_secs(20), || {
+            read_for(&mut good, &mut decoder, Duration::from_millis(100), || {})
+                .iter()
+                .any(|m| matches!(m.body, Body::Transform(_)))
+        }),
+        "no transforms"
+    );
+    // One client that never reads (it is sent images it never takes).
+    let _sleeper = connect(port);
+    // Hundreds of clients come and go, some after a few bytes of garbage.
+    let storm = std::thread::spawn(move || {
+        for i in 0..300 {
+            if let Ok(mut c) = TcpStream::connect(("127.0.0.1", port)) {
+                if i % 3 == 0 {
+                    let _ = c.write_all(&[0xFF; 7]);
+                }
+                drop(c);
+            }
+        }
+    });
+    let messages = read_for(&mut good, &mut decoder, Duration::from_secs(4), || {});
+    storm.join().unwrap();
+    let transforms = messages
+        .iter()
+        .filter(|m| matches!(m.body, Body::Transform(_)))
+        .count();
+    // 60 Hz for 4 s, less what a stalled host costs.
+    assert!(
+        transforms >= 180,
+        "{transforms} transforms in 4 s during the storm"
+    );
+    assert!(server.terminate().success(), "{}", server.stderr());
+    let summary: serde_json::Value = serde_json::from_str(server.stdout().trim()).unwrap();
+    assert!(
+        summary["clients_accepted"].as_u64().unwrap() >= 250,
+        "{summary}"
+    );
+    assert!(
+        summary["clients_closed_for_slowness"].as_u64().unwrap() >= 1,
+        "the client that never reads was not closed: {summary}"
+    );
+}

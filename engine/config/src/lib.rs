@@ -529,6 +529,17 @@ pub struct RobotLoop {
     pub realtime: RealtimeRequest,
 }
 
+/// The OpenIGTLink server (`posebus igtl`) that `posebus up` starts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IgtlServer {
+    /// Address to listen on (default `127.0.0.1`).
+    pub bind: String,
+    /// TCP port (default 18944, OpenIGTLink's).
+    pub port: u16,
+    /// Messages per second to each client (default 60).
+    pub rate_hz: f64,
+}
+
 /// A checked deployment.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Deployment {
@@ -544,6 +555,8 @@ pub struct Deployment {
     pub scene: Option<Scene>,
     /// The robot loops.
     pub robot_loops: Vec<RobotLoop>,
+    /// The OpenIGTLink server, if the deployment runs one.
+    pub igtl: Option<IgtlServer>,
 }
 
 impl Deployment {

@@ -14,6 +14,15 @@ pub struct File {
     pub scene: Option<Scene>,
     #[serde(default)]
     pub robot_loops: Vec<RobotLoop>,
+    pub igtl: Option<Igtl>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Igtl {
+    pub bind: Option<Spanned<String>>,
+    pub port: Option<Spanned<i64>>,
+    pub rate_hz: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Default, Deserialize)]

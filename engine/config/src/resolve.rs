@@ -277,6 +277,28 @@ pub(crate) fn resolve(
             realtime: c.realtime(&raw_loop.realtime, &format!("{key}.realtime"))?,
         });
     }
+    let igtl = match &file.igtl {
+        None => None,
+        Some(raw) => Some(IgtlServer {
+            bind: raw
+                .bind
+                .as_ref()
+                .map_or_else(|| "127.0.0.1".to_string(), |b| b.get_ref().clone()),
+            port: match &raw.port {
+                None => 18944,
+                Some(p) => u16::try_from(*p.get_ref())
+                    .ok()
+                    .filter(|p| *p > 0)
+                    .ok_or_else(|| c.at(p.span(), "igtl.port must be between 1 and 65535"))?,
+            },
+            rate_hz: c.optional(
+                &raw.rate_hz,
+                60.0,
+                "igtl.rate_hz",
+                Bounds::above(0.0, 1000.0, "positive and at most 1000 Hz"),
+            )?,
+        }),
+    };
     Ok(Deployment {
         origin: origin.to_string(),
         engine,
@@ -284,6 +306,7 @@ pub(crate) fn resolve(
         tools,
         scene,
         robot_loops,
+        igtl,
     })
 }
 

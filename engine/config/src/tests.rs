@@ -425,3 +425,21 @@ fn bad_video_settings_are_refused_with_what_to_use_instead() {
         assert!(err.contains(expected), "{expected:?} not in {err}");
     }
 }
+
+#[test]
+fn an_igtl_server_resolves_with_defaults_and_bad_ports_are_refused() {
+    let d = resolve(&format!("{}\n[igtl]\n", minimal())).unwrap();
+    assert_eq!(
+        d.igtl,
+        Some(IgtlServer {
+            bind: "127.0.0.1".into(),
+            port: 18944,
+            rate_hz: 60.0
+        })
+    );
+    assert!(resolve(&minimal()).unwrap().igtl.is_none());
+    let err = resolve(&format!("{}\n[igtl]\nport = 70000\n", minimal()))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("between 1 and 65535"), "{err}");
+}

@@ -29,8 +29,8 @@ use posebus_igtl::{
     Status, StatusCode, Timestamp, Transform, V3,
 };
 use posebus_rt::{Shutdown, clock};
-use posebus_shm_schema::{UsFrameHeader, pixel_format};
-use posebus_transport::FrameSubscriber;
+use posebus_shm_schema::{HealthState, UsFrameHeader, pixel_format};
+use posebus_transport::{FrameSubscriber, HealthReporter};
 use serde::Serialize;
 use tracing::{info, warn};
 
@@ -115,6 +115,11 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
     listener.set_nonblocking(true)?;
     info!(address = %listener.local_addr()?, "OpenIGTLink server listening");
     let node = posebus_transport::create_node("posebus-igtl")?;
+    let mut health = HealthReporter::open(&node, "igtl")?;
+    health.set_state(
+        HealthState::Streaming,
+        &format!("listening on {}", listener.local_addr()?),
+    );
     let mut tools = deployment
         .tools
         .iter()
@@ -176,6 +181,7 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
             next = now + period_ns - (now - next) % period_ns;
         }
         summary.ticks += 1;
+        health.tick(now);
         let mut messages: Vec<(Message, Vec<MetaEntry>)> = Vec::new();
         for (reader, name, was_valid) in &mut tools {
             let Some(reading) = reader.latest() else {
@@ -216,6 +222,7 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
                 ];
                 messages.push((Message::new(*name, stamp, body), meta));
                 summary.transforms += 1;
+                health.counters().published += 1;
             }
         }
         if let Some(subscriber) = video.as_mut()
@@ -244,6 +251,7 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
             }
         }
     }
+    health.set_state(HealthState::Stopping, "shutting down");
     shutdown.request();
     for client in clients.lock().expect("clients lock").drain(..) {
         client.alive.store(false, Ordering::Relaxed);

@@ -81,6 +81,19 @@ fn plan(
         }
     }
     plan.push(("fusion".to_string(), "posebus-fusion", config_args.clone()));
+    if let Some(igtl) = &deployment.igtl {
+        let mut args = vec!["igtl".to_string()];
+        args.extend(config_args.clone());
+        args.extend([
+            "--bind".to_string(),
+            igtl.bind.clone(),
+            "--port".to_string(),
+            igtl.port.to_string(),
+            "--rate-hz".to_string(),
+            igtl.rate_hz.to_string(),
+        ]);
+        plan.push(("igtl".to_string(), "posebus", args));
+    }
     for r in &deployment.robot_loops {
         let mut args = config_args.clone();
         args.extend(["--name".to_string(), r.name.clone()]);

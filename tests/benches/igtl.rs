@@ -1,0 +1,132 @@
+//! OpenIGTLink server benchmark (prints figures; asserts nothing): does serving 10 clients
+//! at 60 Hz (poses and 720x576 ultrasound images) change the fusion loop's wake-up
+//! lateness or the robot loop's receive latency? Alternating rounds in one session: the
+//! simulated pipeline (simulator, fusion, robot loop, video driver) alone, then with
+//! `posebus igtl` and 10 TCP clients reading everything it sends.
+//!
+//! ```sh
+//! cargo build --release --workspace --bins
+//! cargo bench -p posebus-tests --bench igtl -- [--rounds N] [--seconds S]
+//! ```
+
+use std::io::Read as _;
+use std::net::TcpStream;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use posebus_tests::{Namespace, Proc};
+use serde_json::Value;
+
+const CLIENTS: usize = 10;
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let value = |name: &str, default: u64| -> u64 {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .map(|v| v.parse().expect(name))
+            .unwrap_or(default)
+    };
+    let rounds = value("--rounds", 3);
+    let seconds = value("--seconds", 20);
+    let _ = posebus_tests::bin("posebus");
+    println!(
+        "igtl benchmark: {rounds} rounds x {seconds} s per side, {CLIENTS} clients, release binaries in {}",
+        posebus_tests::bin_dir().display()
+    );
+    println!(
+        "RESULT | round | side | fusion lateness p50 us | robot loop receive p50 us | p99 us | bytes to clients MB/s |"
+    );
+    for round in 1..=rounds {
+        for with_server in [false, true] {
+            let (lateness, receive_p50, receive_p99, rate) = run(with_server, seconds);
+            println!(
+                "RESULT | {round} | {} | {:.1} | {:.1} | {:.1} | {:.1} |",
+                if with_server { "with igtl" } else { "alone" },
+                lateness / 1e3,
+                receive_p50 / 1e3,
+                receive_p99 / 1e3,
+                rate / 1e6
+            );
+        }
+    }
+}
+
+/// Fusion lateness p50, robot loop receive latency p50 and p99 (ns), bytes per second the
+/// clients received.
+fn run(with_server: bool, seconds: u64) -> (f64, f64, f64, f64) {
+    let ns = Namespace::new("bench_igtl");
+    let config = ns
+        .file("direct.toml", &posebus_tests::direct_default_deployment())
+        .display()
+        .to_string();
+    let _sim = ns.spawn("posebus-sim", &["--config", &config]);
+    let _us = ns.spawn("posebus-us", &["--config", &config]);
+    let mut fusion = ns.spawn("posebus-fusion", &["--config", &config]);
+    let mut robot = ns.spawn("posebus-robot-loop", &["--config", &config]);
+    let received = Arc::new(AtomicU64::new(0));
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut server: Option<Proc> = None;
+    let mut clients = Vec::new();
+    if with_server {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        server = Some(ns.spawn(
+            "posebus",
+            &["igtl", "--config", &config, "--port", &port.to_string()],
+        ));
+        for _ in 0..CLIENTS {
+            let (received, stop) = (received.clone(), stop.clone());
+            clients.push(std::thread::spawn(move || {
+                let start = Instant::now();
+                let mut stream = loop {
+                    if let Ok(s) = TcpStream::connect(("127.0.0.1", port)) {
+                        break s;
+                    }
+                    if start.elapsed() > Duration::from_secs(20) {
+                        return;
+                    }
+                    std::thread::sleep(Duration::from_millis(50));
+                };
+                stream
+                    .set_read_timeout(Some(Duration::from_millis(200)))
+                    .unwrap();
+                let mut buffer = vec![0u8; 1 << 16];
+                while !stop.load(Ordering::Relaxed) {
+                    if let Ok(n) = stream.read(&mut buffer) {
+                        received.fetch_add(n as u64, Ordering::Relaxed);
+                    }
+                }
+            }));
+        }
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    let counted_from = received.load(Ordering::Relaxed);
+    std::thread::sleep(Duration::from_secs(seconds));
+    let bytes = received.load(Ordering::Relaxed) - counted_from;
+    stop.store(true, Ordering::Relaxed);
+    for c in clients {
+        let _ = c.join();
+    }
+    let summary = |p: &mut Proc| -> Value {
+        assert!(p.terminate().success(), "{}", p.stderr());
+        serde_json::from_str(p.stdout().trim()).expect("a JSON summary")
+    };
+    let robot_summary = summary(&mut robot);
+    let fusion_summary = summary(&mut fusion);
+    if let Some(mut s) = server {
+        let _ = s.terminate();
+    }
+    let number = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
+    (
+        number(&fusion_summary["lateness_ns"]["p50"]),
+        number(&robot_summary["receive_latency_ns"]["p50"]),
+        number(&robot_summary["receive_latency_ns"]["p99"]),
+        bytes as f64 / seconds as f64,
+    )
+}

@@ -22,13 +22,7 @@ const CLIENTS: usize = 10;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let value = |name: &str, default: u64| -> u64 {
-        args.iter()
-            .position(|a| a == name)
-            .and_then(|i| args.get(i + 1))
-            .map(|v| v.parse().expect(name))
-            .unwrap_or(default)
-    };
+    let value = |name: &str, default: u64| posebus_tests::bench_arg(&args, name, default);
     let rounds = value("--rounds", 3);
     let seconds = value("--seconds", 20);
     let _ = posebus_tests::bin("posebus");

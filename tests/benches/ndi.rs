@@ -17,12 +17,7 @@ use serde_json::Value;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let seconds: u64 = args
-        .iter()
-        .position(|a| a == "--seconds")
-        .and_then(|i| args.get(i + 1))
-        .map(|v| v.parse().expect("--seconds"))
-        .unwrap_or(8);
+    let seconds = posebus_tests::bench_arg(&args, "--seconds", 8);
     let _ = posebus_tests::bin("posebus-ndi");
     println!(
         "NDI driver benchmark: emulated Polaris (60 Hz), {seconds} s per case, release binaries in {}",

@@ -341,3 +341,18 @@ impl ReferenceLoop {
         ticks / (ticks + self.skipped.load(Ordering::Relaxed) as f64).max(1.0)
     }
 }
+
+/// A benchmark's numeric option: the value after `name` in `args`, or `default`.
+///
+/// # Panics
+/// When the value is not a number (a benchmark's usage error).
+pub fn bench_arg(args: &[String], name: &str, default: u64) -> u64 {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .map(|v| {
+            v.parse()
+                .unwrap_or_else(|_| panic!("{name} takes a number, not {v:?}"))
+        })
+        .unwrap_or(default)
+}

@@ -93,6 +93,7 @@ struct Client {
     /// The queue's other end, to drop the oldest tick when it is full.
     oldest: Receiver<Arc<Batch>>,
     alive: Arc<AtomicBool>,
+    speaks_v2: Arc<AtomicBool>,
 }
 
 /// Runs the server until Ctrl-C or `--duration`.
@@ -239,9 +240,14 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
         if messages.is_empty() {
             continue;
         }
-        let batch = Arc::new(encode(&messages, &mut message_id));
         let mut list = clients.lock().expect("clients lock");
         list.retain(|c| c.alive.load(Ordering::Relaxed));
+        if list.is_empty() {
+            continue;
+        }
+        // Version 2 is encoded only while some client speaks it.
+        let any_v2 = list.iter().any(|c| c.speaks_v2.load(Ordering::Relaxed));
+        let batch = Arc::new(encode(&messages, any_v2, &mut message_id));
         for client in list.iter() {
             // Latest wins: a full queue drops its oldest tick.
             if let Err(TrySendError::Full(batch)) = client.sender.try_send(batch.clone()) {
@@ -305,14 +311,14 @@ fn image_of(header: &UsFrameHeader, payload: &[u8]) -> Option<Image> {
     })
 }
 
-/// Encodes one tick's messages for both header versions.
-fn encode(messages: &[(Message, Vec<MetaEntry>)], message_id: &mut u32) -> Batch {
+/// Encodes one tick's messages for header version 1, and for version 2 if `v2`.
+fn encode(messages: &[(Message, Vec<MetaEntry>)], v2: bool, message_id: &mut u32) -> Batch {
     let mut batch = Batch {
         v1: Vec::new(),
         v2: Vec::new(),
     };
     for (message, metadata) in messages {
-        if message.encode_into(&mut batch.v1).is_err() {
+        if message.encode_into(&mut batch.v1).is_err() || !v2 {
             continue;
         }
         let mut v2 = message.clone();
@@ -378,7 +384,8 @@ fn start_client(stream: TcpStream, counters: &Arc<Counters>) -> std::io::Result<
             .spawn(move || read_client(&mut stream, &alive, &speaks_v2, &counters))?;
     }
     {
-        let (mut stream, alive, counters) = (stream, alive.clone(), counters.clone());
+        let (mut stream, alive, speaks_v2, counters) =
+            (stream, alive.clone(), speaks_v2.clone(), counters.clone());
         std::thread::Builder::new()
             .name("igtl-write".into())
             .spawn(move || write_client(&mut stream, &receiver, &alive, &speaks_v2, &counters))?;
@@ -387,6 +394,7 @@ fn start_client(stream: TcpStream, counters: &Arc<Counters>) -> std::io::Result<
         sender,
         oldest,
         alive,
+        speaks_v2,
     })
 }
 

@@ -19,7 +19,7 @@ use posebus_shm_schema::services::Topic;
 
 use crate::{
     Node, PublishError, ReceiveCounters, TransportError, event_port_error, open_event,
-    service_error, service_name, track_sequence,
+    service_error, service_name, subscriber_port_error, track_sequence, with_qos,
 };
 
 /// A received frame: borrowed from shared memory (`user_header()` is the header,
@@ -45,19 +45,14 @@ fn open_frame_service<H: FrameHeader>(
     node: &Node,
     name: &str,
 ) -> Result<PubSubFactory<ipc::Service, [u8], H>, TransportError> {
-    let qos = H::QOS;
-    node.service_builder(&service_name(name)?)
-        .publish_subscribe::<[u8]>()
-        .user_header::<H>()
-        .max_publishers(qos.max_publishers)
-        .max_subscribers(qos.max_subscribers)
-        .max_nodes(qos.max_nodes)
-        .subscriber_max_buffer_size(qos.subscriber_max_buffer_size)
-        .history_size(qos.history_size)
-        .subscriber_max_borrowed_samples(qos.subscriber_max_borrowed_samples)
-        .enable_safe_overflow(qos.safe_overflow)
-        .open_or_create()
-        .map_err(|e| service_error(name, e))
+    with_qos(
+        node.service_builder(&service_name(name)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<H>(),
+        H::QOS,
+    )
+    .open_or_create()
+    .map_err(|e| service_error(name, e))
 }
 
 /// The one publisher of a frame channel.
@@ -218,14 +213,8 @@ impl<H: FrameHeader> FrameSubscriber<H> {
             .subscriber_builder()
             .buffer_size(buffer)
             .create()
-            .map_err(|e| TransportError::Port {
-                port: "subscriber",
-                service: name.to_string(),
-                reason: format!(
-                    "{e:?} (queue of {buffer} asked, the channel allows {})",
-                    H::QOS.subscriber_max_buffer_size
-                ),
-                transient: false,
+            .map_err(|e| {
+                subscriber_port_error(name, buffer, H::QOS.subscriber_max_buffer_size, e)
             })?;
         let listener = open_event(node, name)?
             .listener_builder()

@@ -183,9 +183,25 @@ pub fn open_service<T: Topic>(
     node: &Node,
     name: &str,
 ) -> Result<PubSubFactory<ipc::Service, T, ()>, TransportError> {
-    let qos = T::QOS;
-    node.service_builder(&service_name(name)?)
-        .publish_subscribe::<T>()
+    with_qos(
+        node.service_builder(&service_name(name)?)
+            .publish_subscribe::<T>(),
+        T::QOS,
+    )
+    .open_or_create()
+    .map_err(|e| service_error(name, e))
+}
+
+/// `builder` with every setting of `qos`: the one place a channel's QoS is applied.
+pub(crate) fn with_qos<P, H>(
+    builder: iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service>,
+    qos: posebus_shm_schema::services::PubSubQos,
+) -> iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service>
+where
+    P: core::fmt::Debug + IceoryxSend + ?Sized,
+    H: core::fmt::Debug + ZeroCopySend,
+{
+    builder
         .max_publishers(qos.max_publishers)
         .max_subscribers(qos.max_subscribers)
         .max_nodes(qos.max_nodes)
@@ -193,8 +209,22 @@ pub fn open_service<T: Topic>(
         .history_size(qos.history_size)
         .subscriber_max_borrowed_samples(qos.subscriber_max_borrowed_samples)
         .enable_safe_overflow(qos.safe_overflow)
-        .open_or_create()
-        .map_err(|e| service_error(name, e))
+}
+
+/// A subscriber port that could not be created on `service` with a queue of `buffer`
+/// (the channel allows `max`).
+pub(crate) fn subscriber_port_error(
+    service: &str,
+    buffer: usize,
+    max: usize,
+    error: impl core::fmt::Debug,
+) -> TransportError {
+    TransportError::Port {
+        port: "subscriber",
+        service: service.to_string(),
+        reason: format!("{error:?} (queue of {buffer} asked, the channel allows {max})"),
+        transient: false,
+    }
 }
 
 fn service_error(
@@ -416,14 +446,8 @@ impl<T: Topic> Subscriber<T> {
             .subscriber_builder()
             .buffer_size(buffer)
             .create()
-            .map_err(|e| TransportError::Port {
-                port: "subscriber",
-                service: name.to_string(),
-                reason: format!(
-                    "{e:?} (queue of {buffer} asked, the channel allows {})",
-                    T::QOS.subscriber_max_buffer_size
-                ),
-                transient: false,
+            .map_err(|e| {
+                subscriber_port_error(name, buffer, T::QOS.subscriber_max_buffer_size, e)
             })?;
         let listener = open_event(node, name)?
             .listener_builder()

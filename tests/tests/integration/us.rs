@@ -2,6 +2,7 @@
 //! calibration (`posebus calibrate temporal`), and the video driver (`posebus-us`) playing
 //! the session's video live, a synthetic 1080p60 stream, and sources that fail.
 
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use posebus_seqfile::Sequence;
@@ -70,31 +71,13 @@ impl Seen {
 fn the_water_tank_latency_is_recovered_and_its_video_streams_at_rate_without_loss() {
     let _watchdog = Watchdog::start("water tank", Duration::from_secs(240));
     let ns = Namespace::new("us_tank");
-    let dir = bin_dir()
-        .join("test-files")
-        .join(format!("{}tank", ns.prefix));
-    let _ = std::fs::remove_dir_all(&dir);
     // 11 s of PAL video at 25 fps, 31.5 ms behind the probe.
-    let mut sim = ns.spawn(
-        "posebus-sim",
-        &[
-            "watertank",
-            "--out",
-            dir.to_str().unwrap(),
-            "--seconds",
-            "11",
-            "--latency-ms",
-            "31.5",
-        ],
+    let (dir, session) = water_tank(
+        &ns,
+        "tank",
+        &["--seconds", "11", "--latency-ms", "31.5"],
+        120,
     );
-    assert!(
-        sim.wait_timeout(Duration::from_secs(120))
-            .unwrap()
-            .success(),
-        "{}",
-        sim.stderr()
-    );
-    let session = json(&sim);
     assert_eq!(session["video_frames"], 275);
 
     // The calibration finds the injected latency.
@@ -274,22 +257,7 @@ fn missing_and_corrupt_sources_are_reported_and_retried_and_a_truncated_file_pla
         assert_eq!(json(&driver)["frames_published"], 0);
     }
     // A file cut in the middle plays the frames before the cut, then ends cleanly.
-    let dir = bin_dir()
-        .join("test-files")
-        .join(format!("{}cut", ns.prefix));
-    let mut sim = ns.spawn(
-        "posebus-sim",
-        &[
-            "watertank",
-            "--out",
-            dir.to_str().unwrap(),
-            "--seconds",
-            "2",
-            "--size",
-            "320x240",
-        ],
-    );
-    assert!(sim.wait_timeout(Duration::from_secs(60)).unwrap().success());
+    let (dir, _) = water_tank(&ns, "cut", &["--seconds", "2", "--size", "320x240"], 60);
     let video = dir.join("video.mkv");
     let bytes = std::fs::read(&video).unwrap();
     let cut = dir.join("cut.mkv");
@@ -327,4 +295,26 @@ fn receive_until_exit(
             each(&frame);
         }
     }
+}
+
+/// Writes a simulated water-tank session (`posebus-sim watertank ARGS`) into a fresh test
+/// folder named `name`, within `timeout_s`; returns the folder and what the simulator
+/// says it wrote.
+fn water_tank(ns: &Namespace, name: &str, args: &[&str], timeout_s: u64) -> (PathBuf, Value) {
+    let dir = bin_dir()
+        .join("test-files")
+        .join(format!("{}{name}", ns.prefix));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut command = vec!["watertank", "--out", dir.to_str().unwrap()];
+    command.extend_from_slice(args);
+    let mut sim = ns.spawn("posebus-sim", &command);
+    assert!(
+        sim.wait_timeout(Duration::from_secs(timeout_s))
+            .unwrap()
+            .success(),
+        "{}",
+        sim.stderr()
+    );
+    let session = json(&sim);
+    (dir, session)
 }

@@ -120,14 +120,7 @@ impl Pty {
                 buffer.len(),
             )
         };
-        if n >= 0 {
-            return Ok(n as usize);
-        }
-        let error = io::Error::last_os_error();
-        match error.kind() {
-            io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted => Ok(0),
-            _ => Err(error),
-        }
+        transferred(n)
     }
 
     /// Writes bytes towards the driver; returns how many the terminal took.
@@ -137,14 +130,7 @@ impl Pty {
     pub fn write(&self, bytes: &[u8]) -> io::Result<usize> {
         // SAFETY: the buffer is valid for `len` bytes.
         let n = unsafe { libc::write(self.master.as_raw_fd(), bytes.as_ptr().cast(), bytes.len()) };
-        if n >= 0 {
-            return Ok(n as usize);
-        }
-        let error = io::Error::last_os_error();
-        match error.kind() {
-            io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted => Ok(0),
-            _ => Err(error),
-        }
+        transferred(n)
     }
 
     /// Waits up to `timeout_ms` for bytes from the driver.
@@ -166,5 +152,18 @@ impl Drop for Pty {
         if std::fs::read_link(&self.link).is_ok_and(|target| target == self.slave_path) {
             let _ = std::fs::remove_file(&self.link);
         }
+    }
+}
+
+/// The bytes a non-blocking `read`/`write` moved: its result, 0 when the terminal would
+/// block or a signal interrupted it.
+fn transferred(result: isize) -> io::Result<usize> {
+    if let Ok(n) = usize::try_from(result) {
+        return Ok(n);
+    }
+    let error = io::Error::last_os_error();
+    match error.kind() {
+        io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted => Ok(0),
+        _ => Err(error),
     }
 }

@@ -58,8 +58,6 @@ pub struct Grabbed {
     pub t_capture_ns: u64,
     /// The source's frame number (0 for its first frame; counts skipped frames too).
     pub source_frame: u64,
-    /// Frames lost between the previous grab and this one.
-    pub dropped: u64,
 }
 
 /// Frames a source keeps for a driver that fell behind: a paced source plays a device with
@@ -182,7 +180,6 @@ impl VideoInput {
         if stop() {
             return Ok(None);
         }
-        let mut dropped = 0;
         if self.paced {
             if self.start_ns == 0 {
                 self.start_ns = clock::now_ns();
@@ -202,7 +199,6 @@ impl VideoInput {
                 }
                 // A capture device's buffers are full: this frame was overwritten.
                 let more = self.advance()?;
-                dropped += 1;
                 self.dropped_total += 1;
                 skipped += 1;
                 if !more {
@@ -226,7 +222,6 @@ impl VideoInput {
                 t_arrival_ns - asked_ns,
                 self.period_ns,
             );
-            dropped += lost;
             self.dropped_total += lost;
             self.next_frame += lost;
         }
@@ -239,7 +234,6 @@ impl VideoInput {
             t_arrival_ns,
             t_capture_ns,
             source_frame: self.next_frame,
-            dropped,
         };
         self.next_frame += 1;
         self.grabbed = Some(grabbed);

@@ -97,6 +97,8 @@ enum Output {
 pub struct NdiDriver {
     device: Device,
     session_config: SessionConfig,
+    /// The device's name, and its tools', as they go into the frames.
+    device_name: Name,
     names: Vec<Name>,
     output: Output,
     health: HealthReporter,
@@ -157,6 +159,7 @@ impl NdiDriver {
             },
             device,
             session_config,
+            device_name: Name::new(name).context("device name")?,
             names,
             output,
             health,
@@ -390,7 +393,7 @@ impl NdiDriver {
     }
 
     fn publish(&mut self, session: &Session, tracking: &Tracking, stamp: Stamp) -> bool {
-        let device_name = Name::new(&self.device.name).unwrap_or(Name::EMPTY);
+        let device_name = self.device_name;
         let names = &self.names;
         let tools = &self.session_config.tools;
         let tool_of = |handle: u8| {

@@ -133,6 +133,7 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
             ))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let image_name = DeviceName::new("Image").expect("short ASCII");
     let mut video = match deployment
         .devices
         .iter()
@@ -233,8 +234,10 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
             let h = frame.user_header();
             let stamp =
                 Timestamp::from_unix_ns(unix_offset_ns + h.stamp.t_meas_ns).unwrap_or(Timestamp(0));
-            let name = DeviceName::new("Image").expect("short ASCII");
-            messages.push((Message::new(name, stamp, Body::Image(image)), Vec::new()));
+            messages.push((
+                Message::new(image_name, stamp, Body::Image(image)),
+                Vec::new(),
+            ));
             summary.images += 1;
         }
         if messages.is_empty() {

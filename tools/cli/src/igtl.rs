@@ -250,7 +250,7 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
         }
         // Version 2 is encoded only while some client speaks it.
         let any_v2 = list.iter().any(|c| c.speaks_v2.load(Ordering::Relaxed));
-        let batch = Arc::new(encode(&messages, any_v2, &mut message_id));
+        let batch = Arc::new(encode(messages, any_v2, &mut message_id));
         for client in list.iter() {
             // Latest wins: a full queue drops its oldest tick.
             if let Err(TrySendError::Full(batch)) = client.sender.try_send(batch.clone()) {
@@ -314,23 +314,23 @@ fn image_of(header: &UsFrameHeader, payload: &[u8]) -> Option<Image> {
     })
 }
 
-/// Encodes one tick's messages for header version 1, and for version 2 if `v2`.
-fn encode(messages: &[(Message, Vec<MetaEntry>)], v2: bool, message_id: &mut u32) -> Batch {
+/// Encodes one tick's messages for header version 1, and for version 2 if `v2` (the
+/// messages take their metadata for it: nothing, pixels least of all, is copied).
+fn encode(messages: Vec<(Message, Vec<MetaEntry>)>, v2: bool, message_id: &mut u32) -> Batch {
     let mut batch = Batch {
         v1: Vec::new(),
         v2: Vec::new(),
     };
-    for (message, metadata) in messages {
+    for (mut message, metadata) in messages {
         if message.encode_into(&mut batch.v1).is_err() || !v2 {
             continue;
         }
-        let mut v2 = message.clone();
         *message_id = message_id.wrapping_add(1);
-        v2.v3 = Some(V3 {
+        message.v3 = Some(V3 {
             message_id: *message_id,
-            metadata: metadata.clone(),
+            metadata,
         });
-        let _ = v2.encode_into(&mut batch.v2);
+        let _ = message.encode_into(&mut batch.v2);
     }
     batch
 }

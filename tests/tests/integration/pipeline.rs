@@ -252,9 +252,17 @@ fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
             during.len(),
             fusion.stderr()
         );
+        // A pose may still say full optical while the first occluded optical frame is in
+        // flight (a stalled vCPU delays it past the margin), but only if the frame it was
+        // fused from predates the occlusion: it never claims markers it did not see.
+        let claimed: Vec<_> = during
+            .iter()
+            .filter(|p| p.status & status::FULL_OPTICAL != 0 && p.t_meas_ns >= from)
+            .map(|p| (p.t_tick_ns - from, p.t_meas_ns as i64 - from as i64))
+            .collect();
         assert!(
-            during.iter().all(|p| p.status & status::FULL_OPTICAL == 0),
-            "full optical while markers hidden"
+            claimed.is_empty(),
+            "full optical from frames taken while {mask:#b} hidden (tick, measurement after onset, ns): {claimed:?}"
         );
     }
     let clear: Vec<&FusedPose> = poses

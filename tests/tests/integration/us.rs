@@ -204,14 +204,23 @@ fn a_1080p60_stream_is_published_at_rate_and_every_frame_is_whole() {
     );
     let summary = json(&driver);
     assert_eq!(torn, 0);
-    assert_eq!(subscriber.counters().lost, 0, "{summary}");
     assert_eq!(subscriber.counters().rejected, 0);
     assert_eq!(seen.disorder, 0);
-    // Frames the driver could not keep are counted, never hidden: what the channel shows
-    // as gaps in the device frame counter is exactly what the driver reports as dropped.
+    // Every frame missing from what this consumer saw is accounted for: either the driver
+    // could not keep it (reported as dropped) or this consumer fell more than its 8-frame
+    // queue (133 ms) behind during a vCPU stall and the channel overwrote it (a gap in the
+    // publish sequence, counted as lost).
     let spanned = seen.last_device_frame - seen.first_device_frame.unwrap() + 1;
     let dropped = summary["frames_dropped"].as_u64().unwrap();
-    assert!(spanned - seen.frames <= dropped, "{seen:?}\n{summary}");
+    let lost = subscriber.counters().lost;
+    assert!(
+        spanned - seen.frames >= lost,
+        "{seen:?} lost {lost}\n{summary}"
+    );
+    assert!(
+        spanned - seen.frames - lost <= dropped,
+        "{seen:?} lost {lost}\n{summary}"
+    );
     // These VMs stall for up to a few hundred ms; a 4-frame backlog rides most of them out.
     assert!(seen.rate_hz() > 54.0, "{seen:?}\n{summary}");
     assert!(

@@ -324,6 +324,10 @@ pub struct Tool {
     /// Its NDI tool definition file (passive tools; uploaded with `PVWR`). Without one the
     /// tool is wired (active tool, Aurora coil) and found by the device.
     pub rom: Option<PathBuf>,
+    /// The tool's tip in the tool frame, mm (`tip_mm` in the file: the result of
+    /// `posebus calibrate pivot`); `None` when not calibrated (the display then shows the
+    /// tool's origin).
+    pub tip_mm: Option<[f64; 3]>,
 }
 
 impl Tool {
@@ -540,6 +544,53 @@ pub struct IgtlServer {
     pub rate_hz: f64,
 }
 
+/// The navigation display (`posebus-display`), `[display]` in the file.
+///
+/// It draws three orthogonal views of the box `volume_min_mm`..`volume_max_mm` of the
+/// tracker frame (default: about a Polaris Spectra's measurement volume).
+#[derive(Debug, Clone, PartialEq)]
+pub struct NavigationDisplay {
+    /// Whether `posebus up` starts it (default true when the section is present).
+    pub enabled: bool,
+    /// Refresh rate, Hz (default 60: a common screen's rate).
+    pub rate_hz: f64,
+    /// A target point in the tracker frame, mm: drawn in every view, with each tool tip's
+    /// distance to it.
+    pub target_mm: Option<[f64; 3]>,
+    /// The corner of the drawn volume with the smallest coordinates, tracker frame, mm.
+    pub volume_min_mm: [f64; 3],
+    /// The corner of the drawn volume with the largest coordinates, tracker frame, mm.
+    pub volume_max_mm: [f64; 3],
+    /// How much of each tip's recent path is drawn, s (default 1.5).
+    pub trail_s: f64,
+}
+
+impl Default for NavigationDisplay {
+    /// The settings of an empty `[display]` section.
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            rate_hz: 60.0,
+            target_mm: None,
+            volume_min_mm: [-500.0, -500.0, -2400.0],
+            volume_max_mm: [500.0, 500.0, -950.0],
+            trail_s: 1.5,
+        }
+    }
+}
+
+/// The latency monitor that `posebus up` runs headless (`posebus monitor --report DIR`),
+/// `[monitor]` in the file: it writes its report when the deployment stops.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LatencyMonitor {
+    /// Whether `posebus up` starts it (default true when the section is present).
+    pub enabled: bool,
+    /// The folder that receives one report folder per run (`run-<unix seconds>-<pid>`, with
+    /// `latency.json` and the plots); relative paths are relative to the deployment file's
+    /// folder (default: `posebus-monitor` in the system's temporary folder).
+    pub report_dir: PathBuf,
+}
+
 /// A checked deployment.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Deployment {
@@ -557,6 +608,10 @@ pub struct Deployment {
     pub robot_loops: Vec<RobotLoop>,
     /// The OpenIGTLink server, if the deployment runs one.
     pub igtl: Option<IgtlServer>,
+    /// The navigation display, if the deployment has a `[display]` section.
+    pub display: Option<NavigationDisplay>,
+    /// The headless latency monitor, if the deployment has a `[monitor]` section.
+    pub monitor: Option<LatencyMonitor>,
 }
 
 impl Deployment {

@@ -15,6 +15,26 @@ pub struct File {
     #[serde(default)]
     pub robot_loops: Vec<RobotLoop>,
     pub igtl: Option<Igtl>,
+    pub display: Option<Display>,
+    pub monitor: Option<Monitor>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Monitor {
+    pub enabled: Option<bool>,
+    pub report_dir: Option<Spanned<String>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Display {
+    pub enabled: Option<bool>,
+    pub rate_hz: Option<Spanned<f64>>,
+    pub target_mm: Option<Spanned<Vec<f64>>>,
+    pub volume_min_mm: Option<Spanned<Vec<f64>>>,
+    pub volume_max_mm: Option<Spanned<Vec<f64>>>,
+    pub trail_s: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -103,6 +123,7 @@ pub struct Tool {
     pub em_sensor: Option<Spanned<String>>,
     pub em_calibration: Option<EmCalibration>,
     pub rom: Option<Spanned<String>>,
+    pub tip_mm: Option<Spanned<Vec<f64>>>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -299,6 +299,23 @@ pub(crate) fn resolve(
             )?,
         }),
     };
+    let display = match &file.display {
+        Some(raw) => Some(resolve_display(&c, raw)?),
+        None => None,
+    };
+    let monitor = match &file.monitor {
+        None => None,
+        Some(raw) => Some(LatencyMonitor {
+            enabled: raw.enabled.unwrap_or(true),
+            report_dir: match &raw.report_dir {
+                None => std::env::temp_dir().join("posebus-monitor"),
+                Some(d) if d.get_ref().trim().is_empty() => {
+                    return Err(c.at(d.span(), "monitor.report_dir must not be empty"));
+                }
+                Some(d) => c.beside_file(d.get_ref()),
+            },
+        }),
+    };
     Ok(Deployment {
         origin: origin.to_string(),
         engine,
@@ -307,6 +324,58 @@ pub(crate) fn resolve(
         scene,
         robot_loops,
         igtl,
+        display,
+        monitor,
+    })
+}
+
+fn resolve_display(c: &Checker, d: &raw::Display) -> Result<NavigationDisplay, ConfigError> {
+    let defaults = NavigationDisplay::default();
+    let corner = |value: &Option<Spanned<Vec<f64>>>, key: &str, default: [f64; 3]| match value {
+        Some(v) => c.vector3(v, key),
+        None => Ok(default),
+    };
+    let volume_min_mm = corner(
+        &d.volume_min_mm,
+        "display.volume_min_mm",
+        defaults.volume_min_mm,
+    )?;
+    let volume_max_mm = corner(
+        &d.volume_max_mm,
+        "display.volume_max_mm",
+        defaults.volume_max_mm,
+    )?;
+    if (0..3).any(|k| volume_max_mm[k] - volume_min_mm[k] < 1.0) {
+        let span = d
+            .volume_max_mm
+            .as_ref()
+            .or(d.volume_min_mm.as_ref())
+            .map_or(0..0, |v| v.span());
+        return Err(c.at(
+            span,
+            "display.volume_max_mm must exceed display.volume_min_mm by at least 1 mm on every axis",
+        ));
+    }
+    Ok(NavigationDisplay {
+        enabled: d.enabled.unwrap_or(true),
+        rate_hz: c.optional(
+            &d.rate_hz,
+            defaults.rate_hz,
+            "display.rate_hz",
+            Bounds::above(0.0, 240.0, "positive and at most 240 Hz"),
+        )?,
+        target_mm: match &d.target_mm {
+            Some(v) => Some(c.vector3(v, "display.target_mm")?),
+            None => None,
+        },
+        volume_min_mm,
+        volume_max_mm,
+        trail_s: c.optional(
+            &d.trail_s,
+            defaults.trail_s,
+            "display.trail_s",
+            Bounds::within(0.0, 10.0, "between 0 and 10 s"),
+        )?,
     })
 }
 
@@ -818,6 +887,10 @@ fn resolve_tools(
             }
             None => None,
         };
+        let tip_mm = match &t.tip_mm {
+            Some(v) => Some(c.vector3(v, &format!("{key}.tip_mm"))?),
+            None => None,
+        };
         tools.push(Tool {
             name,
             optical_device,
@@ -825,6 +898,7 @@ fn resolve_tools(
             marker_sigma_mm,
             em,
             rom,
+            tip_mm,
         });
     }
     for device in devices {

@@ -443,3 +443,119 @@ fn an_igtl_server_resolves_with_defaults_and_bad_ports_are_refused() {
         .to_string();
     assert!(err.contains("between 1 and 65535"), "{err}");
 }
+
+#[test]
+fn a_display_resolves_with_defaults_and_the_default_deployment_has_one() {
+    let d = resolve(&format!("{}\n[display]\n", minimal())).unwrap();
+    assert_eq!(d.display, Some(NavigationDisplay::default()));
+    assert!(resolve(&minimal()).unwrap().display.is_none());
+    let embedded = Deployment::embedded_default().display.unwrap();
+    assert!(embedded.enabled);
+    assert_eq!(embedded.rate_hz, 60.0);
+    assert_eq!(embedded.target_mm, Some([40.0, -60.0, -1480.0]));
+    assert_eq!(
+        Deployment::embedded_default().tools[0].tip_mm,
+        Some([0.0, -100.0, 0.0])
+    );
+    let off = resolve(&format!(
+        "{}\n[display]\nenabled = false\nrate_hz = 30\ntarget_mm = [1, 2, 3]\n",
+        minimal()
+    ))
+    .unwrap()
+    .display
+    .unwrap();
+    assert!(!off.enabled);
+    assert_eq!((off.rate_hz, off.target_mm), (30.0, Some([1.0, 2.0, 3.0])));
+}
+
+#[test]
+fn bad_display_settings_are_refused_with_their_location() {
+    let cases = [
+        (
+            "rate_hz = 0",
+            "display.rate_hz must be positive and at most 240 Hz",
+        ),
+        ("rate_hz = -60", "display.rate_hz must be positive"),
+        ("rate_hz = nan", "display.rate_hz must be positive"),
+        ("rate_hz = 1000", "at most 240 Hz"),
+        (
+            "target_mm = [1, 2]",
+            "display.target_mm must be three finite numbers",
+        ),
+        (
+            "target_mm = [1, nan, 2]",
+            "display.target_mm must be three finite numbers",
+        ),
+        ("trail_s = -1", "display.trail_s must be between 0 and 10 s"),
+        (
+            "volume_min_mm = [0, 0, 0]\nvolume_max_mm = [100, 0.5, 100]",
+            "display.volume_max_mm must exceed display.volume_min_mm",
+        ),
+        ("frame_rate = 60", "unknown field `frame_rate`"),
+    ];
+    for (extra, expected) in cases {
+        let text = format!("{}\n[display]\n{extra}\n", minimal());
+        let err = resolve(&text).unwrap_err().to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+        // The error points at the line of the bad value.
+        let last = extra.lines().last().unwrap();
+        let line = text.lines().position(|l| l == last).unwrap() + 1;
+        assert!(err.starts_with(&format!("test.toml:{line}:")), "{err}");
+    }
+}
+
+#[test]
+fn a_tool_tip_must_be_three_finite_numbers() {
+    let with_tip = minimal().replace(
+        "markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]",
+        "markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\ntip_mm = [1, -150, 2]",
+    );
+    assert_eq!(
+        resolve(&with_tip).unwrap().tools[0].tip_mm,
+        Some([1.0, -150.0, 2.0])
+    );
+    assert_eq!(resolve(&minimal()).unwrap().tools[0].tip_mm, None);
+    let err = resolve(&with_tip.replace("[1, -150, 2]", "[1, -150]"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("tools[0].tip_mm must be three finite numbers"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_monitor_reports_beside_the_file_or_in_the_temporary_folder() {
+    let d = resolve(&format!("{}\n[monitor]\n", minimal())).unwrap();
+    assert_eq!(
+        d.monitor,
+        Some(LatencyMonitor {
+            enabled: true,
+            report_dir: std::env::temp_dir().join("posebus-monitor"),
+        })
+    );
+    assert!(resolve(&minimal()).unwrap().monitor.is_none());
+    assert!(Deployment::embedded_default().monitor.unwrap().enabled);
+    let off = resolve(&format!(
+        "{}\n[monitor]\nenabled = false\nreport_dir = \"reports\"\n",
+        minimal()
+    ))
+    .unwrap()
+    .monitor
+    .unwrap();
+    assert!(!off.enabled);
+    assert_eq!(off.report_dir, std::path::PathBuf::from("reports"));
+    for (extra, expected) in [
+        (
+            "report_dir = \"  \"",
+            "monitor.report_dir must not be empty",
+        ),
+        ("report_dir = 3", "invalid type"),
+        ("every = 3", "unknown field `every`"),
+    ] {
+        let err = resolve(&format!("{}\n[monitor]\n{extra}\n", minimal()))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+    }
+}

@@ -4,8 +4,10 @@
 
 mod calibrate;
 mod cli;
+mod display;
 mod faults;
 mod igtl;
+mod monitor;
 mod ndi;
 mod pipeline;
 mod us;

@@ -5,6 +5,10 @@
 //! - `posebus list` lists posebus services and nodes (alive or dead).
 //! - `posebus echo SERVICE` prints a channel's samples, as text or JSON lines.
 //! - `posebus check` resolves a deployment file and reports the first problem.
+//! - `posebus calibrate` and `posebus evaluate`: the spatial and temporal calibrations and
+//!   the thesis' evaluation.
+//! - `posebus igtl` serves the fused poses and ultrasound frames over OpenIGTLink.
+//! - `posebus monitor` shows every channel's timing live, or writes a report.
 
 mod calibrate;
 mod echo;
@@ -12,6 +16,7 @@ mod evaluate;
 mod igtl;
 mod json;
 mod list;
+mod monitor;
 mod status;
 mod temporal;
 mod up;
@@ -45,6 +50,8 @@ enum Command {
     Evaluate(evaluate::Experiment),
     /// Serve fused poses and ultrasound frames over OpenIGTLink (3D Slicer).
     Igtl(igtl::Args),
+    /// Live latency view of every channel, or a headless report (`--report DIR`).
+    Monitor(monitor::Args),
     /// Check a deployment file without starting anything.
     Check {
         /// Deployment file (default: the embedded default deployment).
@@ -62,6 +69,7 @@ fn main() -> ExitCode {
         Command::Evaluate(experiment) => evaluate::run(&experiment),
         Command::Calibrate(calibration) => calibrate::run(&calibration),
         Command::Igtl(args) => igtl::run(&args),
+        Command::Monitor(args) => monitor::run(&args),
         Command::Check { config } => check(config),
     }
 }

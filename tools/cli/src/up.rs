@@ -4,6 +4,12 @@
 //! fusion engine and each robot loop run as separate processes, found next to the `posebus` executable. They inherit this
 //! process's environment (so `POSEBUS_IPC_PREFIX` selects the namespace), get SIGTERM when
 //! `posebus up` ends (also if it is killed), and are given 5 s to stop before SIGKILL.
+//!
+//! The navigation display (`[display]` in the deployment) is started only when a screen is
+//! available (`DISPLAY` or `WAYLAND_DISPLAY` set); without one `posebus up` says so and runs
+//! the rest (`posebus-display --headless --snapshot FILE.png` renders the view off-screen).
+//! The display is a viewer: when it ends (its window closed) the deployment keeps running,
+//! whereas any other process ending stops the deployment.
 
 use std::os::unix::process::CommandExt as _;
 use std::path::{Path, PathBuf};
@@ -33,6 +39,36 @@ const STOP_GRACE_NS: u64 = 5_000_000_000;
 struct Process {
     name: String,
     child: Child,
+    /// Whether the deployment stops when this process ends.
+    essential: bool,
+}
+
+/// A process of a deployment.
+#[derive(Debug, Clone, PartialEq)]
+struct Planned {
+    name: String,
+    exe: &'static str,
+    args: Vec<String>,
+    /// Whether the deployment stops when it ends (false for the display, a viewer).
+    essential: bool,
+}
+
+impl Planned {
+    fn new(name: impl Into<String>, exe: &'static str, args: Vec<String>) -> Self {
+        Self {
+            name: name.into(),
+            exe,
+            args,
+            essential: true,
+        }
+    }
+}
+
+/// Whether a screen is available to the display (X11 or Wayland).
+fn screen_available() -> bool {
+    ["DISPLAY", "WAYLAND_DISPLAY"]
+        .iter()
+        .any(|v| std::env::var_os(v).is_some_and(|s| !s.is_empty()))
 }
 
 pub fn run(args: &Args) -> ExitCode {
@@ -56,17 +92,15 @@ pub fn run(args: &Args) -> ExitCode {
     }
 }
 
-/// The processes of a deployment: (name, executable, arguments).
-fn plan(
-    deployment: &Deployment,
-    config: Option<&Path>,
-) -> Vec<(String, &'static str, Vec<String>)> {
+/// The processes of a deployment; the display only when `screen` is available, and the
+/// monitor (if any) writing its report into the folder `run` of its report folder.
+fn plan(deployment: &Deployment, config: Option<&Path>, screen: bool, run: &str) -> Vec<Planned> {
     let config_args: Vec<String> = config
         .map(|c| vec!["--config".into(), c.display().to_string()])
         .unwrap_or_default();
     let mut plan = Vec::new();
     if deployment.has_simulated_devices() || deployment.emulated_devices().next().is_some() {
-        plan.push(("sim".to_string(), "posebus-sim", config_args.clone()));
+        plan.push(Planned::new("sim", "posebus-sim", config_args.clone()));
     }
     for device in &deployment.devices {
         let driver = match device.driver {
@@ -77,10 +111,14 @@ fn plan(
         if let Some((prefix, exe)) = driver {
             let mut args = config_args.clone();
             args.extend(["--device".to_string(), device.name.clone()]);
-            plan.push((format!("{prefix}-{}", device.name), exe, args));
+            plan.push(Planned::new(format!("{prefix}-{}", device.name), exe, args));
         }
     }
-    plan.push(("fusion".to_string(), "posebus-fusion", config_args.clone()));
+    plan.push(Planned::new(
+        "fusion",
+        "posebus-fusion",
+        config_args.clone(),
+    ));
     if let Some(igtl) = &deployment.igtl {
         let mut args = vec!["igtl".to_string()];
         args.extend(config_args.clone());
@@ -92,14 +130,40 @@ fn plan(
             "--rate-hz".to_string(),
             igtl.rate_hz.to_string(),
         ]);
-        plan.push(("igtl".to_string(), "posebus", args));
+        plan.push(Planned::new("igtl", "posebus", args));
     }
     for r in &deployment.robot_loops {
         let mut args = config_args.clone();
         args.extend(["--name".to_string(), r.name.clone()]);
-        plan.push((r.name.clone(), "posebus-robot-loop", args));
+        plan.push(Planned::new(r.name.clone(), "posebus-robot-loop", args));
+    }
+    if let Some(monitor) = deployment.monitor.as_ref().filter(|m| m.enabled) {
+        let mut args = vec!["monitor".to_string()];
+        args.extend(config_args.clone());
+        args.extend([
+            "--report".to_string(),
+            monitor.report_dir.join(run).display().to_string(),
+        ]);
+        plan.push(Planned {
+            essential: false,
+            ..Planned::new("monitor", "posebus", args)
+        });
+    }
+    if deployment.display.as_ref().is_some_and(|d| d.enabled) && screen {
+        plan.push(Planned {
+            essential: false,
+            ..Planned::new("display", "posebus-display", config_args)
+        });
     }
     plan
+}
+
+/// The name of this run's monitor report folder: unique per host and start.
+fn run_name() -> String {
+    let unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    format!("run-{unix_s}-{}", std::process::id())
 }
 
 fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
@@ -108,8 +172,15 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
         .parent()
         .context("the posebus executable has no directory")?
         .to_path_buf();
-    let plan = plan(deployment, args.config.as_deref());
-    for (_, exe, _) in &plan {
+    let screen = screen_available();
+    if deployment.display.as_ref().is_some_and(|d| d.enabled) && !screen {
+        info!(
+            "no screen (DISPLAY and WAYLAND_DISPLAY are unset): the navigation display is not started; \
+             `posebus-display --headless --snapshot view.png` renders it off-screen"
+        );
+    }
+    let plan = plan(deployment, args.config.as_deref(), screen, &run_name());
+    for Planned { exe, .. } in &plan {
         let path = bin_dir.join(exe);
         anyhow::ensure!(
             path.exists(),
@@ -118,11 +189,28 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
         );
     }
     let node = posebus_transport::create_node("posebus-up")?;
-    let names: Vec<String> = plan.iter().map(|(name, _, _)| name.clone()).collect();
+    if let Some(p) = plan.iter().find(|p| p.name == "monitor") {
+        info!(
+            "the latency monitor writes its report to {} when the deployment stops",
+            p.args.last().map_or("?", String::as_str)
+        );
+    }
+    // The monitor only reads: it reports no health of its own.
+    let names: Vec<String> = plan
+        .iter()
+        .filter(|p| p.name != "monitor")
+        .map(|p| p.name.clone())
+        .collect();
     let mut board = StatusBoard::open(&node, deployment, &names)?;
 
     let mut processes = Vec::new();
-    for (name, exe, exe_args) in plan {
+    for Planned {
+        name,
+        exe,
+        args: exe_args,
+        essential,
+    } in plan
+    {
         let mut command = Command::new(bin_dir.join(exe));
         command.args(&exe_args).stdin(Stdio::null());
         // SAFETY: prctl is async-signal-safe; the child gets SIGTERM if `posebus up` dies.
@@ -133,7 +221,11 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
             });
         }
         match command.spawn() {
-            Ok(child) => processes.push(Process { name, child }),
+            Ok(child) => processes.push(Process {
+                name,
+                child,
+                essential,
+            }),
             Err(e) => {
                 stop_all(&mut processes);
                 anyhow::bail!("cannot start {exe}: {e}");
@@ -162,15 +254,33 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
             println!("{}", board.line((now - start) as f64 * 1e-9));
             next_line += 1_000_000_000;
         }
-        if let Some(exited) = processes.iter_mut().find_map(|p| {
+        let exited = processes.iter_mut().enumerate().find_map(|(i, p)| {
             p.child
                 .try_wait()
                 .ok()
                 .flatten()
-                .map(|s| (p.name.clone(), s))
-        }) {
-            failure = Some(format!("{} exited unexpectedly ({})", exited.0, exited.1));
-            break;
+                .map(|s| (i, p.essential, s))
+        });
+        match exited {
+            Some((i, false, status)) => {
+                let viewer = processes.remove(i);
+                if status.success() {
+                    info!("{} ended; the deployment keeps running", viewer.name);
+                } else {
+                    warn!(
+                        "{} failed ({status}); the deployment keeps running",
+                        viewer.name
+                    );
+                }
+            }
+            Some((i, true, status)) => {
+                failure = Some(format!(
+                    "{} exited unexpectedly ({status})",
+                    processes[i].name
+                ));
+                break;
+            }
+            None => {}
         }
     }
     if let Some(f) = &failure {
@@ -220,4 +330,63 @@ fn stop_all(processes: &mut [Process]) -> bool {
         }
     }
     clean
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(plan: &[Planned]) -> Vec<&str> {
+        plan.iter().map(|p| p.name.as_str()).collect()
+    }
+
+    #[test]
+    fn the_display_is_planned_only_with_a_screen_and_never_stops_the_deployment() {
+        let deployment = Deployment::embedded_default();
+        let with_screen = plan(&deployment, Some(Path::new("d.toml")), true, "r");
+        let display = with_screen.iter().find(|p| p.name == "display").unwrap();
+        assert_eq!(display.exe, "posebus-display");
+        assert_eq!(display.args, ["--config", "d.toml"]);
+        assert!(!display.essential);
+        assert!(
+            with_screen
+                .iter()
+                .filter(|p| p.name != "display" && p.name != "monitor")
+                .all(|p| p.essential)
+        );
+        let without = plan(&deployment, None, false, "r");
+        assert!(!names(&without).contains(&"display"));
+        assert_eq!(without.len() + 1, with_screen.len());
+    }
+
+    #[test]
+    fn a_disabled_or_absent_display_is_not_planned() {
+        let mut deployment = Deployment::embedded_default();
+        deployment.display.as_mut().unwrap().enabled = false;
+        assert!(!names(&plan(&deployment, None, true, "r")).contains(&"display"));
+        deployment.display = None;
+        assert!(!names(&plan(&deployment, None, true, "r")).contains(&"display"));
+    }
+
+    #[test]
+    fn the_monitor_reports_into_a_folder_of_its_own_and_never_stops_the_deployment() {
+        let mut deployment = Deployment::embedded_default();
+        let planned = plan(&deployment, None, false, "run-1-2");
+        let monitor = planned.iter().find(|p| p.name == "monitor").unwrap();
+        let report = deployment
+            .monitor
+            .as_ref()
+            .unwrap()
+            .report_dir
+            .join("run-1-2");
+        assert_eq!(monitor.exe, "posebus");
+        assert_eq!(
+            monitor.args,
+            ["monitor", "--report", report.to_str().unwrap()]
+        );
+        assert!(!monitor.essential);
+        assert_ne!(run_name(), "");
+        deployment.monitor.as_mut().unwrap().enabled = false;
+        assert!(!names(&plan(&deployment, None, false, "r")).contains(&"monitor"));
+    }
 }

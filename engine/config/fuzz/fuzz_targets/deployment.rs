@@ -17,6 +17,16 @@ fuzz_target!(|data: &[u8]| {
         for tool in &deployment.tools {
             assert!(deployment.device(&tool.optical_device).is_some());
             assert!(tool.marker_sigma_mm.is_finite() && tool.marker_sigma_mm > 0.0);
+            assert!(tool.tip_mm.is_none_or(|t| t.iter().all(|v| v.is_finite())));
+        }
+        if let Some(display) = &deployment.display {
+            assert!(display.rate_hz.is_finite() && display.rate_hz > 0.0);
+            assert!((0..3).all(|k| display.volume_max_mm[k] - display.volume_min_mm[k] >= 1.0));
+            assert!(
+                display
+                    .target_mm
+                    .is_none_or(|t| t.iter().all(|v| v.is_finite()))
+            );
         }
     }
 });

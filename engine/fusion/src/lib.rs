@@ -9,9 +9,19 @@
 //! and the clock. One allocation remains per published sample, inside iceoryx2 0.10: its
 //! `loan_uninit` boxes a small reference count (`ChunkMutSharedState`) that `send` frees
 //! again, so it never accumulates; a counting-allocator test checks exactly that.
+//!
+//! The per-tick work itself (turn frames into measurements, order them, feed the estimators,
+//! fill one pose per tool) is [`FusionCore`], which knows no shared memory: the live process
+//! wraps it with its channels, and [`OfflineFusion`] runs the very same code over recorded
+//! frames (`posebus fuse-offline`). Besides the fixed-rate loop, the live process has an
+//! input-driven mode ([`Fusion::poll_input_driven`], `posebus-fusion --deterministic`) whose
+//! ticks follow the measurement stamps ([`input_driven`]): fed by a replay, it publishes
+//! the same poses as an offline run over the recording, bit for bit (except the wall-clock
+//! `t_publish_ns`).
 #![deny(missing_docs)]
 
 pub mod events;
+pub mod input_driven;
 pub mod queue;
 
 use anyhow::Context as _;
@@ -33,6 +43,7 @@ use posebus_shm_schema::{
 use posebus_transport::{Node, Publisher, Subscriber};
 
 use crate::events::{Event, EventSink};
+use crate::input_driven::InputClock;
 use crate::queue::{Measurement, MeasurementQueue, Payload};
 
 const _: () = assert!(
@@ -53,16 +64,14 @@ enum Port {
     Em(Subscriber<EmFrame>),
 }
 
-struct Input {
+/// An input channel of the live process.
+struct LiveInput {
     port: Port,
-    service: Name,
-    out_of_order: u64,
-    last_t_meas_ns: u64,
     /// Whether a publisher was connected at the previous tick (`None` before the first).
     connected: Option<bool>,
 }
 
-impl Input {
+impl LiveInput {
     fn publishers(&self) -> usize {
         match &self.port {
             Port::Optical(s) => s.publishers(),
@@ -78,6 +87,15 @@ impl Input {
     }
 }
 
+/// What the core keeps of an input.
+struct InputBook {
+    service: Name,
+    service_full: String,
+    kind: DeviceKind,
+    out_of_order: u64,
+    last_t_meas_ns: u64,
+}
+
 #[derive(Debug, Clone, Copy, Default)]
 struct Fed {
     t_meas_ns: u64,
@@ -91,7 +109,6 @@ struct Track {
     em: Option<(usize, Name)>,
     markers_total: u32,
     estimator: Box<dyn PoseEstimator>,
-    publisher: Publisher<FusedPose>,
     out: FusedPose,
     fed: [Fed; FED_HISTORY],
     fed_next: usize,
@@ -122,28 +139,35 @@ impl Track {
     }
 }
 
-/// The fusion engine of one deployment (see the crate documentation).
-pub struct Fusion {
-    inputs: Vec<Input>,
-    tracks: Vec<Track>,
-    queue: MeasurementQueue<QUEUE_CAPACITY>,
-    stats_publisher: Publisher<EngineStats>,
-    stats: EngineStats,
-    stats_period_ns: u64,
-    next_stats_ns: u64,
-    valid_for_ns: u64,
-    events: EventSink,
-    samples_published: u64,
+/// Where the poses of a tick go: shared memory in the live process, a file offline.
+pub trait PoseSink {
+    /// Hands over the pose of tool `tool` (its index in the deployment). The sink may set
+    /// the fields a publisher owns (`seq`, `t_publish_ns`). Called from the tick: must not
+    /// allocate in the live process.
+    fn pose(&mut self, tool: usize, pose: &mut FusedPose);
 }
 
-impl Fusion {
-    /// Opens every channel and preallocates every buffer of the loop.
+/// The per-tick fusion of one deployment, without any I/O: frames in, poses out. The live
+/// process ([`Fusion`]) and the offline run ([`OfflineFusion`]) both drive this code.
+pub struct FusionCore {
+    inputs: Vec<InputBook>,
+    tracks: Vec<Track>,
+    // Boxed: it is large (a quarter second of every input), and the core moves.
+    queue: Box<MeasurementQueue<QUEUE_CAPACITY>>,
+    valid_for_ns: u64,
+    period_ns: u64,
+    events: EventSink,
+}
+
+impl FusionCore {
+    /// Resolves the deployment's inputs (the devices its tools use, in tool order) and
+    /// builds one estimator per tool; preallocates everything a tick uses.
     ///
     /// # Errors
-    /// If a channel cannot be opened (another fusion process runs, or a process uses another
-    /// schema version), or the deployment needs more inputs than the statistics can hold.
-    pub fn build(node: &Node, deployment: &Deployment, events: EventSink) -> anyhow::Result<Self> {
-        let mut inputs: Vec<Input> = Vec::new();
+    /// If a tool refers to an unknown device or to a device without poses, a name is too
+    /// long, or the deployment needs more inputs than the statistics can hold.
+    pub fn new(deployment: &Deployment, events: EventSink) -> anyhow::Result<Self> {
+        let mut inputs: Vec<InputBook> = Vec::new();
         let mut input_devices: Vec<&str> = Vec::new();
         let mut input_of = |device: &str| -> anyhow::Result<usize> {
             if let Some(i) = input_devices.iter().position(|d| *d == device) {
@@ -156,21 +180,18 @@ impl Fusion {
                 inputs.len() < MAX_INPUTS,
                 "at most {MAX_INPUTS} input devices are supported"
             );
+            // The configuration ties tools to optical and EM devices only.
+            anyhow::ensure!(
+                matches!(spec.kind, DeviceKind::Optical | DeviceKind::Em),
+                "device {device} has no poses"
+            );
             let service = spec.service();
-            let port = match spec.kind {
-                DeviceKind::Optical => {
-                    Port::Optical(Subscriber::open(node, &service, INPUT_BUFFER)?)
-                }
-                DeviceKind::Em => Port::Em(Subscriber::open(node, &service, INPUT_BUFFER)?),
-                // The configuration ties tools to optical and EM devices only.
-                DeviceKind::Ultrasound => anyhow::bail!("device {device} has no poses"),
-            };
-            inputs.push(Input {
-                port,
+            inputs.push(InputBook {
                 service: truncated_name(&service),
+                service_full: service,
+                kind: spec.kind,
                 out_of_order: 0,
                 last_t_meas_ns: 0,
-                connected: None,
             });
             input_devices.push(&spec.name);
             Ok(inputs.len() - 1)
@@ -196,7 +217,6 @@ impl Fusion {
                 em,
                 markers_total: geometry.len() as u32,
                 estimator,
-                publisher: Publisher::open(node, &tool.service())?,
                 out,
                 fed: [Fed::default(); FED_HISTORY],
                 fed_next: 0,
@@ -204,36 +224,24 @@ impl Fusion {
                 valid: false,
             });
         }
-        let mut stats = EngineStats::EMPTY;
-        stats.period_ns = deployment.engine.period_ns;
-        stats.tool_count = tracks.len() as u32;
-        stats.input_count = inputs.len() as u32;
-        for (slot, input) in stats.inputs.iter_mut().zip(&inputs) {
-            slot.service = input.service;
-        }
         Ok(Self {
             inputs,
             tracks,
-            queue: MeasurementQueue::new(),
-            stats_publisher: Publisher::open(node, services::ENGINE_STATS)?,
-            stats,
-            stats_period_ns: deployment.engine.stats_period_ns,
-            next_stats_ns: 0,
+            queue: Box::new(MeasurementQueue::new()),
             valid_for_ns: deployment.engine.valid_for_ns,
+            period_ns: deployment.engine.period_ns,
             events,
-            samples_published: 0,
         })
     }
 
-    /// The service names of the inputs, in index order (for logs).
-    pub fn input_names(&self) -> Vec<String> {
+    /// The inputs' service names and device kinds, in index order.
+    pub fn inputs(&self) -> impl Iterator<Item = (&str, DeviceKind)> {
         self.inputs
             .iter()
-            .map(|i| i.service.as_str().unwrap_or("?").to_string())
-            .collect()
+            .map(|i| (i.service_full.as_str(), i.kind))
     }
 
-    /// The tool names, in index order (for logs).
+    /// The tool names, in index order.
     pub fn tool_names(&self) -> Vec<String> {
         self.tracks
             .iter()
@@ -241,83 +249,49 @@ impl Fusion {
             .collect()
     }
 
-    /// Records the real-time setup the loop obtained, for the statistics channel.
-    pub fn set_realtime(&mut self, rt: &RealtimeStatus, first_deadline_ns: u64) {
-        let s = &mut self.stats;
-        s.t_start_ns = first_deadline_ns;
-        s.rt_flags = 0;
-        if let Some(cpu) = rt.pinned_cpu {
-            s.rt_flags |= rt_flags::PINNED;
-            s.cpu = cpu as i32;
-        }
-        if let Some(priority) = rt.fifo_priority {
-            s.rt_flags |= rt_flags::FIFO;
-            s.priority = priority;
-        }
-        if rt.memory_locked {
-            s.rt_flags |= rt_flags::MEMORY_LOCKED;
-        }
+    /// Queues the measurements of the deployment's tools in an optical frame of input
+    /// `input`. Allocation-free.
+    pub fn ingest_optical(&mut self, input: usize, frame: &OpticalFrame) {
+        let (tracks, queue, events) = (&self.tracks, &mut self.queue, &self.events);
+        let found = frame
+            .tools()
+            .iter()
+            .filter_map(|tool| optical_measurement(tracks, input, frame, tool));
+        enqueue(queue, events, input, found);
+        self.note_frame(input, frame.stamp.t_meas_ns);
     }
 
-    /// Samples handed to shared memory so far (poses and statistics), counting failed sends.
-    pub fn samples_published(&self) -> u64 {
-        self.samples_published
+    /// Queues the measurements of the deployment's coils in an EM frame of input `input`.
+    /// Allocation-free.
+    pub fn ingest_em(&mut self, input: usize, frame: &EmFrame) {
+        let (tracks, queue, events) = (&self.tracks, &mut self.queue, &self.events);
+        let found = frame
+            .sensors()
+            .iter()
+            .filter_map(|sensor| em_measurement(tracks, input, frame, sensor));
+        enqueue(queue, events, input, found);
+        self.note_frame(input, frame.stamp.t_meas_ns);
     }
 
-    /// The statistics so far.
-    pub fn stats(&self) -> &EngineStats {
-        &self.stats
+    fn note_frame(&mut self, input: usize, t_meas_ns: u64) {
+        let book = &mut self.inputs[input];
+        book.last_t_meas_ns = book.last_t_meas_ns.max(t_meas_ns);
     }
 
-    /// One real-time step for `tick` (see the crate documentation). Allocation-free.
-    pub fn tick(&mut self, tick: &Tick) {
-        let t = tick.deadline_ns;
-        self.drain_inputs();
-        while let Some(m) = self.queue.pop_until(t) {
+    /// Counts a frame of `input` that was dropped for being out of order.
+    pub fn count_out_of_order(&mut self, input: usize) {
+        self.inputs[input].out_of_order += 1;
+    }
+
+    /// The tick at time `t_ns`: feeds every queued measurement taken up to `t_ns`, in
+    /// measurement-time order, then hands one pose per tool to `sink`. Allocation-free.
+    pub fn step(&mut self, t_ns: u64, sink: &mut impl PoseSink) {
+        while let Some(m) = self.queue.pop_until(t_ns) {
             self.feed(&m);
         }
         for index in 0..self.tracks.len() {
-            self.publish_pose(index, t);
-        }
-        self.account(tick);
-    }
-
-    fn drain_inputs(&mut self) {
-        for input_index in 0..self.inputs.len() {
-            let connected = self.inputs[input_index].publishers() > 0;
-            if Some(connected) != self.inputs[input_index].connected {
-                self.inputs[input_index].connected = Some(connected);
-                self.events.emit(if connected {
-                    Event::InputConnected { input: input_index }
-                } else {
-                    Event::InputLost { input: input_index }
-                });
-            }
-            loop {
-                let input = &mut self.inputs[input_index];
-                // A receive error (a broken connection) is retried on the next tick.
-                let (tracks, queue, events) = (&self.tracks, &mut self.queue, &self.events);
-                let received = match &mut input.port {
-                    Port::Optical(s) => s.receive().ok().flatten().map(|frame| {
-                        let found = frame.tools().iter().filter_map(|tool| {
-                            optical_measurement(tracks, input_index, &frame, tool)
-                        });
-                        enqueue(queue, events, input_index, found);
-                        frame.stamp.t_meas_ns
-                    }),
-                    Port::Em(s) => s.receive().ok().flatten().map(|frame| {
-                        let found = frame.sensors().iter().filter_map(|sensor| {
-                            em_measurement(tracks, input_index, &frame, sensor)
-                        });
-                        enqueue(queue, events, input_index, found);
-                        frame.stamp.t_meas_ns
-                    }),
-                };
-                let Some(t_meas) = received else {
-                    break;
-                };
-                input.last_t_meas_ns = input.last_t_meas_ns.max(t_meas);
-            }
+            self.fill_pose(index, t_ns);
+            sink.pose(index, &mut self.tracks[index].out);
         }
     }
 
@@ -336,7 +310,7 @@ impl Fusion {
         }
     }
 
-    fn publish_pose(&mut self, index: usize, t: u64) {
+    fn fill_pose(&mut self, index: usize, t: u64) {
         let valid_for = self.valid_for_ns;
         let track = &mut self.tracks[index];
         let estimate = track.estimator.estimate(t);
@@ -374,10 +348,280 @@ impl Fusion {
                 Event::ToolInvalid { tool: index }
             });
         }
-        self.samples_published += 1;
-        if track.publisher.publish(out).is_ok() {
-            self.stats.poses_published += 1;
+    }
+
+    fn tool_stats(&self, slots: &mut [ToolStats]) {
+        for (slot, track) in slots.iter_mut().zip(&self.tracks) {
+            let c = track.estimator.counters();
+            *slot = ToolStats {
+                fused: c.fused,
+                markers_rejected: c.markers_rejected,
+                em_rejected: c.em_rejected,
+                too_old: c.too_old,
+                replays: c.replays,
+                resets: c.resets,
+                tool: track.name,
+            };
         }
+    }
+}
+
+/// The live sink: publishes each pose on its tool's channel.
+struct Publish<'a> {
+    publishers: &'a mut [Publisher<FusedPose>],
+    poses_published: &'a mut u64,
+    samples_published: &'a mut u64,
+}
+
+impl PoseSink for Publish<'_> {
+    fn pose(&mut self, tool: usize, pose: &mut FusedPose) {
+        *self.samples_published += 1;
+        if self.publishers[tool].publish(pose).is_ok() {
+            *self.poses_published += 1;
+        }
+    }
+}
+
+/// What [`Fusion::poll_input_driven`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InputDrivenPoll {
+    /// Frames were received or ticks ran.
+    Progressed,
+    /// Nothing to do: wait a little and poll again.
+    Idle,
+    /// Every input that took part has finished and every tick has run.
+    Done,
+}
+
+/// The fusion engine of one deployment (see the crate documentation).
+pub struct Fusion {
+    core: FusionCore,
+    inputs: Vec<LiveInput>,
+    publishers: Vec<Publisher<FusedPose>>,
+    stats_publisher: Publisher<EngineStats>,
+    stats: EngineStats,
+    stats_period_ns: u64,
+    next_stats_ns: u64,
+    samples_published: u64,
+    input_clock: Option<InputClock>,
+}
+
+impl Fusion {
+    /// Opens every channel and preallocates every buffer of the loop.
+    ///
+    /// # Errors
+    /// If a channel cannot be opened (another fusion process runs, or a process uses another
+    /// schema version), or the deployment needs more inputs than the statistics can hold.
+    pub fn build(node: &Node, deployment: &Deployment, events: EventSink) -> anyhow::Result<Self> {
+        let core = FusionCore::new(deployment, events)?;
+        let mut inputs = Vec::new();
+        for input in &core.inputs {
+            let service = &input.service_full;
+            let port = match input.kind {
+                DeviceKind::Optical => {
+                    Port::Optical(Subscriber::open(node, service, INPUT_BUFFER)?)
+                }
+                DeviceKind::Em => Port::Em(Subscriber::open(node, service, INPUT_BUFFER)?),
+                // FusionCore::new accepts optical and EM devices only.
+                DeviceKind::Ultrasound => anyhow::bail!("{service}: a video input cannot be fused"),
+            };
+            inputs.push(LiveInput {
+                port,
+                connected: None,
+            });
+        }
+        let mut publishers = Vec::new();
+        for tool in &deployment.tools {
+            publishers.push(Publisher::open(node, &tool.service())?);
+        }
+        let mut stats = EngineStats::EMPTY;
+        stats.period_ns = deployment.engine.period_ns;
+        stats.tool_count = core.tracks.len() as u32;
+        stats.input_count = core.inputs.len() as u32;
+        for (slot, input) in stats.inputs.iter_mut().zip(&core.inputs) {
+            slot.service = input.service;
+        }
+        Ok(Self {
+            core,
+            inputs,
+            publishers,
+            stats_publisher: Publisher::open(node, services::ENGINE_STATS)?,
+            stats,
+            stats_period_ns: deployment.engine.stats_period_ns,
+            next_stats_ns: 0,
+            samples_published: 0,
+            input_clock: None,
+        })
+    }
+
+    /// Switches to the input-driven mode: ticks follow the measurement stamps
+    /// ([`input_driven`]); drive the loop with [`poll_input_driven`](Self::poll_input_driven)
+    /// instead of [`tick`](Self::tick).
+    pub fn set_input_driven(&mut self) {
+        self.input_clock = Some(InputClock::new(self.core.period_ns, self.inputs.len()));
+        self.stats.rt_flags |= rt_flags::INPUT_DRIVEN;
+    }
+
+    /// The service names of the inputs, in index order (for logs).
+    pub fn input_names(&self) -> Vec<String> {
+        self.core
+            .inputs
+            .iter()
+            .map(|i| i.service.as_str().unwrap_or("?").to_string())
+            .collect()
+    }
+
+    /// The tool names, in index order (for logs).
+    pub fn tool_names(&self) -> Vec<String> {
+        self.core.tool_names()
+    }
+
+    /// Records the real-time setup the loop obtained, for the statistics channel.
+    pub fn set_realtime(&mut self, rt: &RealtimeStatus, first_deadline_ns: u64) {
+        let s = &mut self.stats;
+        s.t_start_ns = first_deadline_ns;
+        s.rt_flags &= rt_flags::INPUT_DRIVEN;
+        if let Some(cpu) = rt.pinned_cpu {
+            s.rt_flags |= rt_flags::PINNED;
+            s.cpu = cpu as i32;
+        }
+        if let Some(priority) = rt.fifo_priority {
+            s.rt_flags |= rt_flags::FIFO;
+            s.priority = priority;
+        }
+        if rt.memory_locked {
+            s.rt_flags |= rt_flags::MEMORY_LOCKED;
+        }
+    }
+
+    /// Samples handed to shared memory so far (poses and statistics), counting failed sends.
+    pub fn samples_published(&self) -> u64 {
+        self.samples_published
+    }
+
+    /// The statistics so far.
+    pub fn stats(&self) -> &EngineStats {
+        &self.stats
+    }
+
+    /// One real-time step for `tick` (see the crate documentation). Allocation-free.
+    pub fn tick(&mut self, tick: &Tick) {
+        let t = tick.deadline_ns;
+        for input in 0..self.inputs.len() {
+            self.check_connection(input);
+            self.drain(input, false);
+        }
+        self.step(t);
+        self.account(tick);
+    }
+
+    /// One round of the input-driven mode: drains every input, runs every tick the stamps
+    /// allow, and publishes the statistics (with the input counters a replay paces itself
+    /// by) when anything happened. Allocation-free like [`tick`](Self::tick).
+    ///
+    /// # Panics
+    /// If [`set_input_driven`](Self::set_input_driven) was not called.
+    pub fn poll_input_driven(&mut self) -> InputDrivenPoll {
+        let mut received = 0;
+        for input in 0..self.inputs.len() {
+            // Publisher presence first, then the drain: a publisher gone before a drain
+            // that finds nothing has delivered everything.
+            let present = self.check_connection(input);
+            let clock = self.input_clock.as_mut().expect("input-driven mode");
+            clock.set_active(input, present);
+            let n = self.drain(input, true);
+            received += n;
+            let clock = self.input_clock.as_mut().expect("input-driven mode");
+            if !present && n == 0 && clock.seen(input) {
+                clock.finish(input);
+            }
+        }
+        let mut ticks = 0;
+        while let Some(t) = self.input_clock.as_mut().and_then(InputClock::next_tick) {
+            self.step(t);
+            self.stats.ticks += 1;
+            ticks += 1;
+        }
+        let done = self.input_clock.as_ref().is_some_and(InputClock::done);
+        // Idle, the statistics still go out every 100 ms: a replay waiting for this mode
+        // (its INPUT_DRIVEN flag) must get to see them.
+        let now = clock::now_ns();
+        if received > 0 || ticks > 0 || done || now >= self.next_stats_ns {
+            self.next_stats_ns = now + self.stats_period_ns.min(100_000_000);
+            self.publish_stats();
+        }
+        if done {
+            InputDrivenPoll::Done
+        } else if received > 0 || ticks > 0 {
+            InputDrivenPoll::Progressed
+        } else {
+            InputDrivenPoll::Idle
+        }
+    }
+
+    /// Emits an event when the input's publisher appears or goes; returns whether one is
+    /// connected.
+    fn check_connection(&mut self, input: usize) -> bool {
+        let connected = self.inputs[input].publishers() > 0;
+        if Some(connected) != self.inputs[input].connected {
+            self.inputs[input].connected = Some(connected);
+            self.core.events.emit(if connected {
+                Event::InputConnected { input }
+            } else {
+                Event::InputLost { input }
+            });
+        }
+        connected
+    }
+
+    /// Receives every queued frame of `input` into the core; returns how many. In the
+    /// input-driven mode, frames older than their predecessor are dropped.
+    fn drain(&mut self, input: usize, input_driven: bool) -> u64 {
+        let mut count = 0;
+        loop {
+            let live = &mut self.inputs[input];
+            // A receive error (a broken connection) is retried on the next tick.
+            let received = match &mut live.port {
+                Port::Optical(s) => s.receive().ok().flatten().map(|frame| {
+                    let t = frame.stamp.t_meas_ns;
+                    if self.in_order(input, t, input_driven) {
+                        self.core.ingest_optical(input, &frame);
+                    }
+                }),
+                Port::Em(s) => s.receive().ok().flatten().map(|frame| {
+                    let t = frame.stamp.t_meas_ns;
+                    if self.in_order(input, t, input_driven) {
+                        self.core.ingest_em(input, &frame);
+                    }
+                }),
+            };
+            if received.is_none() {
+                return count;
+            }
+            count += 1;
+        }
+    }
+
+    fn in_order(&mut self, input: usize, t_meas_ns: u64, input_driven: bool) -> bool {
+        if !input_driven {
+            return true;
+        }
+        let clock = self.input_clock.as_mut().expect("input-driven mode");
+        if clock.observe(input, t_meas_ns) {
+            true
+        } else {
+            self.core.count_out_of_order(input);
+            false
+        }
+    }
+
+    fn step(&mut self, t: u64) {
+        let mut sink = Publish {
+            publishers: &mut self.publishers,
+            poses_published: &mut self.stats.poses_published,
+            samples_published: &mut self.samples_published,
+        };
+        self.core.step(t, &mut sink);
     }
 
     fn account(&mut self, tick: &Tick) {
@@ -398,36 +642,30 @@ impl Fusion {
         s.compute.record(compute);
         if end >= self.next_stats_ns {
             self.next_stats_ns = end + self.stats_period_ns;
-            for (slot, input) in s.inputs.iter_mut().zip(&self.inputs) {
-                let c = input.counters();
-                *slot = InputStats {
-                    received: c.received,
-                    rejected: c.rejected,
-                    lost: c.lost,
-                    restarts: c.restarts,
-                    out_of_order: input.out_of_order,
-                    last_t_meas_ns: input.last_t_meas_ns,
-                    publishers: input.publishers() as u32,
-                    reserved: 0,
-                    service: input.service,
-                };
-            }
-            for (slot, track) in s.tools.iter_mut().zip(&self.tracks) {
-                let c = track.estimator.counters();
-                *slot = ToolStats {
-                    fused: c.fused,
-                    markers_rejected: c.markers_rejected,
-                    em_rejected: c.em_rejected,
-                    too_old: c.too_old,
-                    replays: c.replays,
-                    resets: c.resets,
-                    tool: track.name,
-                };
-            }
-            // A lost statistics sample is superseded by the next one.
-            self.samples_published += 1;
-            let _ = self.stats_publisher.publish(s);
+            self.publish_stats();
         }
+    }
+
+    fn publish_stats(&mut self) {
+        let s = &mut self.stats;
+        for ((slot, live), book) in s.inputs.iter_mut().zip(&self.inputs).zip(&self.core.inputs) {
+            let c = live.counters();
+            *slot = InputStats {
+                received: c.received,
+                rejected: c.rejected,
+                lost: c.lost,
+                restarts: c.restarts,
+                out_of_order: book.out_of_order,
+                last_t_meas_ns: book.last_t_meas_ns,
+                publishers: live.publishers() as u32,
+                reserved: 0,
+                service: book.service,
+            };
+        }
+        self.core.tool_stats(&mut s.tools);
+        // A lost statistics sample is superseded by the next one.
+        self.samples_published += 1;
+        let _ = self.stats_publisher.publish(s);
     }
 
     /// A one-line JSON summary of the run so far (for the process's exit).
@@ -436,6 +674,7 @@ impl Fusion {
         let q = |h: &posebus_shm_schema::LatencyHistogram, p: f64| h.quantile(p).unwrap_or(0);
         serde_json::json!({
             "process": "fusion",
+            "input_driven": s.rt_flags & rt_flags::INPUT_DRIVEN != 0,
             "period_ns": s.period_ns,
             "ticks": s.ticks,
             "skipped_periods": s.skipped_periods,
@@ -443,16 +682,131 @@ impl Fusion {
             "poses_published": s.poses_published,
             "lateness_ns": {"p50": q(&s.lateness, 0.5), "p90": q(&s.lateness, 0.9), "p99": q(&s.lateness, 0.99), "max": s.lateness_max_ns},
             "compute_ns": {"p50": q(&s.compute, 0.5), "p99": q(&s.compute, 0.99), "max": s.compute_max_ns},
-            "inputs": self.inputs.iter().map(|i| {
-                let c = i.counters();
-                serde_json::json!({"service": i.service.as_str(), "received": c.received, "rejected": c.rejected, "lost": c.lost, "restarts": c.restarts, "out_of_order": i.out_of_order})
+            "inputs": self.inputs.iter().zip(&self.core.inputs).map(|(live, book)| {
+                let c = live.counters();
+                serde_json::json!({"service": book.service.as_str(), "received": c.received, "rejected": c.rejected, "lost": c.lost, "restarts": c.restarts, "out_of_order": book.out_of_order})
             }).collect::<Vec<_>>(),
-            "tools": self.tracks.iter().map(|t| {
+            "tools": self.core.tracks.iter().map(|t| {
                 let c = t.estimator.counters();
                 serde_json::json!({"tool": t.name.as_str(), "fused": c.fused, "markers_rejected": c.markers_rejected, "em_rejected": c.em_rejected, "too_old": c.too_old, "replays": c.replays, "resets": c.resets})
             }).collect::<Vec<_>>(),
         })
         .to_string()
+    }
+}
+
+/// The fusion of recorded frames, without shared memory: the live process's per-tick code
+/// ([`FusionCore`]) on the input-driven schedule ([`input_driven`]). Fed the frames of a
+/// recording in their recorded order (per input), it produces exactly the poses the live
+/// process produces in its input-driven mode when a replay feeds it the same frames.
+///
+/// The poses it hands out carry `seq` numbered from 0 per tool (as a fresh publisher
+/// numbers them) and `t_publish_ns = t_tick_ns`, the one field that is wall-clock by
+/// nature in the live process.
+pub struct OfflineFusion {
+    core: FusionCore,
+    clock: InputClock,
+    seq: Vec<u64>,
+    frames_dropped: u64,
+}
+
+struct Collect<'a, F: FnMut(usize, &FusedPose)> {
+    seq: &'a mut [u64],
+    out: &'a mut F,
+}
+
+impl<F: FnMut(usize, &FusedPose)> PoseSink for Collect<'_, F> {
+    fn pose(&mut self, tool: usize, pose: &mut FusedPose) {
+        pose.seq = self.seq[tool];
+        self.seq[tool] += 1;
+        pose.t_publish_ns = pose.t_tick_ns;
+        (self.out)(tool, pose);
+    }
+}
+
+impl OfflineFusion {
+    /// The fusion of `deployment`'s tools.
+    ///
+    /// # Errors
+    /// As [`FusionCore::new`].
+    pub fn new(deployment: &Deployment) -> anyhow::Result<Self> {
+        let core = FusionCore::new(deployment, EventSink::discarding())?;
+        let clock = InputClock::new(core.period_ns, core.inputs.len());
+        let seq = vec![0; core.tracks.len()];
+        Ok(Self {
+            core,
+            clock,
+            seq,
+            frames_dropped: 0,
+        })
+    }
+
+    /// The core (inputs, tools).
+    pub fn core(&self) -> &FusionCore {
+        &self.core
+    }
+
+    /// Declares the inputs that have frames (the others are ignored, as the live process
+    /// ignores channels without a publisher). Call before the first frame.
+    pub fn set_active(&mut self, input: usize) {
+        self.clock.set_active(input, true);
+    }
+
+    /// Frames dropped because they were older than their predecessor on the same input.
+    pub fn frames_dropped(&self) -> u64 {
+        self.frames_dropped
+    }
+
+    /// Feeds an optical frame of `input`; `out` receives every pose of the ticks it allows,
+    /// with the index of its tool in the deployment.
+    pub fn push_optical(
+        &mut self,
+        input: usize,
+        frame: &OpticalFrame,
+        mut out: impl FnMut(usize, &FusedPose),
+    ) {
+        if self.clock.observe(input, frame.stamp.t_meas_ns) {
+            self.core.ingest_optical(input, frame);
+        } else {
+            self.core.count_out_of_order(input);
+            self.frames_dropped += 1;
+        }
+        self.run(&mut out);
+    }
+
+    /// Feeds an EM frame of `input`; `out` receives every pose of the ticks it allows, with
+    /// the index of its tool.
+    pub fn push_em(
+        &mut self,
+        input: usize,
+        frame: &EmFrame,
+        mut out: impl FnMut(usize, &FusedPose),
+    ) {
+        if self.clock.observe(input, frame.stamp.t_meas_ns) {
+            self.core.ingest_em(input, frame);
+        } else {
+            self.core.count_out_of_order(input);
+            self.frames_dropped += 1;
+        }
+        self.run(&mut out);
+    }
+
+    /// Ends every input and runs the remaining ticks.
+    pub fn finish(&mut self, mut out: impl FnMut(usize, &FusedPose)) {
+        for input in 0..self.core.inputs.len() {
+            self.clock.finish(input);
+        }
+        self.run(&mut out);
+    }
+
+    fn run<F: FnMut(usize, &FusedPose)>(&mut self, out: &mut F) {
+        while let Some(t) = self.clock.next_tick() {
+            let mut sink = Collect {
+                seq: &mut self.seq,
+                out,
+            };
+            self.core.step(t, &mut sink);
+        }
     }
 }
 
@@ -516,8 +870,10 @@ fn enqueue(
     }
 }
 
-/// The service name in a [`Name`], cut to its last 32 bytes if longer (statistics only).
-fn truncated_name(service: &str) -> Name {
+/// The service name in a [`Name`], cut to its last 32 bytes if longer: how the engine's
+/// statistics name an input (a replay in lockstep maps its channels to the statistics'
+/// inputs with this very function).
+pub fn truncated_name(service: &str) -> Name {
     let start = service.len().saturating_sub(posebus_shm_schema::NAME_LEN);
     let start = (start..service.len())
         .find(|&i| service.is_char_boundary(i))

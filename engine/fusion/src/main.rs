@@ -1,13 +1,14 @@
 //! `posebus-fusion`: the fusion process. Reads as its data path: configuration, channels,
-//! real-time setup, then the fixed-rate loop until SIGINT/SIGTERM.
+//! real-time setup, then the fixed-rate loop until SIGINT/SIGTERM (or, with
+//! `--deterministic`, the input-driven loop until its inputs end).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
 use posebus_config::Deployment;
-use posebus_fusion::Fusion;
 use posebus_fusion::events::{self, EventLogger};
+use posebus_fusion::{Fusion, InputDrivenPoll};
 use posebus_rt::{DeadlineLoop, Shutdown, clock, realtime};
 use posebus_shm_schema::HealthState;
 use posebus_transport::{HealthReporter, TransportError};
@@ -25,6 +26,12 @@ struct Args {
     /// Stop after this many seconds.
     #[arg(long)]
     duration: Option<f64>,
+    /// Input-driven mode for replays: ticks follow the measurement stamps instead of the
+    /// clock, and the process ends once every input that delivered frames has gone. Fed by
+    /// `posebus replay --speed max --lockstep`, it publishes the poses `posebus
+    /// fuse-offline` computes from the same recording, bit for bit (except `t_publish_ns`).
+    #[arg(long)]
+    deterministic: bool,
 }
 
 fn main() -> ExitCode {
@@ -34,10 +41,11 @@ fn main() -> ExitCode {
         Ok(deployment) => deployment,
         Err(code) => return code,
     };
-    posebus_rt::exit::from_run(run(&deployment, args.duration))
+    posebus_rt::exit::from_run(run(&deployment, &args))
 }
 
-fn run(deployment: &Deployment, duration_s: Option<f64>) -> anyhow::Result<()> {
+fn run(deployment: &Deployment, args: &Args) -> anyhow::Result<()> {
+    let duration_s = args.duration;
     let shutdown = Shutdown::install()?;
     let node = posebus_transport::create_node("posebus-fusion")?;
     let mut health = HealthReporter::open(&node, "fusion")?;
@@ -53,9 +61,15 @@ fn run(deployment: &Deployment, duration_s: Option<f64>) -> anyhow::Result<()> {
     let logger = EventLogger::spawn(source, fusion.input_names(), fusion.tool_names())?;
     drop(sink);
 
-    let rt = realtime::apply(&deployment.engine.realtime);
+    if args.deterministic {
+        fusion.set_input_driven();
+    }
+    // The input-driven mode runs as fast as its inputs come (a replay at full speed): no
+    // SCHED_FIFO for a loop that may compute for long stretches, no pinning.
+    let rt = (!args.deterministic).then(|| realtime::apply(&deployment.engine.realtime));
     let mut ticks = DeadlineLoop::starting_now(deployment.engine.period_ns);
-    fusion.set_realtime(&rt.status, ticks.next_deadline_ns());
+    let rt_status = rt.as_ref().map(|rt| rt.status).unwrap_or_default();
+    fusion.set_realtime(&rt_status, ticks.next_deadline_ns());
     let until = duration_s.map(|s| clock::now_ns() + (s * 1e9) as u64);
     info!(
         period_ns = deployment.engine.period_ns,
@@ -64,7 +78,23 @@ fn run(deployment: &Deployment, duration_s: Option<f64>) -> anyhow::Result<()> {
     );
     health.set_state(HealthState::Streaming, "fusing");
 
-    while let Some(tick) = ticks.wait(shutdown.flag()) {
+    if args.deterministic {
+        info!("input-driven: ticks follow the measurement stamps until the inputs end");
+        while !shutdown.requested() && until.is_none_or(|end| clock::now_ns() < end) {
+            match fusion.poll_input_driven() {
+                InputDrivenPoll::Done => break,
+                InputDrivenPoll::Progressed => {}
+                InputDrivenPoll::Idle => {
+                    let _ = clock::sleep_ns(200_000, || shutdown.requested());
+                }
+            }
+            health.counters().published = fusion.stats().poses_published;
+            health.tick(clock::now_ns());
+        }
+    }
+    while !args.deterministic
+        && let Some(tick) = ticks.wait(shutdown.flag())
+    {
         fusion.tick(&tick);
         health.counters().published = fusion.stats().poses_published;
         health.tick(tick.woke_ns);

@@ -80,7 +80,10 @@ impl<const N: usize> MeasurementQueue<N> {
         self.len == 0
     }
 
-    /// Inserts in time order (after equal times, so arrival order breaks ties).
+    /// Inserts in order of measurement time, then input index; measurements of one input
+    /// with equal times keep their arrival order. Ties between inputs are broken by the
+    /// input index rather than by arrival, so the order never depends on which channel
+    /// happened to be drained first (the input-driven mode relies on that).
     ///
     /// # Errors
     /// [`QueueFull`] if the queue holds `N` measurements; the measurement is dropped.
@@ -88,8 +91,9 @@ impl<const N: usize> MeasurementQueue<N> {
         if self.len == N {
             return Err(QueueFull);
         }
+        let key = (m.t_meas_ns, m.input);
         let mut at = self.len;
-        while at > 0 && self.items[at - 1].is_some_and(|prev| prev.t_meas_ns > m.t_meas_ns) {
+        while at > 0 && self.items[at - 1].is_some_and(|prev| (prev.t_meas_ns, prev.input) > key) {
             self.items[at] = self.items[at - 1];
             at -= 1;
         }
@@ -149,6 +153,16 @@ mod tests {
         assert_eq!(q.pop_until(49), None);
         assert_eq!(q.pop_until(50).unwrap().t_meas_ns, 50);
         let _ = Vector3::<f64>::zeros();
+    }
+
+    #[test]
+    fn equal_times_of_different_inputs_come_out_by_input_index() {
+        let mut q = MeasurementQueue::<8>::new();
+        for (t, input) in [(10, 2), (10, 0), (10, 1)] {
+            q.insert(em(t, input)).unwrap();
+        }
+        let inputs: Vec<_> = std::iter::from_fn(|| q.pop_until(10).map(|m| m.input)).collect();
+        assert_eq!(inputs, [0, 1, 2]);
     }
 
     #[test]

@@ -10,4 +10,5 @@ mod igtl;
 mod monitor;
 mod ndi;
 mod pipeline;
+mod record;
 mod us;

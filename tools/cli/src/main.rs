@@ -9,14 +9,19 @@
 //!   the thesis' evaluation.
 //! - `posebus igtl` serves the fused poses and ultrasound frames over OpenIGTLink.
 //! - `posebus monitor` shows every channel's timing live, or writes a report.
+//! - `posebus record`, `replay`, `fuse-offline` and `inspect` work with MCAP recordings.
 
 mod calibrate;
 mod echo;
 mod evaluate;
+mod fuse_offline;
 mod igtl;
+mod inspect;
 mod json;
 mod list;
 mod monitor;
+mod record;
+mod replay;
 mod status;
 mod temporal;
 mod up;
@@ -52,6 +57,14 @@ enum Command {
     Igtl(igtl::Args),
     /// Live latency view of every channel, or a headless report (`--report DIR`).
     Monitor(monitor::Args),
+    /// Record channels to an MCAP file.
+    Record(record::Args),
+    /// Publish a recording (MCAP or PLUS sequence file) back into shared memory.
+    Replay(replay::Args),
+    /// Run the fusion over a recording without shared memory and write the fused poses.
+    FuseOffline(fuse_offline::Args),
+    /// Channels, message counts, time range, rates and gaps of a recording.
+    Inspect(inspect::Args),
     /// Check a deployment file without starting anything.
     Check {
         /// Deployment file (default: the embedded default deployment).
@@ -70,6 +83,10 @@ fn main() -> ExitCode {
         Command::Calibrate(calibration) => calibrate::run(&calibration),
         Command::Igtl(args) => igtl::run(&args),
         Command::Monitor(args) => monitor::run(&args),
+        Command::Record(args) => record::run(&args),
+        Command::Replay(args) => replay::run(&args),
+        Command::FuseOffline(args) => fuse_offline::run(&args),
+        Command::Inspect(args) => inspect::run(&args),
         Command::Check { config } => check(config),
     }
 }

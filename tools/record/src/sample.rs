@@ -1,0 +1,331 @@
+//! The sample kinds a recording holds, owned samples, and their two encodings (raw bytes and
+//! Foxglove views).
+
+use posebus_shm_schema::services::Topic;
+use posebus_shm_schema::{
+    EmFrame, EngineStats, FusedPose, Health, OpticalFrame, TruthFrame, UsFrameHeader, em_flags,
+    pixel_format, status, tool_flags,
+};
+
+use crate::foxglove::{self, View};
+use crate::layout::{self, DecodeError, RawSample, TypeLayout};
+
+/// The kind of a posebus channel, known by its payload's type name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Kind {
+    /// `posebus/<device>/frames` of an optical tracker.
+    Optical,
+    /// `posebus/<device>/frames` of an EM tracker.
+    Em,
+    /// `posebus/sim/truth`.
+    Truth,
+    /// `posebus/fused/<tool>`.
+    Fused,
+    /// `posebus/engine/stats`.
+    Stats,
+    /// `posebus/health/<process>`.
+    Health,
+    /// `posebus/<device>/frames` of an ultrasound device (header + pixels).
+    Us,
+}
+
+impl Kind {
+    /// Every kind.
+    pub const ALL: [Kind; 7] = [
+        Kind::Optical,
+        Kind::Em,
+        Kind::Truth,
+        Kind::Fused,
+        Kind::Stats,
+        Kind::Health,
+        Kind::Us,
+    ];
+
+    /// The layout of the recorded sample (of the header, for ultrasound).
+    pub fn layout(self) -> &'static TypeLayout {
+        match self {
+            Kind::Optical => &layout::OPTICAL_FRAME,
+            Kind::Em => &layout::EM_FRAME,
+            Kind::Truth => &layout::TRUTH_FRAME,
+            Kind::Fused => &layout::FUSED_POSE,
+            Kind::Stats => &layout::ENGINE_STATS,
+            Kind::Health => &layout::HEALTH,
+            Kind::Us => &layout::US_FRAME_HEADER,
+        }
+    }
+
+    /// The type name (the raw schema's name).
+    pub fn type_name(self) -> &'static str {
+        self.layout().type_name
+    }
+
+    /// The kind whose type name is `type_name`.
+    pub fn from_type_name(type_name: &str) -> Option<Kind> {
+        Kind::ALL.into_iter().find(|k| k.type_name() == type_name)
+    }
+
+    /// Whether a driver (or the simulator) publishes this kind: what a replay plays back.
+    pub fn is_driver_output(self) -> bool {
+        matches!(self, Kind::Optical | Kind::Em | Kind::Truth | Kind::Us)
+    }
+
+    /// The Foxglove views written for this kind.
+    pub fn views(self) -> &'static [View] {
+        match self {
+            Kind::Fused => &[View::PoseInFrame, View::FrameTransform],
+            Kind::Optical | Kind::Em | Kind::Truth => &[View::FrameTransform],
+            Kind::Us => &[View::RawImage],
+            Kind::Stats | Kind::Health => &[View::Log],
+        }
+    }
+
+    /// The raw schema data: the layout description (with the pixel payload for ultrasound).
+    pub fn schema_data(self) -> Vec<u8> {
+        let mut value = self.layout().describe();
+        if self == Kind::Us {
+            value["payload"] = serde_json::json!(
+                "after the header: height rows of stride_bytes bytes (format 1 = GRAY8, 2 = BGR8)"
+            );
+        }
+        value.to_string().into_bytes()
+    }
+}
+
+/// An owned sample of any kind.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sample {
+    /// An optical frame.
+    Optical(Box<OpticalFrame>),
+    /// An EM frame.
+    Em(Box<EmFrame>),
+    /// A ground-truth frame.
+    Truth(Box<TruthFrame>),
+    /// A fused pose.
+    Fused(Box<FusedPose>),
+    /// Engine statistics.
+    Stats(Box<EngineStats>),
+    /// A health report.
+    Health(Box<Health>),
+    /// An ultrasound frame: header and pixels.
+    Us(Box<UsFrameHeader>, Vec<u8>),
+}
+
+impl Sample {
+    /// The kind.
+    pub fn kind(&self) -> Kind {
+        match self {
+            Sample::Optical(_) => Kind::Optical,
+            Sample::Em(_) => Kind::Em,
+            Sample::Truth(_) => Kind::Truth,
+            Sample::Fused(_) => Kind::Fused,
+            Sample::Stats(_) => Kind::Stats,
+            Sample::Health(_) => Kind::Health,
+            Sample::Us(..) => Kind::Us,
+        }
+    }
+
+    /// Measurement time, 0 if the sample is not a measurement.
+    pub fn t_meas_ns(&self) -> u64 {
+        match self {
+            Sample::Optical(s) => s.t_meas_ns(),
+            Sample::Em(s) => s.t_meas_ns(),
+            Sample::Truth(s) => s.t_meas_ns(),
+            Sample::Fused(s) => s.t_meas_ns(),
+            Sample::Stats(s) => s.t_meas_ns(),
+            Sample::Health(s) => s.t_meas_ns(),
+            Sample::Us(h, _) => h.t_meas_ns(),
+        }
+    }
+
+    /// When the sample was published.
+    pub fn t_publish_ns(&self) -> u64 {
+        match self {
+            Sample::Optical(s) => s.stamp.t_publish_ns,
+            Sample::Em(s) => s.stamp.t_publish_ns,
+            Sample::Truth(s) => s.stamp.t_publish_ns,
+            Sample::Fused(s) => s.t_publish_ns,
+            Sample::Stats(s) => s.t_publish_ns,
+            Sample::Health(s) => s.t_publish_ns,
+            Sample::Us(h, _) => h.stamp.t_publish_ns,
+        }
+    }
+
+    /// The per-channel sequence number.
+    pub fn seq(&self) -> u64 {
+        match self {
+            Sample::Optical(s) => s.seq(),
+            Sample::Em(s) => s.seq(),
+            Sample::Truth(s) => s.seq(),
+            Sample::Fused(s) => s.seq(),
+            Sample::Stats(s) => s.seq(),
+            Sample::Health(s) => s.seq(),
+            Sample::Us(h, _) => h.seq(),
+        }
+    }
+
+    /// The MCAP publish time: the measurement time, or the publish time of samples that
+    /// are no measurement.
+    pub fn mcap_publish_time(&self) -> u64 {
+        match self.t_meas_ns() {
+            0 => self.t_publish_ns(),
+            t => t,
+        }
+    }
+
+    /// Appends the raw bytes (the `repr(C)` sample; header then pixels for ultrasound).
+    pub fn write_raw(&self, out: &mut Vec<u8>) {
+        match self {
+            Sample::Optical(s) => out.extend_from_slice(s.as_bytes()),
+            Sample::Em(s) => out.extend_from_slice(s.as_bytes()),
+            Sample::Truth(s) => out.extend_from_slice(s.as_bytes()),
+            Sample::Fused(s) => out.extend_from_slice(s.as_bytes()),
+            Sample::Stats(s) => out.extend_from_slice(s.as_bytes()),
+            Sample::Health(s) => out.extend_from_slice(s.as_bytes()),
+            Sample::Us(h, pixels) => {
+                out.extend_from_slice(h.as_bytes());
+                out.extend_from_slice(pixels);
+            }
+        }
+    }
+
+    /// A sample of kind `kind` from its raw bytes: length-checked copy, then validated.
+    ///
+    /// # Errors
+    /// [`DecodeError`].
+    pub fn from_raw(kind: Kind, bytes: &[u8]) -> Result<Sample, DecodeError> {
+        Ok(match kind {
+            Kind::Optical => Sample::Optical(Box::new(OpticalFrame::from_bytes(bytes)?)),
+            Kind::Em => Sample::Em(Box::new(EmFrame::from_bytes(bytes)?)),
+            Kind::Truth => Sample::Truth(Box::new(TruthFrame::from_bytes(bytes)?)),
+            Kind::Fused => Sample::Fused(Box::new(FusedPose::from_bytes(bytes)?)),
+            Kind::Stats => Sample::Stats(Box::new(EngineStats::from_bytes(bytes)?)),
+            Kind::Health => Sample::Health(Box::new(Health::from_bytes(bytes)?)),
+            Kind::Us => {
+                let size = layout::US_FRAME_HEADER.size;
+                if bytes.len() < size {
+                    return Err(DecodeError::Length {
+                        type_name: layout::US_FRAME_HEADER.type_name,
+                        len: bytes.len(),
+                        expected: size,
+                    });
+                }
+                let header = UsFrameHeader::from_bytes_unvalidated(&bytes[..size])?;
+                let pixels = &bytes[size..];
+                header
+                    .validate_frame(pixels)
+                    .map_err(|reason| DecodeError::Invalid {
+                        type_name: layout::US_FRAME_HEADER.type_name,
+                        reason,
+                    })?;
+                Sample::Us(Box::new(header), pixels.to_vec())
+            }
+        })
+    }
+
+    /// The Foxglove messages of view `view` of this sample (none, one, or one per tool).
+    pub fn view(&self, view: View, mut emit: impl FnMut(Vec<u8>)) {
+        let t = self.mcap_publish_time();
+        match (self, view) {
+            (Sample::Fused(p), View::PoseInFrame) if p.status & status::NOT_INITIALIZED == 0 => {
+                emit(foxglove::pose_in_frame(t, "tracker", &p.tracker_from_tool));
+            }
+            (Sample::Fused(p), View::FrameTransform) if p.status & status::NOT_INITIALIZED == 0 => {
+                let tool = p.tool.as_str().unwrap_or("tool");
+                emit(foxglove::frame_transform(
+                    t,
+                    "tracker",
+                    tool,
+                    &p.tracker_from_tool,
+                ));
+            }
+            (Sample::Optical(f), View::FrameTransform) => {
+                let device = f.device.as_str().unwrap_or("optical");
+                for tool in f.tools() {
+                    if tool.flags & tool_flags::TRANSFORM_VALID != 0 {
+                        let name = tool.name.as_str().unwrap_or("tool");
+                        emit(foxglove::frame_transform(
+                            t,
+                            device,
+                            name,
+                            &tool.tracker_from_tool,
+                        ));
+                    }
+                }
+            }
+            (Sample::Em(f), View::FrameTransform) => {
+                let device = f.device.as_str().unwrap_or("em");
+                for sensor in f.sensors() {
+                    if sensor.flags & em_flags::POSE_VALID != 0 {
+                        let name = sensor.name.as_str().unwrap_or("sensor");
+                        emit(foxglove::frame_transform(
+                            t,
+                            device,
+                            name,
+                            &sensor.tracker_from_sensor,
+                        ));
+                    }
+                }
+            }
+            (Sample::Truth(f), View::FrameTransform) => {
+                for tool in f.tools() {
+                    let name = format!("truth/{}", tool.name.as_str().unwrap_or("tool"));
+                    emit(foxglove::frame_transform(
+                        t,
+                        "tracker",
+                        &name,
+                        &tool.tracker_from_tool,
+                    ));
+                }
+            }
+            (Sample::Us(h, pixels), View::RawImage) => {
+                let encoding = match h.format {
+                    pixel_format::BGR8 => "bgr8",
+                    _ => "mono8",
+                };
+                emit(foxglove::raw_image(
+                    t,
+                    h.device.as_str().unwrap_or("us"),
+                    (h.width, h.height, h.stride_bytes),
+                    encoding,
+                    pixels,
+                ));
+            }
+            (Sample::Health(h), View::Log) => {
+                let state = h.state();
+                let message = format!(
+                    "{}: {} (published {}, rejected {}, errors {}, reconnects {})",
+                    state.map(|s| s.as_str()).unwrap_or("unknown state"),
+                    h.detail(),
+                    h.published,
+                    h.rejected,
+                    h.errors,
+                    h.reconnects
+                );
+                emit(foxglove::log(
+                    t,
+                    foxglove::level_of(state),
+                    h.process.as_str().unwrap_or("?"),
+                    &message,
+                ));
+            }
+            (Sample::Stats(s), View::Log) => {
+                let level = if s.overruns > 0 {
+                    foxglove::Level::Warning
+                } else {
+                    foxglove::Level::Info
+                };
+                let message = format!(
+                    "ticks {}, skipped {}, overruns {}, poses {}, lateness max {} ns, compute max {} ns",
+                    s.ticks,
+                    s.skipped_periods,
+                    s.overruns,
+                    s.poses_published,
+                    s.lateness_max_ns,
+                    s.compute_max_ns
+                );
+                emit(foxglove::log(t, level, "fusion", &message));
+            }
+            _ => {}
+        }
+    }
+}

@@ -127,6 +127,11 @@ impl StatusBoard {
         })
     }
 
+    /// Stops showing the health of `process` (a viewer that ended while the rest runs).
+    pub fn forget(&mut self, process: &str) {
+        self.health.retain(|h| h.process != process);
+    }
+
     /// Takes every queued sample. Call often (every 50 ms keeps up with 1 kHz poses).
     pub fn poll(&mut self) {
         for d in &mut self.devices {

@@ -264,6 +264,7 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
         match exited {
             Some((i, false, status)) => {
                 let viewer = processes.remove(i);
+                board.forget(&viewer.name);
                 if status.success() {
                     info!("{} ended; the deployment keeps running", viewer.name);
                 } else {

@@ -14,9 +14,6 @@ use crate::monitor::Monitor;
 use crate::report::ReportWriteError;
 use crate::stats::Distribution;
 
-/// Where the label font is read from (Debian's fonts-dejavu-core).
-pub const FONT_PATH: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
-
 /// Bars per histogram.
 const BARS: usize = 60;
 
@@ -28,19 +25,6 @@ const COLOURS: [RGBColor; 6] = [
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
 ];
-
-fn register_font() -> Result<(), String> {
-    static REGISTERED: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
-    REGISTERED
-        .get_or_init(|| {
-            let bytes = std::fs::read(FONT_PATH)
-                .map_err(|e| format!("{FONT_PATH}: {e} (install Debian's fonts-dejavu-core)"))?;
-            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-            plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-                .map_err(|_| format!("{FONT_PATH} is not a usable font"))
-        })
-        .clone()
-}
 
 /// A histogram re-binned into equal bars: `(low ms, high ms, count)`, from the smallest
 /// value to the 99.9th percentile; larger values go into the last bar (counted in
@@ -230,7 +214,8 @@ fn figure(
         path: path.display().to_string(),
         message,
     };
-    register_font().map_err(plot)?;
+    // The label font, registered once per process as for the evaluation's figures.
+    posebus_evaluate::plot::register_font().map_err(|e| plot(e.to_string()))?;
     {
         let root = BitMapBackend::new(&path, size).into_drawing_area();
         root.fill(&WHITE).map_err(|e| plot(err(e)))?;

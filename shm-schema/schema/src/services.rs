@@ -216,3 +216,134 @@ topic!(
     },
     stamped
 );
+
+/// What a posebus channel carries, known from the type names its service declares: how
+/// tools that take any channel (the monitor, the recorder) tell channels apart, including
+/// ones that appear after they started.
+///
+/// ```
+/// use posebus_shm_schema::services::{ChannelKind, Topic};
+/// use posebus_shm_schema::{FusedPose, UsFrameHeader};
+/// assert_eq!(
+///     ChannelKind::from_type_name(FusedPose::iceoryx_type_name()),
+///     Some(ChannelKind::Fused)
+/// );
+/// // A video channel is a slice channel: its user header names it.
+/// assert_eq!(
+///     ChannelKind::from_type_names("[u8]", UsFrameHeader::iceoryx_type_name()),
+///     Some(ChannelKind::Ultrasound)
+/// );
+/// ```
+///
+/// (Rust-only: not part of the C header.)
+///
+/// cbindgen:ignore
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum ChannelKind {
+    /// Optical tracker frames ([`OpticalFrame`]).
+    Optical,
+    /// EM tracker frames ([`EmFrame`]).
+    Em,
+    /// Ultrasound video frames (a slice channel with a [`UsFrameHeader`]).
+    Ultrasound,
+    /// Fused poses of one tool ([`FusedPose`]).
+    Fused,
+    /// The fusion loop's statistics ([`EngineStats`]).
+    EngineStats,
+    /// A process's health reports ([`Health`]).
+    Health,
+    /// The simulator's ground truth ([`TruthFrame`]).
+    Truth,
+}
+
+impl ChannelKind {
+    /// Every kind.
+    pub const ALL: [Self; 7] = [
+        Self::Optical,
+        Self::Em,
+        Self::Ultrasound,
+        Self::Fused,
+        Self::EngineStats,
+        Self::Health,
+        Self::Truth,
+    ];
+
+    /// Lower-case name, as in reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Optical => "optical",
+            Self::Em => "em",
+            Self::Ultrasound => "ultrasound",
+            Self::Fused => "fused",
+            Self::EngineStats => "engine_stats",
+            Self::Health => "health",
+            Self::Truth => "truth",
+        }
+    }
+
+    /// The iceoryx2 type name that identifies the kind: the payload's, or for the video
+    /// slice channel its user header's.
+    pub fn type_name(self) -> &'static str {
+        match self {
+            Self::Optical => OpticalFrame::iceoryx_type_name(),
+            Self::Em => EmFrame::iceoryx_type_name(),
+            Self::Ultrasound => UsFrameHeader::iceoryx_type_name(),
+            Self::Fused => FusedPose::iceoryx_type_name(),
+            Self::EngineStats => EngineStats::iceoryx_type_name(),
+            Self::Health => Health::iceoryx_type_name(),
+            Self::Truth => TruthFrame::iceoryx_type_name(),
+        }
+    }
+
+    /// The kind whose type name is `type_name`.
+    pub fn from_type_name(type_name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.type_name() == type_name)
+    }
+
+    /// The kind of a pub-sub service from its payload and user-header type names.
+    pub fn from_type_names(payload: &str, user_header: &str) -> Option<Self> {
+        Self::from_type_name(payload).or_else(|| Self::from_type_name(user_header))
+    }
+
+    /// The settings its services are opened with.
+    pub fn qos(self) -> PubSubQos {
+        match self {
+            Self::Optical => OpticalFrame::QOS,
+            Self::Em => EmFrame::QOS,
+            Self::Ultrasound => UsFrameHeader::QOS,
+            Self::Fused => FusedPose::QOS,
+            Self::EngineStats => EngineStats::QOS,
+            Self::Health => Health::QOS,
+            Self::Truth => TruthFrame::QOS,
+        }
+    }
+
+    /// Whether its samples are a device's measurements (measurement and arrival times, a
+    /// frame counter): what drivers and the simulator publish.
+    pub fn is_measurement(self) -> bool {
+        matches!(
+            self,
+            Self::Optical | Self::Em | Self::Ultrasound | Self::Truth
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channel_kinds_are_found_by_type_name() {
+        for kind in ChannelKind::ALL {
+            assert_eq!(
+                ChannelKind::from_type_names(kind.type_name(), "()"),
+                Some(kind)
+            );
+        }
+        assert_eq!(
+            ChannelKind::from_type_names("u8", UsFrameHeader::iceoryx_type_name()),
+            Some(ChannelKind::Ultrasound)
+        );
+        assert_eq!(ChannelKind::from_type_names("posebus.Other.v1", "()"), None);
+    }
+}

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use posebus_config::{Deployment, DeviceKind, Driver};
-use posebus_shm_schema::services::{self, Topic};
+use posebus_shm_schema::services;
 use posebus_shm_schema::{
     EmFrame, EngineStats, FusedPose, Health, OpticalFrame, TruthFrame, UsFrameHeader, status,
 };
@@ -15,93 +15,7 @@ use crate::drift::DriftEstimator;
 use crate::liveness::{self, ChannelState, Observed};
 use crate::stats::{Distribution, Intervals, Timeline, frame_gap};
 
-/// What a channel carries.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum ChannelKind {
-    /// Optical tracker frames.
-    Optical,
-    /// EM tracker frames.
-    Em,
-    /// Ultrasound video frames (a slice channel with a [`UsFrameHeader`]).
-    Ultrasound,
-    /// Fused poses of one tool.
-    Fused,
-    /// The fusion loop's statistics.
-    EngineStats,
-    /// A process's health reports.
-    Health,
-    /// The simulator's ground truth.
-    Truth,
-}
-
-impl ChannelKind {
-    /// Every kind.
-    pub const ALL: [Self; 7] = [
-        Self::Optical,
-        Self::Em,
-        Self::Ultrasound,
-        Self::Fused,
-        Self::EngineStats,
-        Self::Health,
-        Self::Truth,
-    ];
-
-    /// Lower-case name, as in the report.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Optical => "optical",
-            Self::Em => "em",
-            Self::Ultrasound => "ultrasound",
-            Self::Fused => "fused",
-            Self::EngineStats => "engine_stats",
-            Self::Health => "health",
-            Self::Truth => "truth",
-        }
-    }
-
-    /// The iceoryx2 type name that identifies the kind: the payload's, or for the video
-    /// slice channel its user header's.
-    pub fn type_name(self) -> &'static str {
-        match self {
-            Self::Optical => OpticalFrame::iceoryx_type_name(),
-            Self::Em => EmFrame::iceoryx_type_name(),
-            Self::Ultrasound => UsFrameHeader::iceoryx_type_name(),
-            Self::Fused => FusedPose::iceoryx_type_name(),
-            Self::EngineStats => EngineStats::iceoryx_type_name(),
-            Self::Health => Health::iceoryx_type_name(),
-            Self::Truth => TruthFrame::iceoryx_type_name(),
-        }
-    }
-
-    /// The kind of a pub-sub service from its payload and user-header type names.
-    pub fn from_type_names(payload: &str, user_header: &str) -> Option<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|k| k.type_name() == payload || k.type_name() == user_header)
-    }
-
-    /// The largest subscriber queue the channel's QoS allows: the monitor asks for all of it.
-    pub fn max_queue(self) -> usize {
-        match self {
-            Self::Optical => OpticalFrame::QOS.subscriber_max_buffer_size,
-            Self::Em => EmFrame::QOS.subscriber_max_buffer_size,
-            Self::Ultrasound => UsFrameHeader::QOS.subscriber_max_buffer_size,
-            Self::Fused => FusedPose::QOS.subscriber_max_buffer_size,
-            Self::EngineStats => EngineStats::QOS.subscriber_max_buffer_size,
-            Self::Health => Health::QOS.subscriber_max_buffer_size,
-            Self::Truth => TruthFrame::QOS.subscriber_max_buffer_size,
-        }
-    }
-
-    /// Whether its samples carry a device's stamp (measurement and arrival times, a frame
-    /// counter).
-    pub fn is_measurement(self) -> bool {
-        matches!(
-            self,
-            Self::Optical | Self::Em | Self::Ultrasound | Self::Truth
-        )
-    }
-}
+pub use posebus_shm_schema::services::ChannelKind;
 
 /// A channel the deployment says should exist.
 #[derive(Debug, Clone, PartialEq)]
@@ -249,7 +163,7 @@ fn own(seq: u64, t_publish_ns: u64, t_meas_ns: u64) -> Observation {
 
 impl Port {
     fn open(node: &Node, kind: ChannelKind, service: &str) -> Result<Self, TransportError> {
-        let q = kind.max_queue();
+        let q = kind.qos().subscriber_max_buffer_size;
         Ok(match kind {
             ChannelKind::Optical => Self::Optical(Subscriber::open(node, service, q)?),
             ChannelKind::Em => Self::Em(Subscriber::open(node, service, q)?),
@@ -504,7 +418,7 @@ impl Channel {
 
     /// The queue the subscriber asked for.
     pub fn queue(&self) -> usize {
-        self.kind.max_queue()
+        self.kind.qos().subscriber_max_buffer_size
     }
 
     /// The transport's counters (lost, restarts, rejected), zero when not open.
@@ -544,7 +458,7 @@ impl Channel {
                 }
             }
         }
-        if batch.len() >= self.kind.max_queue() {
+        if batch.len() >= self.kind.qos().subscriber_max_buffer_size {
             self.queue_full_drains += 1;
         }
         self.publishers = port.publishers();
@@ -655,21 +569,6 @@ impl Channel {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn kinds_are_found_by_type_name() {
-        for kind in ChannelKind::ALL {
-            assert_eq!(
-                ChannelKind::from_type_names(kind.type_name(), "()"),
-                Some(kind)
-            );
-        }
-        assert_eq!(
-            ChannelKind::from_type_names("u8", UsFrameHeader::iceoryx_type_name()),
-            Some(ChannelKind::Ultrasound)
-        );
-        assert_eq!(ChannelKind::from_type_names("posebus.Other.v1", "()"), None);
-    }
 
     #[test]
     fn the_default_deployment_lists_every_channel_with_its_rate() {

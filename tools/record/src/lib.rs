@@ -29,7 +29,7 @@ pub mod sample;
 pub mod writer;
 
 pub use reader::{ChannelInfo, MessageRef, Problem, ScanReport, Strictness, scan};
-pub use sample::{Kind, Sample};
+pub use sample::{ChannelKind, Recorded, Sample};
 pub use writer::{ChannelId, Compression, RecordingWriter, WriterOptions};
 
 /// The name of the metadata record that identifies a posebus recording (schema version,

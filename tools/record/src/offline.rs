@@ -17,7 +17,7 @@ use posebus_fusion::OfflineFusion;
 use posebus_shm_schema::FusedPose;
 
 use crate::reader::{Problem, Strictness, scan};
-use crate::sample::{Kind, Sample};
+use crate::sample::{ChannelKind, Sample};
 use crate::writer::{RecordingWriter, WriterOptions};
 use crate::{ReadError, WriteError};
 
@@ -70,13 +70,13 @@ pub fn fuse_recording(
     // The recording's frame of the input it feeds, if it is one (decoded and valid: a
     // frame that fails validation never reached the live fusion either).
     let frame_of = |m: &crate::reader::MessageRef<'_>| -> Option<(usize, Sample)> {
-        let kind @ (Kind::Optical | Kind::Em) = m.channel.kind? else {
+        let kind @ (ChannelKind::Optical | ChannelKind::Em) = m.channel.kind? else {
             return None;
         };
         let input = inputs.iter().position(|(s, _)| *s == m.channel.topic)?;
         let wanted = match inputs[input].1 {
-            DeviceKind::Optical => Kind::Optical,
-            DeviceKind::Em => Kind::Em,
+            DeviceKind::Optical => ChannelKind::Optical,
+            DeviceKind::Em => ChannelKind::Em,
             DeviceKind::Ultrasound => return None,
         };
         if kind != wanted {
@@ -140,7 +140,7 @@ pub fn fuse_offline(
         let mut writer = RecordingWriter::create(output, options)?;
         let mut channels = Vec::new();
         for tool in &deployment.tools {
-            channels.push(writer.add_channel(&tool.service(), Kind::Fused)?);
+            channels.push(writer.add_channel(&tool.service(), ChannelKind::Fused)?);
         }
         Ok((writer, channels))
     };

@@ -21,7 +21,7 @@ use mcap::records::{self, Record, op};
 use posebus_shm_schema::SCHEMA_VERSION;
 
 use crate::layout::{RAW_MESSAGE_ENCODING, schema_version_of};
-use crate::sample::Kind;
+use crate::sample::{ChannelKind, Recorded};
 use crate::writer::WriterOptions;
 use crate::{METADATA_NAME, ReadError};
 
@@ -43,7 +43,7 @@ pub struct ChannelInfo {
     /// The schema's encoding.
     pub schema_encoding: String,
     /// The posebus sample kind, for a raw channel whose layout matches this build.
-    pub kind: Option<Kind>,
+    pub kind: Option<ChannelKind>,
 }
 
 /// One message, borrowed for the callback of [`scan`].
@@ -721,7 +721,7 @@ impl State {
                     .cloned()
                     .unwrap_or_default();
                 let kind = if channel.message_encoding == RAW_MESSAGE_ENCODING {
-                    match Kind::from_type_name(&schema_name) {
+                    match ChannelKind::from_type_name(&schema_name) {
                         Some(kind) if kind.schema_data() == schema_data => Some(kind),
                         Some(_) => {
                             if self.strictness == Strictness::Strict {

@@ -30,7 +30,7 @@ use posebus_transport::iceoryx2::prelude::*;
 use posebus_transport::iceoryx2::service::static_config::messaging_pattern::MessagingPattern as Pattern;
 use posebus_transport::{FrameSubscriber, Node, ReceiveCounters, Subscriber, TransportError};
 
-use crate::sample::{Kind, Sample};
+use crate::sample::{ChannelKind, Sample};
 use crate::writer::{ChannelId, RecordingWriter, WriterOptions};
 use crate::{END_METADATA_NAME, WriteError};
 
@@ -54,7 +54,7 @@ pub struct ChannelTally {
     /// The service.
     pub service: String,
     /// Its kind.
-    pub kind: Kind,
+    pub kind: ChannelKind,
     /// Samples received and recorded.
     pub received: u64,
     /// Samples lost: the gaps in the sequence numbers between the samples accepted
@@ -160,18 +160,18 @@ enum Port {
 }
 
 impl Port {
-    fn open(node: &Node, service: &str, kind: Kind) -> Result<Port, TransportError> {
+    fn open(node: &Node, service: &str, kind: ChannelKind) -> Result<Port, TransportError> {
         fn deepest<T: Topic>(node: &Node, service: &str) -> Result<Subscriber<T>, TransportError> {
             Subscriber::open(node, service, T::QOS.subscriber_max_buffer_size)
         }
         Ok(match kind {
-            Kind::Optical => Port::Optical(deepest(node, service)?),
-            Kind::Em => Port::Em(deepest(node, service)?),
-            Kind::Truth => Port::Truth(deepest(node, service)?),
-            Kind::Fused => Port::Fused(deepest(node, service)?),
-            Kind::Stats => Port::Stats(deepest(node, service)?),
-            Kind::Health => Port::Health(deepest(node, service)?),
-            Kind::Us => Port::Us(FrameSubscriber::open(
+            ChannelKind::Optical => Port::Optical(deepest(node, service)?),
+            ChannelKind::Em => Port::Em(deepest(node, service)?),
+            ChannelKind::Truth => Port::Truth(deepest(node, service)?),
+            ChannelKind::Fused => Port::Fused(deepest(node, service)?),
+            ChannelKind::EngineStats => Port::Stats(deepest(node, service)?),
+            ChannelKind::Health => Port::Health(deepest(node, service)?),
+            ChannelKind::Ultrasound => Port::Us(FrameSubscriber::open(
                 node,
                 service,
                 UsFrameHeader::QOS.subscriber_max_buffer_size,
@@ -211,21 +211,21 @@ impl Port {
 
 struct Recorded {
     service: String,
-    kind: Kind,
+    kind: ChannelKind,
     port: Port,
     /// Samples taken out of shared memory but not recorded (the drain ran out of time).
     dropped: u64,
 }
 
 enum ToWriter {
-    Add(String, Kind),
+    Add(String, ChannelKind),
     Sample(ChannelId, u64, Sample),
     Finish(BTreeMap<String, String>),
 }
 
 /// The services found by [`list_services`]: those of a kind this build knows (name, kind),
 /// and those it does not (name, payload type name).
-pub type Services = (Vec<(String, Kind)>, Vec<(String, String)>);
+pub type Services = (Vec<(String, ChannelKind)>, Vec<(String, String)>);
 
 /// What the writer thread returns: MCAP messages and payload bytes written.
 type WriterResult = Result<(u64, u64), WriteError>;
@@ -247,7 +247,9 @@ pub fn list_services() -> Result<Services, RecordError> {
             let details = ps.message_type_details();
             let payload = details.payload.type_name().to_string();
             let header = details.user_header.type_name().to_string();
-            match Kind::from_type_name(&payload).or_else(|| Kind::from_type_name(&header)) {
+            match ChannelKind::from_type_name(&payload)
+                .or_else(|| ChannelKind::from_type_name(&header))
+            {
                 Some(kind) => known.push((name, kind)),
                 None => unknown.push((name, payload)),
             }
@@ -488,7 +490,7 @@ fn discover(
     options: &RecordOptions,
     recorded: &mut Vec<Recorded>,
     warned: &mut Vec<String>,
-) -> Result<Vec<(String, Kind)>, RecordError> {
+) -> Result<Vec<(String, ChannelKind)>, RecordError> {
     let (known, unknown) = list_services()?;
     let selected = |name: &str| {
         options.patterns.is_empty() || options.patterns.iter().any(|p| matches(p, name))

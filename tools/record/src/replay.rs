@@ -30,7 +30,7 @@ use posebus_transport::{FramePublisher, Node, Publisher, Subscriber, TransportEr
 use crate::ReadError;
 use crate::reader::{Problem, Strictness, scan};
 use crate::recorder::matches;
-use crate::sample::{Kind, Sample};
+use crate::sample::{ChannelKind, Sample};
 
 /// Frames a lockstep replay may send ahead of what the fusion has taken in, per channel
 /// (the fusion's input queues hold 64).
@@ -225,14 +225,16 @@ impl<'a> Player<'a> {
     pub(crate) fn open(
         &mut self,
         service: &str,
-        kind: Kind,
+        kind: ChannelKind,
         max_frame_bytes: usize,
     ) -> Result<(), ReplayError> {
         let out = match kind {
-            Kind::Optical => Out::Optical(Publisher::open(self.node, service)?),
-            Kind::Em => Out::Em(Publisher::open(self.node, service)?),
-            Kind::Truth => Out::Truth(Publisher::open(self.node, service)?),
-            Kind::Us => Out::Us(FramePublisher::open(self.node, service, max_frame_bytes)?),
+            ChannelKind::Optical => Out::Optical(Publisher::open(self.node, service)?),
+            ChannelKind::Em => Out::Em(Publisher::open(self.node, service)?),
+            ChannelKind::Truth => Out::Truth(Publisher::open(self.node, service)?),
+            ChannelKind::Ultrasound => {
+                Out::Us(FramePublisher::open(self.node, service, max_frame_bytes)?)
+            }
             _ => return Ok(()),
         };
         self.index.insert(service.to_string(), self.channels.len());
@@ -487,7 +489,7 @@ impl<'a> Player<'a> {
 }
 
 struct Plan {
-    channels: BTreeMap<String, (Kind, u64, usize)>,
+    channels: BTreeMap<String, (ChannelKind, u64, usize)>,
     first_log: u64,
     newest_stamp: u64,
 }
@@ -503,7 +505,7 @@ fn plan(path: &Path, options: &ReplayOptions) -> Result<(Plan, Vec<Problem>), Re
     };
     let report = scan(path, Strictness::Strict, |m| {
         if let Some(kind) = m.channel.kind
-            && kind.is_driver_output()
+            && kind.is_measurement()
             && selected(&m.channel.topic)
             && let Ok(sample) = Sample::from_raw(kind, m.data)
         {

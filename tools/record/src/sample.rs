@@ -10,79 +10,44 @@ use posebus_shm_schema::{
 use crate::foxglove::{self, View};
 use crate::layout::{self, DecodeError, RawSample, TypeLayout};
 
-/// The kind of a posebus channel, known by its payload's type name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Kind {
-    /// `posebus/<device>/frames` of an optical tracker.
-    Optical,
-    /// `posebus/<device>/frames` of an EM tracker.
-    Em,
-    /// `posebus/sim/truth`.
-    Truth,
-    /// `posebus/fused/<tool>`.
-    Fused,
-    /// `posebus/engine/stats`.
-    Stats,
-    /// `posebus/health/<process>`.
-    Health,
-    /// `posebus/<device>/frames` of an ultrasound device (header + pixels).
-    Us,
+pub use posebus_shm_schema::services::ChannelKind;
+
+/// What a recording needs of a channel kind beyond the schema's: the layout of its raw
+/// sample and its Foxglove views.
+pub trait Recorded {
+    /// The layout of the recorded sample (of the header, for ultrasound).
+    fn layout(self) -> &'static TypeLayout;
+    /// The Foxglove views written for this kind.
+    fn views(self) -> &'static [View];
+    /// The raw schema data: the layout description (with the pixel payload for ultrasound).
+    fn schema_data(self) -> Vec<u8>;
 }
 
-impl Kind {
-    /// Every kind.
-    pub const ALL: [Kind; 7] = [
-        Kind::Optical,
-        Kind::Em,
-        Kind::Truth,
-        Kind::Fused,
-        Kind::Stats,
-        Kind::Health,
-        Kind::Us,
-    ];
-
-    /// The layout of the recorded sample (of the header, for ultrasound).
-    pub fn layout(self) -> &'static TypeLayout {
+impl Recorded for ChannelKind {
+    fn layout(self) -> &'static TypeLayout {
         match self {
-            Kind::Optical => &layout::OPTICAL_FRAME,
-            Kind::Em => &layout::EM_FRAME,
-            Kind::Truth => &layout::TRUTH_FRAME,
-            Kind::Fused => &layout::FUSED_POSE,
-            Kind::Stats => &layout::ENGINE_STATS,
-            Kind::Health => &layout::HEALTH,
-            Kind::Us => &layout::US_FRAME_HEADER,
+            ChannelKind::Optical => &layout::OPTICAL_FRAME,
+            ChannelKind::Em => &layout::EM_FRAME,
+            ChannelKind::Truth => &layout::TRUTH_FRAME,
+            ChannelKind::Fused => &layout::FUSED_POSE,
+            ChannelKind::EngineStats => &layout::ENGINE_STATS,
+            ChannelKind::Health => &layout::HEALTH,
+            ChannelKind::Ultrasound => &layout::US_FRAME_HEADER,
         }
     }
 
-    /// The type name (the raw schema's name).
-    pub fn type_name(self) -> &'static str {
-        self.layout().type_name
-    }
-
-    /// The kind whose type name is `type_name`.
-    pub fn from_type_name(type_name: &str) -> Option<Kind> {
-        Kind::ALL.into_iter().find(|k| k.type_name() == type_name)
-    }
-
-    /// Whether a driver (or the simulator) publishes this kind: what a replay plays back.
-    pub fn is_driver_output(self) -> bool {
-        matches!(self, Kind::Optical | Kind::Em | Kind::Truth | Kind::Us)
-    }
-
-    /// The Foxglove views written for this kind.
-    pub fn views(self) -> &'static [View] {
+    fn views(self) -> &'static [View] {
         match self {
-            Kind::Fused => &[View::PoseInFrame, View::FrameTransform],
-            Kind::Optical | Kind::Em | Kind::Truth => &[View::FrameTransform],
-            Kind::Us => &[View::RawImage],
-            Kind::Stats | Kind::Health => &[View::Log],
+            ChannelKind::Fused => &[View::PoseInFrame, View::FrameTransform],
+            ChannelKind::Optical | ChannelKind::Em | ChannelKind::Truth => &[View::FrameTransform],
+            ChannelKind::Ultrasound => &[View::RawImage],
+            ChannelKind::EngineStats | ChannelKind::Health => &[View::Log],
         }
     }
 
-    /// The raw schema data: the layout description (with the pixel payload for ultrasound).
-    pub fn schema_data(self) -> Vec<u8> {
+    fn schema_data(self) -> Vec<u8> {
         let mut value = self.layout().describe();
-        if self == Kind::Us {
+        if self == ChannelKind::Ultrasound {
             value["payload"] = serde_json::json!(
                 "after the header: height rows of stride_bytes bytes (format 1 = GRAY8, 2 = BGR8)"
             );
@@ -112,15 +77,15 @@ pub enum Sample {
 
 impl Sample {
     /// The kind.
-    pub fn kind(&self) -> Kind {
+    pub fn kind(&self) -> ChannelKind {
         match self {
-            Sample::Optical(_) => Kind::Optical,
-            Sample::Em(_) => Kind::Em,
-            Sample::Truth(_) => Kind::Truth,
-            Sample::Fused(_) => Kind::Fused,
-            Sample::Stats(_) => Kind::Stats,
-            Sample::Health(_) => Kind::Health,
-            Sample::Us(..) => Kind::Us,
+            Sample::Optical(_) => ChannelKind::Optical,
+            Sample::Em(_) => ChannelKind::Em,
+            Sample::Truth(_) => ChannelKind::Truth,
+            Sample::Fused(_) => ChannelKind::Fused,
+            Sample::Stats(_) => ChannelKind::EngineStats,
+            Sample::Health(_) => ChannelKind::Health,
+            Sample::Us(..) => ChannelKind::Ultrasound,
         }
     }
 
@@ -192,15 +157,15 @@ impl Sample {
     ///
     /// # Errors
     /// [`DecodeError`].
-    pub fn from_raw(kind: Kind, bytes: &[u8]) -> Result<Sample, DecodeError> {
+    pub fn from_raw(kind: ChannelKind, bytes: &[u8]) -> Result<Sample, DecodeError> {
         Ok(match kind {
-            Kind::Optical => Sample::Optical(Box::new(OpticalFrame::from_bytes(bytes)?)),
-            Kind::Em => Sample::Em(Box::new(EmFrame::from_bytes(bytes)?)),
-            Kind::Truth => Sample::Truth(Box::new(TruthFrame::from_bytes(bytes)?)),
-            Kind::Fused => Sample::Fused(Box::new(FusedPose::from_bytes(bytes)?)),
-            Kind::Stats => Sample::Stats(Box::new(EngineStats::from_bytes(bytes)?)),
-            Kind::Health => Sample::Health(Box::new(Health::from_bytes(bytes)?)),
-            Kind::Us => {
+            ChannelKind::Optical => Sample::Optical(Box::new(OpticalFrame::from_bytes(bytes)?)),
+            ChannelKind::Em => Sample::Em(Box::new(EmFrame::from_bytes(bytes)?)),
+            ChannelKind::Truth => Sample::Truth(Box::new(TruthFrame::from_bytes(bytes)?)),
+            ChannelKind::Fused => Sample::Fused(Box::new(FusedPose::from_bytes(bytes)?)),
+            ChannelKind::EngineStats => Sample::Stats(Box::new(EngineStats::from_bytes(bytes)?)),
+            ChannelKind::Health => Sample::Health(Box::new(Health::from_bytes(bytes)?)),
+            ChannelKind::Ultrasound => {
                 let size = layout::US_FRAME_HEADER.size;
                 if bytes.len() < size {
                     return Err(DecodeError::Length {

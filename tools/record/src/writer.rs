@@ -11,7 +11,7 @@ use posebus_shm_schema::SCHEMA_VERSION;
 
 use crate::foxglove::{self, View};
 use crate::layout::{RAW_MESSAGE_ENCODING, RAW_SCHEMA_ENCODING};
-use crate::sample::{Kind, Sample};
+use crate::sample::{ChannelKind, Recorded, Sample};
 use crate::{METADATA_NAME, WriteError};
 
 /// Chunk compression.
@@ -76,7 +76,7 @@ impl ChannelId {
 }
 
 struct Channel {
-    kind: Kind,
+    kind: ChannelKind,
     raw: u16,
     views: Vec<(View, u16, u32)>,
 }
@@ -85,7 +85,7 @@ struct Channel {
 pub struct RecordingWriter<W: Write + Seek> {
     writer: mcap::Writer<W>,
     options: WriterOptions,
-    raw_schemas: HashMap<Kind, u16>,
+    raw_schemas: HashMap<ChannelKind, u16>,
     view_schemas: HashMap<View, u16>,
     channels: Vec<Channel>,
     buffer: Vec<u8>,
@@ -166,7 +166,11 @@ impl<W: Write + Seek> RecordingWriter<W> {
     ///
     /// # Errors
     /// [`WriteError`].
-    pub fn add_channel(&mut self, service: &str, kind: Kind) -> Result<ChannelId, WriteError> {
+    pub fn add_channel(
+        &mut self,
+        service: &str,
+        kind: ChannelKind,
+    ) -> Result<ChannelId, WriteError> {
         let raw_schema = match self.raw_schemas.get(&kind) {
             Some(id) => *id,
             None => {

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use posebus_config::{Deployment, DeviceKind};
 use posebus_record::reader::Problem;
 use posebus_record::{
-    Compression, Kind, ReadError, RecordingWriter, Sample, Strictness, WriterOptions, scan,
+    ChannelKind, Compression, ReadError, RecordingWriter, Sample, Strictness, WriterOptions, scan,
 };
 use posebus_shm_schema::{
     EmFrame, FusedPose, Health, HealthState, Name, OpticalFrame, Stamp, UsFrameHeader,
@@ -459,10 +459,10 @@ fn a_file_of_a_newer_schema_version_is_refused() {
 
 #[test]
 fn kinds_are_known_by_their_type_names() {
-    for kind in Kind::ALL {
-        assert_eq!(Kind::from_type_name(kind.type_name()), Some(kind));
+    for kind in ChannelKind::ALL {
+        assert_eq!(ChannelKind::from_type_name(kind.type_name()), Some(kind));
     }
-    assert_eq!(Kind::from_type_name("posebus.FusedPose.v2"), None);
+    assert_eq!(ChannelKind::from_type_name("posebus.FusedPose.v2"), None);
 }
 
 fn fuse(path: &Path) -> Vec<FusedPose> {

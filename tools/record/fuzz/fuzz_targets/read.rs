@@ -8,7 +8,7 @@ use std::sync::OnceLock;
 
 use libfuzzer_sys::fuzz_target;
 use posebus_record::reader::{Strictness, scan};
-use posebus_record::{Sample, inspect};
+use posebus_record::{Recorded, Sample, inspect};
 
 /// One file per fuzzing process (the reader takes a path).
 fn path() -> &'static PathBuf {

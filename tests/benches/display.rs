@@ -11,7 +11,7 @@
 
 use std::time::Duration;
 
-use posebus_tests::{Namespace, Proc};
+use posebus_tests::{BaselinePipeline, Namespace};
 use serde_json::Value;
 
 fn main() {
@@ -69,20 +69,13 @@ struct Round {
 
 fn run(with_display: bool, seconds: u64) -> Round {
     let ns = Namespace::new("bench_display");
-    let config = ns
-        .file("direct.toml", &posebus_tests::direct_default_deployment())
-        .display()
-        .to_string();
-    let _sim = ns.spawn("posebus-sim", &["--config", &config]);
-    let _us = ns.spawn("posebus-us", &["--config", &config]);
-    let mut fusion = ns.spawn("posebus-fusion", &["--config", &config]);
-    let mut robot = ns.spawn("posebus-robot-loop", &["--config", &config]);
+    let pipeline = BaselinePipeline::start(&ns);
     let mut display = with_display.then(|| {
         ns.spawn(
             "posebus-display",
             &[
                 "--config",
-                &config,
+                &pipeline.config,
                 "--headless",
                 "--rate-hz",
                 "60",
@@ -91,19 +84,14 @@ fn run(with_display: bool, seconds: u64) -> Round {
         )
     });
     std::thread::sleep(Duration::from_secs(seconds + 2));
-    let summary = |p: &mut Proc| -> Value {
-        assert!(p.terminate().success(), "{}", p.stderr());
-        serde_json::from_str(p.stdout().trim()).expect("a JSON summary")
-    };
-    let robot_summary = summary(&mut robot);
-    let fusion_summary = summary(&mut fusion);
-    let display_summary = display.as_mut().map(summary);
+    let baseline = pipeline.stop();
+    let display_summary = display.as_mut().map(posebus_tests::summary_on_stop);
     let number = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
     Round {
-        fusion_lateness_p50_ns: number(&fusion_summary["lateness_ns"]["p50"]),
-        fusion_lateness_p99_ns: number(&fusion_summary["lateness_ns"]["p99"]),
-        receive_p50_ns: number(&robot_summary["receive_latency_ns"]["p50"]),
-        receive_p99_ns: number(&robot_summary["receive_latency_ns"]["p99"]),
+        fusion_lateness_p50_ns: baseline.fusion_lateness_p50_ns,
+        fusion_lateness_p99_ns: baseline.fusion_lateness_p99_ns,
+        receive_p50_ns: baseline.receive_p50_ns,
+        receive_p99_ns: baseline.receive_p99_ns,
         display: display_summary.map(|d| DisplayFigures {
             frames_per_s: number(&d["frames"]) / (seconds + 2) as f64,
             render_p50_ms: number(&d["render_ns"]["p50"]) / 1e6,

@@ -15,8 +15,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use posebus_tests::{Namespace, Proc};
-use serde_json::Value;
+use posebus_tests::{BaselinePipeline, Namespace, Proc};
 
 const CLIENTS: usize = 10;
 
@@ -52,14 +51,8 @@ fn main() {
 /// clients received.
 fn run(with_server: bool, seconds: u64) -> (f64, f64, f64, f64) {
     let ns = Namespace::new("bench_igtl");
-    let config = ns
-        .file("direct.toml", &posebus_tests::direct_default_deployment())
-        .display()
-        .to_string();
-    let _sim = ns.spawn("posebus-sim", &["--config", &config]);
-    let _us = ns.spawn("posebus-us", &["--config", &config]);
-    let mut fusion = ns.spawn("posebus-fusion", &["--config", &config]);
-    let mut robot = ns.spawn("posebus-robot-loop", &["--config", &config]);
+    let pipeline = BaselinePipeline::start(&ns);
+    let config = pipeline.config.clone();
     let received = Arc::new(AtomicU64::new(0));
     let stop = Arc::new(AtomicBool::new(false));
     let mut server: Option<Proc> = None;
@@ -107,20 +100,14 @@ fn run(with_server: bool, seconds: u64) -> (f64, f64, f64, f64) {
     for c in clients {
         let _ = c.join();
     }
-    let summary = |p: &mut Proc| -> Value {
-        assert!(p.terminate().success(), "{}", p.stderr());
-        serde_json::from_str(p.stdout().trim()).expect("a JSON summary")
-    };
-    let robot_summary = summary(&mut robot);
-    let fusion_summary = summary(&mut fusion);
+    let baseline = pipeline.stop();
     if let Some(mut s) = server {
         let _ = s.terminate();
     }
-    let number = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
     (
-        number(&fusion_summary["lateness_ns"]["p50"]),
-        number(&robot_summary["receive_latency_ns"]["p50"]),
-        number(&robot_summary["receive_latency_ns"]["p99"]),
+        baseline.fusion_lateness_p50_ns,
+        baseline.receive_p50_ns,
+        baseline.receive_p99_ns,
         bytes as f64 / seconds as f64,
     )
 }

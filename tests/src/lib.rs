@@ -44,6 +44,68 @@ pub fn direct_default_deployment() -> String {
     direct(posebus_config::DEFAULT_DEPLOYMENT)
 }
 
+/// The pipeline the side-by-side benches measure a consumer against: the default
+/// deployment with the simulator's devices played directly, the ultrasound driver, the
+/// fusion and the robot loop, in one namespace.
+pub struct BaselinePipeline {
+    /// The deployment file the processes run (for the consumer under test too).
+    pub config: String,
+    _sim: Proc,
+    _us: Proc,
+    fusion: Proc,
+    robot: Proc,
+}
+
+/// What a [`BaselinePipeline`] reports when stopped: the fusion loop's wake-up lateness and
+/// the robot loop's receive latency, ns.
+pub struct BaselineFigures {
+    /// Fusion wake-up lateness, median.
+    pub fusion_lateness_p50_ns: f64,
+    /// Fusion wake-up lateness, 99th percentile.
+    pub fusion_lateness_p99_ns: f64,
+    /// Robot loop receive latency, median.
+    pub receive_p50_ns: f64,
+    /// Robot loop receive latency, 99th percentile.
+    pub receive_p99_ns: f64,
+}
+
+impl BaselinePipeline {
+    /// Starts it in `ns`.
+    pub fn start(ns: &Namespace) -> Self {
+        let config = ns
+            .file("direct.toml", &direct_default_deployment())
+            .display()
+            .to_string();
+        let args = ["--config", config.as_str()];
+        Self {
+            _sim: ns.spawn("posebus-sim", &args),
+            _us: ns.spawn("posebus-us", &args),
+            fusion: ns.spawn("posebus-fusion", &args),
+            robot: ns.spawn("posebus-robot-loop", &args),
+            config,
+        }
+    }
+
+    /// Stops the robot loop and the fusion and reads their figures from their summaries.
+    pub fn stop(mut self) -> BaselineFigures {
+        let robot = summary_on_stop(&mut self.robot);
+        let fusion = summary_on_stop(&mut self.fusion);
+        let number = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+        BaselineFigures {
+            fusion_lateness_p50_ns: number(&fusion["lateness_ns"]["p50"]),
+            fusion_lateness_p99_ns: number(&fusion["lateness_ns"]["p99"]),
+            receive_p50_ns: number(&robot["receive_latency_ns"]["p50"]),
+            receive_p99_ns: number(&robot["receive_latency_ns"]["p99"]),
+        }
+    }
+}
+
+/// Stops a process (SIGTERM) and parses the JSON summary it printed on stdout.
+pub fn summary_on_stop(process: &mut Proc) -> serde_json::Value {
+    assert!(process.terminate().success(), "{}", process.stderr());
+    serde_json::from_str(process.stdout().trim()).expect("a JSON summary")
+}
+
 /// A deployment with every device played by the simulator directly (`driver = "sim"`)
 /// instead of emulated for the NDI driver: for tests of what lies downstream of the
 /// drivers.

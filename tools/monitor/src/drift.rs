@@ -5,9 +5,10 @@
 //! deployment states: the device's clock is what ticks the counter). Against it stands the
 //! host's arrival time of the frame. Arrival = device time × (host seconds per device
 //! second) + offset + a delay that is never negative (polling, transfer, scheduling and the
-//! VM's stalls), so the slope is fitted by least squares of arrival on device time with
-//! one-sided outlier rejection: arrivals far above the line are delayed ones and are
-//! dropped, then the line is fitted again. A counter that restarts (publisher restart, the
+//! VM's stalls), so the slope is fitted by least squares of arrival on device time through
+//! the lower envelope (the least-delayed arrival of each quarter second) with one-sided
+//! outlier rejection: arrivals far above the line are delayed ones and are dropped, then
+//! the line is fitted again. A counter that restarts (publisher restart, the
 //! device reset) starts a new segment with its own offset; the slope is pooled over all
 //! segments.
 //!
@@ -20,6 +21,10 @@ use serde::Serialize;
 pub const MIN_POINTS: usize = 10;
 /// A shorter span of device time gives no estimate, s.
 pub const MIN_SPAN_S: f64 = 2.0;
+/// The fit uses the least-delayed arrival of each bin of this much device time: a polling
+/// driver's arrivals carry a delay that changes with its poll phase, which would bend a fit
+/// of all of them over a short run.
+const ENVELOPE_BIN_S: f64 = 0.25;
 /// Rejection threshold above the median residual, in robust standard deviations.
 const REJECT_SIGMAS: f64 = 3.0;
 /// Smallest robust spread used for rejection (arrival times are not better than this), s.
@@ -36,7 +41,7 @@ pub struct DriftEstimate {
     pub nominal_period_ms: f64,
     /// Points in the final fit.
     pub points: usize,
-    /// Points rejected as delayed arrivals.
+    /// Points not in the final fit: above the lower envelope, or rejected as delayed.
     pub rejected: usize,
     /// Segments (counter restarts + 1).
     pub segments: usize,
@@ -148,8 +153,33 @@ fn median(values: &mut [f64]) -> f64 {
     values[values.len() / 2]
 }
 
+/// The least-delayed point of every [`ENVELOPE_BIN_S`] of device time, per segment: the
+/// only points the fit may use.
+fn envelope_points(segments: &[Vec<(f64, f64)>]) -> Vec<Vec<bool>> {
+    segments
+        .iter()
+        .map(|points| {
+            let mut best: std::collections::BTreeMap<i64, usize> = Default::default();
+            for (i, (d, h)) in points.iter().enumerate() {
+                let bin = (d / ENVELOPE_BIN_S).floor() as i64;
+                let entry = best.entry(bin).or_insert(i);
+                let (bd, bh) = points[*entry];
+                if h - d < bh - bd {
+                    *entry = i;
+                }
+            }
+            let mut candidate = vec![false; points.len()];
+            for i in best.into_values() {
+                candidate[i] = true;
+            }
+            candidate
+        })
+        .collect()
+}
+
 fn fit(segments: &[Vec<(f64, f64)>], nominal_period_ns: f64) -> Option<DriftEstimate> {
-    let mut keep: Vec<Vec<bool>> = segments.iter().map(|s| vec![true; s.len()]).collect();
+    let candidate = envelope_points(segments);
+    let mut keep = candidate.clone();
     let residuals = |b: f64, means: &[(f64, f64)]| -> Vec<Vec<f64>> {
         segments
             .iter()
@@ -178,9 +208,9 @@ fn fit(segments: &[Vec<(f64, f64)>], nominal_period_ns: f64) -> Option<DriftEsti
         let spread = (1.4826 * median(&mut deviations)).max(MIN_SPREAD_S);
         let limit = med + REJECT_SIGMAS * spread;
         let mut changed = false;
-        for (r, k) in r.iter().zip(keep.iter_mut()) {
-            for (r, k) in r.iter().zip(k.iter_mut()) {
-                let next = *r <= limit;
+        for ((r, k), c) in r.iter().zip(keep.iter_mut()).zip(&candidate) {
+            for ((r, k), c) in r.iter().zip(k.iter_mut()).zip(c) {
+                let next = *c && *r <= limit;
                 changed |= next != *k;
                 *k = next;
             }

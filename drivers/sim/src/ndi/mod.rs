@@ -204,6 +204,8 @@ pub fn run(
     let mut counters = EmulatorCounters::default();
     let mut line = Vec::with_capacity(1200);
     let mut transmission: Option<Transmission> = None;
+    // When the first byte of the command being received was read, ns.
+    let mut line_started_ns = 0;
     let mut buffer = [0u8; 512];
     let mut next_garbage_ns = 0;
     loop {
@@ -246,9 +248,17 @@ pub fn run(
                 line.clear();
             } else {
                 for &byte in &buffer[..received] {
+                    if line.is_empty() {
+                        line_started_ns = clock::now_ns();
+                    }
                     line.push(byte);
                     if byte == b'\r' || line.len() > 1100 {
                         counters.commands += 1;
+                        // A pseudo-terminal delivers the host's bytes at once; on a serial
+                        // line the command is whole only after its last byte crossed.
+                        let whole_ns = line_started_ns
+                            + (line.len() as f64 * byte_time_ns(device.line)) as u64;
+                        let _ = clock::sleep_until_ns(whole_ns, || false);
                         let mut response = device.respond(&mut scene, &line, clock::now_ns());
                         line.clear();
                         if active(FaultKind::Silence) {
@@ -256,9 +266,11 @@ pub fn run(
                             continue;
                         }
                         corrupt(&mut response.bytes, &active, &mut rng, &mut counters);
+                        // The first byte is whole on the host's side a byte time after
+                        // it started.
                         let queue = transmission.get_or_insert(Transmission {
                             queue: VecDeque::new(),
-                            next_byte_ns: clock::now_ns(),
+                            next_byte_ns: clock::now_ns() + byte_time_ns(device.line) as u64,
                             switch_to: None,
                         });
                         queue.queue.extend(response.bytes);

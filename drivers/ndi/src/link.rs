@@ -29,7 +29,7 @@ pub enum LinkError {
     #[error("the line was lost: {0}")]
     Lost(std::io::Error),
     /// No complete reply before the deadline.
-    #[error("no complete reply within {timeout_ms} ms ({received} bytes received)")]
+    #[error("no complete reply: nothing for {timeout_ms} ms ({received} bytes received)")]
     Timeout {
         /// The timeout.
         timeout_ms: u64,
@@ -165,12 +165,16 @@ impl Link {
 
     /// Reads one reply: binary if it starts with the BX magic, text up to `\r` otherwise.
     ///
+    /// The timeout counts from the last byte received: a long reply on a slow line (three
+    /// tools with marker positions take 333 ms at 9600 baud) is not cut short, and a device
+    /// that stops sending is found as quickly as one that never answers.
+    ///
     /// # Errors
-    /// [`LinkError::Timeout`] when no whole reply arrives within `timeout_ns`;
+    /// [`LinkError::Timeout`] when no byte arrives for `timeout_ns` before the reply is whole;
     /// [`LinkError::Lost`]. A BX header with a bad CRC is returned as a reply of its 6 bytes
     /// (the caller's decoder rejects it).
     pub fn read_reply(&mut self, timeout_ns: u64) -> Result<RawReply, LinkError> {
-        let deadline = clock::now_ns() + timeout_ns;
+        let mut deadline = clock::now_ns() + timeout_ns;
         let mut buffer = [0u8; 1024];
         loop {
             if let Some(reply) = self.take_reply() {
@@ -184,7 +188,10 @@ impl Link {
                 });
             }
             let n = self.read_some(&mut buffer, deadline - now)?;
-            self.pending.extend_from_slice(&buffer[..n]);
+            if n > 0 {
+                self.pending.extend_from_slice(&buffer[..n]);
+                deadline = clock::now_ns() + timeout_ns;
+            }
         }
     }
 

@@ -14,7 +14,7 @@
 
 use std::mem::MaybeUninit;
 
-use opencv::core::{Mat, Scalar, Size};
+use opencv::core::{Mat, Size};
 use opencv::prelude::*;
 use opencv::{imgproc, videoio};
 use posebus_config::{PixelFormat, UsDevice, VideoSource};
@@ -434,22 +434,20 @@ fn convert(source: &Mat, out: &mut Mat, format: PixelFormat) -> opencv::Result<(
 /// The synthetic picture of frame `frame`: a dark field, a bright horizontal band that
 /// moves up and down (like the water-tank bottom), and the frame number in the first
 /// eight bytes of the first row (little-endian), so a consumer can check that a frame's
-/// pixels belong to its header.
+/// pixels belong to its header. Written with plain fills: as fast as a copy into the
+/// frame, where OpenCV's `set_to` and `rectangle` took about 1.5 times as long (and longer
+/// still when they woke its worker threads).
 fn draw_synthetic(out: &mut Mat, frame: u64) -> opencv::Result<()> {
-    let rows = out.rows();
-    let cols = out.cols();
-    out.set_to(&Scalar::all(20.0), &opencv::core::no_array())?;
+    let rows = out.rows() as usize;
+    let row_bytes = out.cols() as usize * out.elem_size()?;
     let phase = frame as f64 * 0.08;
-    let y = (f64::from(rows) * (0.5 + 0.3 * phase.sin())) as i32;
-    imgproc::rectangle(
-        out,
-        opencv::core::Rect::new(0, y, cols, (rows / 60).max(2)),
-        Scalar::all(220.0),
-        imgproc::FILLED,
-        imgproc::LINE_8,
-        0,
-    )?;
+    let band_top = (rows as f64 * (0.5 + 0.3 * phase.sin())) as usize;
+    let band = band_top..(band_top + (rows / 60).max(2)).min(rows);
     let bytes = out.data_bytes_mut()?;
+    // One fill of the whole frame: the C library's long-fill path, which skips reading the
+    // cold destination first (row-sized fills do not).
+    bytes.fill(20);
+    bytes[band.start * row_bytes..band.end * row_bytes].fill(220);
     let n = bytes.len().min(8);
     bytes[..n].copy_from_slice(&frame.to_le_bytes()[..n]);
     Ok(())

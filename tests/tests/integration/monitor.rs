@@ -195,7 +195,9 @@ fn report_of_a_simulated_run_has_every_channel_at_its_rate_with_latencies_and_dr
     // keep the host's time. The NDI driver polls on a grid that converges to the device's
     // frames over seconds, which blurs a 10 s fit of the polled arrivals (the second test
     // checks the figure itself on frames the simulator publishes directly): here the fast
-    // clock must stand out from the others.
+    // clock must stand out from the others. The aim starts early and settles on the frame
+    // starts over the first seconds (and a fast clock's frames move ahead of it between
+    // probes), so the fit of a 10 s window can read up to twice the configured drift.
     let drift = |service: &str| number(&channels[service]["drift"]["ms_per_min"]);
     let optical = drift("posebus/optical/frames");
     let want = OPTICAL_DRIFT_PPM * 60e3 * 1e-6;
@@ -206,7 +208,7 @@ fn report_of_a_simulated_run_has_every_channel_at_its_rate_with_latencies_and_dr
             "{service}: drift {d:.2} ms/min, none configured"
         );
         assert!(
-            optical > d + want / 3.0 && optical < 1.5 * want,
+            optical > d + want / 3.0 && optical < 2.0 * want,
             "optical drift {optical:.2} ms/min (configured {want}), {service} {d:.2} ms/min"
         );
     }

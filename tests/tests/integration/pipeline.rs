@@ -3,8 +3,10 @@
 use std::time::{Duration, Instant};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-use posebus_shm_schema::services::{ENGINE_STATS, SIM_TRUTH};
-use posebus_shm_schema::{EngineStats, FusedPose, STATE_DIM, TruthFrame, status};
+use posebus_shm_schema::services::{self, ENGINE_STATS, SIM_TRUTH};
+use posebus_shm_schema::{
+    EmFrame, EngineStats, FusedPose, OpticalFrame, STATE_DIM, TruthFrame, status,
+};
 use posebus_tests::{Namespace, Proc, ReferenceLoop, Watchdog, wait_until};
 use posebus_transport::Subscriber;
 
@@ -196,11 +198,17 @@ fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
     let node = ns.node("test");
     let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
     let mut truth_sub = Subscriber::<TruthFrame>::open(&node, SIM_TRUTH, 1024).unwrap();
+    let mut optical_sub =
+        Subscriber::<OpticalFrame>::open(&node, &services::device_frames("optical"), 128).unwrap();
+    let mut em_sub =
+        Subscriber::<EmFrame>::open(&node, &services::device_frames("em"), 128).unwrap();
     let mut sim = ns.spawn("posebus-sim", &[]);
     let _drivers = ndi_drivers(&ns);
     let mut fusion = ns.spawn("posebus-fusion", &[]);
     // The default scene hides marker 3 from 4 s to 5 s, and every marker from 7 s to 7.3 s.
     let (mut poses, mut hidden) = (Vec::new(), Vec::new());
+    // (t_meas, t_publish, visible markers of the pointer) and (t_meas, t_publish).
+    let (mut optical, mut em) = (Vec::new(), Vec::new());
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(12)
         && hidden.last().is_none_or(|&(t, _)| {
@@ -216,6 +224,13 @@ fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
         while let Some(frame) = truth_sub.receive().unwrap() {
             hidden.push((frame.stamp.t_meas_ns, frame.tools()[0].hidden_markers));
         }
+        while let Some(frame) = optical_sub.receive().unwrap() {
+            let visible = frame.tools().first().map_or(0, |t| t.marker_visible);
+            optical.push((frame.stamp.t_meas_ns, frame.stamp.t_publish_ns, visible));
+        }
+        while let Some(frame) = em_sub.receive().unwrap() {
+            em.push((frame.stamp.t_meas_ns, frame.stamp.t_publish_ns));
+        }
     }
     let span = |mask: u32| {
         let inside: Vec<u64> = hidden
@@ -228,17 +243,33 @@ fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
             *inside.last().unwrap(),
         )
     };
-    let margin = 80_000_000; // a complete optical frame, then an EM frame, must arrive first
     for (mask, markers) in [(0b1000, 3), (0b1111, 0)] {
         let (from, to) = span(mask);
+        // A pose can be EM-aided once the fusion holds an optical frame showing the
+        // occlusion and an EM frame measured after it: from the later of their publish
+        // times (a stalled vCPU can hold either back for a long part of the 300 ms full
+        // occlusion, so a fixed margin after its onset does not do).
+        let (occluded_meas, occluded_published) = optical
+            .iter()
+            .find(|&&(t, _, visible)| t >= from && t <= to && visible & mask == 0)
+            .map(|&(t, published, _)| (t, published))
+            .unwrap_or_else(|| panic!("no optical frame with {mask:#b} hidden"));
+        let em_published = em
+            .iter()
+            .find(|&&(t, _)| t >= occluded_meas)
+            .map(|&(_, published)| published)
+            .expect("an EM frame during the occlusion");
+        let ready = occluded_published.max(em_published);
         let during: Vec<&FusedPose> = poses
             .iter()
-            .filter(|p| p.t_tick_ns >= from + margin && p.t_tick_ns <= to)
+            .filter(|p| p.t_tick_ns > ready && p.t_tick_ns <= to)
             .collect();
         assert!(
-            during.len() > 100,
-            "{} poses during the occlusion {mask:#b}",
-            during.len()
+            during.len() >= 20,
+            "{} poses during the occlusion {mask:#b} after its optical and EM frames \
+             were published ({} ms after its onset)",
+            during.len(),
+            ready.saturating_sub(from) / 1_000_000
         );
         let aided = during
             .iter()
@@ -253,10 +284,11 @@ fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
             fusion.stderr()
         );
         // A pose may still say full optical while the first occluded optical frame is in
-        // flight (a stalled vCPU delays it past the margin), but only if the frame it was
-        // fused from predates the occlusion: it never claims markers it did not see.
-        let claimed: Vec<_> = during
+        // flight, but only if the frame it was fused from predates the occlusion: it never
+        // claims markers it did not see.
+        let claimed: Vec<_> = poses
             .iter()
+            .filter(|p| p.t_tick_ns >= from && p.t_tick_ns <= to)
             .filter(|p| p.status & status::FULL_OPTICAL != 0 && p.t_meas_ns >= from)
             .map(|p| (p.t_tick_ns - from, p.t_meas_ns as i64 - from as i64))
             .collect();

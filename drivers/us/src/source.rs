@@ -85,6 +85,9 @@ pub struct VideoInput {
     first_arrival_ns: Option<u64>,
     decoded: Mat,
     resized: Mat,
+    /// OpenCV's frames have the published size and BGR format: retrieve them straight
+    /// into the shared-memory slice (cleared for good when one did not fit).
+    retrieve_direct: bool,
     grabbed: Option<Grabbed>,
     /// Frames that arrived in another size than configured (resized).
     pub resized_frames: u64,
@@ -144,6 +147,7 @@ impl VideoInput {
             first_arrival_ns: None,
             decoded: Mat::default(),
             resized: Mat::default(),
+            retrieve_direct: config.format == PixelFormat::Bgr8,
             grabbed: None,
             resized_frames: 0,
             dropped_total: 0,
@@ -334,37 +338,40 @@ impl VideoInput {
             PixelFormat::Gray8 => opencv::core::CV_8UC1,
             PixelFormat::Bgr8 => opencv::core::CV_8UC3,
         };
+        let row_bytes = self.row_bytes();
         // SAFETY: `dst` is a live, exclusively borrowed buffer of exactly rows * row_bytes
-        // bytes (checked above) that outlives `out`; OpenCV writes into it and never frees
-        // it (a Mat over user data does not own it).
-        let mut out = unsafe {
-            Mat::new_rows_cols_with_data_unsafe(
-                rows,
-                cols,
-                typ,
-                dst.as_mut_ptr().cast(),
-                self.row_bytes(),
-            )
-        }
-        .map_err(fail)?;
+        // bytes (checked above) that outlives the Mat; OpenCV writes into it and never
+        // frees it (a Mat over user data does not own it).
+        let over_dst = |dst: &mut [MaybeUninit<u8>]| unsafe {
+            Mat::new_rows_cols_with_data_unsafe(rows, cols, typ, dst.as_mut_ptr().cast(), row_bytes)
+        };
+        let mut out = over_dst(dst).map_err(fail)?;
         let data = out.data();
+        let not_decoded = || SourceError::Frame {
+            frame,
+            why: "the frame did not decode".into(),
+        };
         match &mut self.input {
             Input::Synthetic => draw_synthetic(&mut out, frame).map_err(fail)?,
+            Input::Capture(capture) if self.retrieve_direct => {
+                // OpenCV copies its decoded frame into `out`, the slice: the frame's one
+                // copy. A frame of another size or type makes it allocate `out` anew
+                // instead: then that frame is converted below, and later ones go through
+                // `decoded`.
+                if !capture.retrieve(&mut out, 0).map_err(fail)? || out.empty() {
+                    return Err(not_decoded());
+                }
+                if out.data() != data {
+                    self.retrieve_direct = false;
+                    self.decoded = std::mem::replace(&mut out, over_dst(dst).map_err(fail)?);
+                    self.fit_decoded(&mut out).map_err(fail)?;
+                }
+            }
             Input::Capture(capture) => {
                 if !capture.retrieve(&mut self.decoded, 0).map_err(fail)? || self.decoded.empty() {
-                    return Err(SourceError::Frame {
-                        frame,
-                        why: "the frame did not decode".into(),
-                    });
+                    return Err(not_decoded());
                 }
-                let mut source = &self.decoded;
-                if self.decoded.size().map_err(fail)? != Size::new(cols, rows) {
-                    imgproc::resize_def(&self.decoded, &mut self.resized, Size::new(cols, rows))
-                        .map_err(fail)?;
-                    self.resized_frames += 1;
-                    source = &self.resized;
-                }
-                convert(source, &mut out, self.config.format).map_err(fail)?;
+                self.fit_decoded(&mut out).map_err(fail)?;
             }
         }
         // OpenCV reallocates an output whose size or type does not fit instead of failing:
@@ -376,6 +383,19 @@ impl VideoInput {
             });
         }
         Ok(())
+    }
+
+    /// Resizes (when its size is not the configured one) and converts the decoded frame
+    /// into `out`.
+    fn fit_decoded(&mut self, out: &mut Mat) -> opencv::Result<()> {
+        let size = Size::new(self.config.width as i32, self.config.height as i32);
+        let mut source = &self.decoded;
+        if self.decoded.size()? != size {
+            imgproc::resize_def(&self.decoded, &mut self.resized, size)?;
+            self.resized_frames += 1;
+            source = &self.resized;
+        }
+        convert(source, out, self.config.format)
     }
 }
 

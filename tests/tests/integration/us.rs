@@ -291,6 +291,74 @@ fn missing_and_corrupt_sources_are_reported_and_retried_and_a_truncated_file_pla
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+#[test]
+fn a_colour_file_is_retrieved_straight_into_shared_memory_and_one_of_another_size_is_resized() {
+    let _watchdog = Watchdog::start("colour file", Duration::from_secs(120));
+    let ns = Namespace::new("us_bgr");
+    let (dir, _) = water_tank(&ns, "bgr", &["--seconds", "2", "--size", "320x240"], 60);
+    let video = format!("file:{}", dir.join("video.mkv").display());
+    let reference = Sequence::read(dir.join("video.igs.mha")).unwrap();
+    let node = ns.node("bgr-test");
+    // The file's own size (OpenCV decodes into the slice), then another one (each frame
+    // is decoded, resized and converted into the slice).
+    for (width, height) in [(320u32, 240u32), (160, 120)] {
+        let config = deployment(
+            &ns,
+            &video,
+            &format!("width = {width}\nheight = {height}\nformat = \"bgr\""),
+            50.0,
+        );
+        let mut subscriber =
+            FrameSubscriber::<UsFrameHeader>::open(&node, &services::device_frames("us"), 8)
+                .unwrap();
+        let mut driver = ns.spawn("posebus-us", &["--config", &config, "--summary"]);
+        let mut seen = Seen::default();
+        let mut worst_difference = 0u8;
+        receive_until_exit(&mut driver, &mut subscriber, |frame| {
+            let header = *frame.user_header();
+            assert_eq!((header.width, header.height), (width, height));
+            assert_eq!(header.format, pixel_format::BGR8);
+            seen.frame(&header);
+            let pixels = frame.payload();
+            // The video is gray: every decoded pixel is gray too.
+            assert!(
+                pixels.chunks_exact(3).all(|p| p[0] == p[1] && p[1] == p[2]),
+                "frame {} has colour",
+                header.stamp.device_frame
+            );
+            if width == 320 {
+                let gray = reference
+                    .image(header.stamp.device_frame as usize)
+                    .expect("a reference frame");
+                for (bgr, &g) in pixels.chunks_exact(3).zip(gray) {
+                    worst_difference = worst_difference.max(bgr[0].abs_diff(g));
+                }
+            }
+        });
+        assert!(
+            driver
+                .wait_timeout(Duration::from_secs(10))
+                .unwrap()
+                .success()
+        );
+        let summary = json(&driver);
+        // All 50 frames, but for those a stall longer than the 8-frame backlog made the
+        // driver drop (counted).
+        let dropped = summary["frames_dropped"].as_u64().unwrap();
+        assert_eq!(seen.frames + dropped, 50, "{seen:?}\n{summary}");
+        assert!(seen.device_frame_gaps <= dropped, "{seen:?}\n{summary}");
+        assert_eq!(summary["frames_rejected"], 0, "{summary}");
+        if width == 320 {
+            assert_eq!(summary["frames_resized"], 0, "{summary}");
+            // FFV1 is lossless, and the decoder turns gray into equal channels.
+            assert_eq!(worst_difference, 0, "pixels differ from the simulator's");
+        } else {
+            assert_eq!(summary["frames_resized"], seen.frames, "{summary}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Receives frames until the driver exits (30 s at most), handing each to `each`.
 fn receive_until_exit(
     driver: &mut Proc,

@@ -258,7 +258,7 @@ pub fn run(
                         // line the command is whole only after its last byte crossed.
                         let whole_ns = line_started_ns
                             + (line.len() as f64 * byte_time_ns(device.line)) as u64;
-                        let _ = clock::sleep_until_ns(whole_ns, || false);
+                        let _ = clock::sleep_until_ns(whole_ns, || shutdown.requested());
                         let mut response = device.respond(&mut scene, &line, clock::now_ns());
                         line.clear();
                         if active(FaultKind::Silence) {

@@ -29,7 +29,9 @@ pub enum LinkError {
     #[error("the line was lost: {0}")]
     Lost(std::io::Error),
     /// No complete reply before the deadline.
-    #[error("no complete reply: nothing for {timeout_ms} ms ({received} bytes received)")]
+    #[error(
+        "no complete reply within {timeout_ms} ms and the wire time of its bytes ({received} bytes received)"
+    )]
     Timeout {
         /// The timeout.
         timeout_ms: u64,
@@ -165,16 +167,18 @@ impl Link {
 
     /// Reads one reply: binary if it starts with the BX magic, text up to `\r` otherwise.
     ///
-    /// The timeout counts from the last byte received: a long reply on a slow line (three
-    /// tools with marker positions take 333 ms at 9600 baud) is not cut short, and a device
-    /// that stops sending is found as quickly as one that never answers.
+    /// The reply has `timeout_ns` plus twice the wire time of the bytes it brought: a long
+    /// reply on a slow line (three tools with marker positions take 333 ms at 9600 baud) is
+    /// not cut short, and a device that stops sending, or dribbles bytes at less than half
+    /// the line's rate, is given up on in bounded time.
     ///
     /// # Errors
-    /// [`LinkError::Timeout`] when no byte arrives for `timeout_ns` before the reply is whole;
+    /// [`LinkError::Timeout`] when the reply is not whole by then;
     /// [`LinkError::Lost`]. A BX header with a bad CRC is returned as a reply of its 6 bytes
     /// (the caller's decoder rejects it).
     pub fn read_reply(&mut self, timeout_ns: u64) -> Result<RawReply, LinkError> {
         let mut deadline = clock::now_ns() + timeout_ns;
+        let allowance_per_byte_ns = (2.0 * self.byte_time_ns()) as u64;
         let mut buffer = [0u8; 1024];
         loop {
             if let Some(reply) = self.take_reply() {
@@ -188,10 +192,8 @@ impl Link {
                 });
             }
             let n = self.read_some(&mut buffer, deadline - now)?;
-            if n > 0 {
-                self.pending.extend_from_slice(&buffer[..n]);
-                deadline = clock::now_ns() + timeout_ns;
-            }
+            self.pending.extend_from_slice(&buffer[..n]);
+            deadline += n as u64 * allowance_per_byte_ns;
         }
     }
 

@@ -61,7 +61,7 @@ pub struct SessionConfig {
     pub reply: NdiReply,
     /// Ask for marker positions (optical devices, BX).
     pub marker_positions: bool,
-    /// How long to wait for a reply's next byte.
+    /// How long to wait for a reply, beyond its bytes' time on the wire.
     pub reply_timeout_ns: u64,
     /// The tools, in deployment order.
     pub tools: Vec<ToolSpec>,

@@ -60,6 +60,9 @@ pub struct Link {
     path: PathBuf,
     baud: u32,
     pending: Vec<u8>,
+    /// Bytes of the last command sent whose wire time the next reply's deadline has not
+    /// yet allowed for.
+    unanswered_command_bytes: usize,
 }
 
 impl Link {
@@ -84,6 +87,7 @@ impl Link {
             path: path.to_path_buf(),
             baud,
             pending: Vec::with_capacity(2048),
+            unanswered_command_bytes: 0,
         })
     }
 
@@ -120,6 +124,7 @@ impl Link {
         scratch.clear();
         command.encode(scratch);
         self.port.write_all(scratch).map_err(LinkError::Lost)?;
+        self.unanswered_command_bytes = scratch.len();
         Ok(())
     }
 
@@ -167,17 +172,20 @@ impl Link {
 
     /// Reads one reply: binary if it starts with the BX magic, text up to `\r` otherwise.
     ///
-    /// The reply has `timeout_ns` plus twice the wire time of the bytes it brought: a long
-    /// reply on a slow line (three tools with marker positions take 333 ms at 9600 baud) is
-    /// not cut short, and a device that stops sending, or dribbles bytes at less than half
-    /// the line's rate, is given up on in bounded time.
+    /// The reply has `timeout_ns` beyond the wire time of the command just sent, plus twice
+    /// the wire time of the bytes it brought: a long reply on a slow line (three tools with
+    /// marker positions take 333 ms at 9600 baud, a tool definition chunk 150 ms to send)
+    /// is not cut short, and a device that stops sending, or dribbles bytes at less than
+    /// half the line's rate, is given up on in bounded time.
     ///
     /// # Errors
     /// [`LinkError::Timeout`] when the reply is not whole by then;
     /// [`LinkError::Lost`]. A BX header with a bad CRC is returned as a reply of its 6 bytes
     /// (the caller's decoder rejects it).
     pub fn read_reply(&mut self, timeout_ns: u64) -> Result<RawReply, LinkError> {
-        let mut deadline = clock::now_ns() + timeout_ns;
+        let command_ns = (self.unanswered_command_bytes as f64 * self.byte_time_ns()) as u64;
+        self.unanswered_command_bytes = 0;
+        let mut deadline = clock::now_ns() + command_ns + timeout_ns;
         let allowance_per_byte_ns = (2.0 * self.byte_time_ns()) as u64;
         let mut buffer = [0u8; 1024];
         loop {

@@ -61,7 +61,8 @@ pub struct SessionConfig {
     pub reply: NdiReply,
     /// Ask for marker positions (optical devices, BX).
     pub marker_positions: bool,
-    /// How long to wait for a reply, beyond its bytes' time on the wire.
+    /// How long to wait for a reply, beyond the command's time on the wire and twice its
+    /// own bytes'.
     pub reply_timeout_ns: u64,
     /// The tools, in deployment order.
     pub tools: Vec<ToolSpec>,

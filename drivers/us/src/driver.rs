@@ -45,6 +45,9 @@ pub struct Summary {
     pub frames_rejected: u64,
     /// Frames that arrived in another size and were resized.
     pub frames_resized: u64,
+    /// Frames OpenCV's retrieve wrote straight into shared memory (colour frames of the
+    /// configured size); the others were decoded, then converted or resized into it.
+    pub frames_in_place: u64,
     /// Frames that could not be loaned or sent.
     pub publish_errors: u64,
     /// Times the source was opened again after failing.
@@ -166,6 +169,7 @@ impl UsDriver {
             let result = self.stream(&mut input, shutdown, until_ns);
             streaming_ns += clock::now_ns() - started;
             self.summary.frames_resized += input.resized_frames;
+            self.summary.frames_in_place += input.in_place_frames;
             // Counted here, not per frame: drops right before the end of a file reach no
             // frame header.
             self.summary.frames_dropped += input.dropped_total();

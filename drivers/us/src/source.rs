@@ -91,6 +91,8 @@ pub struct VideoInput {
     grabbed: Option<Grabbed>,
     /// Frames that arrived in another size than configured (resized).
     pub resized_frames: u64,
+    /// Frames OpenCV retrieved straight into the shared-memory slice.
+    pub in_place_frames: u64,
     dropped_total: u64,
 }
 
@@ -150,6 +152,7 @@ impl VideoInput {
             retrieve_direct: config.format == PixelFormat::Bgr8,
             grabbed: None,
             resized_frames: 0,
+            in_place_frames: 0,
             dropped_total: 0,
         })
     }
@@ -361,7 +364,9 @@ impl VideoInput {
                 if !capture.retrieve(&mut out, 0).map_err(fail)? || out.empty() {
                     return Err(not_decoded());
                 }
-                if out.data() != data {
+                if out.data() == data {
+                    self.in_place_frames += 1;
+                } else {
                     self.retrieve_direct = false;
                     self.decoded = std::mem::replace(&mut out, over_dst(dst).map_err(fail)?);
                     self.fit_decoded(&mut out).map_err(fail)?;

@@ -225,8 +225,8 @@ pub struct NdiDevice {
     pub reply: NdiReply,
     /// Ask for each tool's marker positions (BX option 0x0008) where the device has them.
     pub marker_positions: bool,
-    /// How long the driver waits for a reply, beyond the time its bytes take on the line,
-    /// before it counts the device as silent, ns.
+    /// How long the driver waits for a reply, beyond the time the command and the reply's
+    /// bytes take on the line, before it counts the device as silent, ns.
     pub reply_timeout_ns: u64,
     /// The driver's scheduling (default: `SCHED_FIFO` 60 and locked memory when
     /// permitted, so that polling keeps up with the device's frames on a loaded host).

@@ -214,7 +214,7 @@ fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
         && hidden.last().is_none_or(|&(t, _)| {
             t < hidden
                 .first()
-                .map_or(u64::MAX, |&(t0, _)| t0 + 7_600_000_000)
+                .map_or(u64::MAX, |&(t0, _)| t0 + 8_600_000_000)
         })
     {
         std::thread::sleep(Duration::from_millis(20));
@@ -258,7 +258,7 @@ fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
             .iter()
             .find(|&&(t, _)| t >= occluded_meas)
             .map(|&(_, published)| published)
-            .expect("an EM frame during the occlusion");
+            .expect("an EM frame measured after the occluded optical frame");
         let ready = occluded_published.max(em_published);
         let during: Vec<&FusedPose> = poses
             .iter()
@@ -284,23 +284,28 @@ fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
             fusion.stderr()
         );
         // A pose may still say full optical while the first occluded optical frame is in
-        // flight, but only if the frame it was fused from predates the occlusion: it never
-        // claims markers it did not see.
-        let claimed: Vec<_> = poses
+        // flight, never once the fusion could have it (1 ms after its publish stamp): it
+        // does not claim markers it did not see.
+        let claimed: Vec<u64> = poses
             .iter()
-            .filter(|p| p.t_tick_ns >= from && p.t_tick_ns <= to)
-            .filter(|p| p.status & status::FULL_OPTICAL != 0 && p.t_meas_ns >= from)
-            .map(|p| (p.t_tick_ns - from, p.t_meas_ns as i64 - from as i64))
+            .filter(|p| p.t_tick_ns > occluded_published + 1_000_000 && p.t_tick_ns <= to)
+            .filter(|p| p.status & status::FULL_OPTICAL != 0)
+            .map(|p| (p.t_tick_ns - occluded_published) / 1_000_000)
             .collect();
         assert!(
             claimed.is_empty(),
-            "full optical from frames taken while {mask:#b} hidden (tick, measurement after onset, ns): {claimed:?}"
+            "full optical while {mask:#b} hidden, ms after the frame showing it was published: {claimed:?}"
         );
     }
     let clear: Vec<&FusedPose> = poses
         .iter()
         .filter(|p| p.t_tick_ns > span(0b1111).1 + 500_000_000)
         .collect();
+    assert!(
+        clear.len() > 100,
+        "{} poses after the occlusions",
+        clear.len()
+    );
     assert!(
         clear
             .iter()

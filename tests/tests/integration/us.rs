@@ -342,18 +342,26 @@ fn a_colour_file_is_retrieved_straight_into_shared_memory_and_one_of_another_siz
                 .success()
         );
         let summary = json(&driver);
-        // All 50 frames, but for those a stall longer than the 8-frame backlog made the
-        // driver drop (counted).
+        // All 50 frames, but for those a stall made the driver drop (beyond its 8-frame
+        // backlog) or the channel overwrite (beyond this reader's queue of 8): counted.
         let dropped = summary["frames_dropped"].as_u64().unwrap();
-        assert_eq!(seen.frames + dropped, 50, "{seen:?}\n{summary}");
-        assert!(seen.device_frame_gaps <= dropped, "{seen:?}\n{summary}");
+        let lost = subscriber.counters().lost;
+        let published = seen.frames + lost;
+        assert_eq!(published + dropped, 50, "{seen:?}, {lost} lost\n{summary}");
+        assert!(
+            seen.device_frame_gaps <= dropped + lost,
+            "{seen:?}\n{summary}"
+        );
+        assert_eq!(summary["frames_published"], published, "{summary}");
         assert_eq!(summary["frames_rejected"], 0, "{summary}");
         if width == 320 {
             assert_eq!(summary["frames_resized"], 0, "{summary}");
+            assert_eq!(summary["frames_in_place"], published, "{summary}");
             // FFV1 is lossless, and the decoder turns gray into equal channels.
             assert_eq!(worst_difference, 0, "pixels differ from the simulator's");
         } else {
-            assert_eq!(summary["frames_resized"], seen.frames, "{summary}");
+            assert_eq!(summary["frames_resized"], published, "{summary}");
+            assert_eq!(summary["frames_in_place"], 0, "{summary}");
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -371,6 +379,10 @@ fn receive_until_exit(
         while let Some(frame) = subscriber.receive().unwrap() {
             each(&frame);
         }
+    }
+    // What the driver published between the last read and its exit.
+    while let Some(frame) = subscriber.receive().unwrap() {
+        each(&frame);
     }
 }
 

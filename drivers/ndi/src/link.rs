@@ -30,7 +30,7 @@ pub enum LinkError {
     Lost(std::io::Error),
     /// No complete reply before the deadline.
     #[error(
-        "no complete reply within {timeout_ms} ms and the wire time of its bytes ({received} bytes received)"
+        "no complete reply within {timeout_ms} ms beyond the wire time of the command and of its bytes ({received} bytes received)"
     )]
     Timeout {
         /// The timeout.

@@ -24,6 +24,17 @@ fn json(process: &Proc) -> Value {
         .unwrap_or_else(|e| panic!("{e}: {}\n{}", process.stdout(), process.stderr()))
 }
 
+/// Waits up to `timeout_s` for `process` to exit successfully; the JSON it printed.
+fn json_at_exit(process: &mut Proc, timeout_s: u64) -> Value {
+    let status = process.wait_timeout(Duration::from_secs(timeout_s));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "{status:?}\n{}",
+        process.stderr()
+    );
+    json(process)
+}
+
 /// What a test consumer saw of the frame channel.
 #[derive(Default, Debug)]
 struct Seen {
@@ -97,15 +108,7 @@ fn the_water_tank_latency_is_recovered_and_its_video_streams_at_rate_without_los
             plot.to_str().unwrap(),
         ],
     );
-    assert!(
-        calibrate
-            .wait_timeout(Duration::from_secs(60))
-            .unwrap()
-            .success(),
-        "{}",
-        calibrate.stderr()
-    );
-    let result = json(&calibrate);
+    let result = json_at_exit(&mut calibrate, 60);
     let lag_s = result["lag_s"].as_f64().unwrap();
     assert!((lag_s - 0.0315).abs() < 0.001, "{result}");
     assert!(result["quality"].as_f64().unwrap() > 0.95, "{result}");
@@ -144,13 +147,7 @@ fn the_water_tank_latency_is_recovered_and_its_video_streams_at_rate_without_los
             }
         }
     });
-    assert!(
-        driver
-            .wait_timeout(Duration::from_secs(10))
-            .unwrap()
-            .success()
-    );
-    let summary = json(&driver);
+    let summary = json_at_exit(&mut driver, 10);
     assert!(
         mismatched.is_empty(),
         "frames differ from the simulator's: {mismatched:?}"
@@ -196,13 +193,7 @@ fn a_1080p60_stream_is_published_at_rate_and_every_frame_is_whole() {
         }
         seen.frame(&header);
     });
-    assert!(
-        driver
-            .wait_timeout(Duration::from_secs(10))
-            .unwrap()
-            .success()
-    );
-    let summary = json(&driver);
+    let summary = json_at_exit(&mut driver, 10);
     assert_eq!(torn, 0);
     assert_eq!(subscriber.counters().rejected, 0);
     assert_eq!(seen.disorder, 0);
@@ -278,15 +269,9 @@ fn missing_and_corrupt_sources_are_reported_and_retried_and_a_truncated_file_pla
         50.0,
     );
     let mut driver = ns.spawn("posebus-us", &["--config", &config, "--summary"]);
-    assert!(
-        driver
-            .wait_timeout(Duration::from_secs(30))
-            .unwrap()
-            .success(),
-        "{}",
-        driver.stderr()
-    );
-    let published = json(&driver)["frames_published"].as_u64().unwrap();
+    let published = json_at_exit(&mut driver, 30)["frames_published"]
+        .as_u64()
+        .unwrap();
     assert!((10..50).contains(&published), "{published} of 50 frames");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -335,13 +320,7 @@ fn a_colour_file_is_retrieved_straight_into_shared_memory_and_one_of_another_siz
                 }
             }
         });
-        assert!(
-            driver
-                .wait_timeout(Duration::from_secs(10))
-                .unwrap()
-                .success()
-        );
-        let summary = json(&driver);
+        let summary = json_at_exit(&mut driver, 10);
         // All 50 frames, but for those a stall made the driver drop (beyond its 8-frame
         // backlog) or the channel overwrite (beyond this reader's queue of 8): counted.
         let dropped = summary["frames_dropped"].as_u64().unwrap();
@@ -397,13 +376,6 @@ fn water_tank(ns: &Namespace, name: &str, args: &[&str], timeout_s: u64) -> (Pat
     let mut command = vec!["watertank", "--out", dir.to_str().unwrap()];
     command.extend_from_slice(args);
     let mut sim = ns.spawn("posebus-sim", &command);
-    assert!(
-        sim.wait_timeout(Duration::from_secs(timeout_s))
-            .unwrap()
-            .success(),
-        "{}",
-        sim.stderr()
-    );
-    let session = json(&sim);
+    let session = json_at_exit(&mut sim, timeout_s);
     (dir, session)
 }

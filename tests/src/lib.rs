@@ -1,8 +1,8 @@
 //! Harness for posebus's cross-process tests: every test gets its own iceoryx2 namespace,
 //! starts the real binaries in it, and removes the namespace's files at the end.
 //!
-//! The binaries must be built first (`cargo build --workspace`; the project's test command
-//! does it): the tests find them next to the test executable's directory.
+//! The binaries must be built first (`cargo build --workspace --all-targets`; the project's
+//! test command does it): the tests find them next to the test executable's directory.
 
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -32,7 +32,7 @@ pub fn bin(name: &str) -> PathBuf {
     let path = bin_dir().join(name);
     assert!(
         path.exists(),
-        "{} is not built: run `cargo build --workspace` before the tests (`./dev test` does)",
+        "{} is not built: run `cargo build --workspace --all-targets` before the tests (`./dev test` does)",
         path.display()
     );
     path
@@ -357,9 +357,10 @@ pub fn wait_until(timeout: Duration, mut condition: impl FnMut() -> bool) -> boo
     condition()
 }
 
-/// A bare 1 kHz deadline loop (`SCHED_FIFO` when permitted) running beside a test: the
-/// share of periods it manages to run is what this machine allows in the same window, the
-/// baseline rates are judged against (the hypervisor of a shared VM stalls every vCPU).
+/// A bare deadline loop running beside a test: the share of its periods it manages to run
+/// is what this machine allows a loop of that kind in the same window, the baseline a
+/// process's rate is judged against (the hypervisor of a shared VM stalls every vCPU, and
+/// another job may be using the cores).
 pub struct ReferenceLoop {
     stop: Arc<AtomicBool>,
     ticks: Arc<AtomicU64>,
@@ -368,18 +369,31 @@ pub struct ReferenceLoop {
 }
 
 impl ReferenceLoop {
-    /// Starts the loop on its own thread.
+    /// A 1 kHz loop under `SCHED_FIFO` where permitted, like the fusion's: the baseline of a
+    /// real-time loop.
     pub fn start() -> Self {
+        Self::spawn(1_000_000, true)
+    }
+
+    /// A loop at `rate_hz` with the default scheduler, like a driver's or a server's: the
+    /// baseline of an ordinary process, which also shares the cores with everything else.
+    pub fn ordinary(rate_hz: f64) -> Self {
+        Self::spawn((1e9 / rate_hz) as u64, false)
+    }
+
+    fn spawn(period_ns: u64, fifo: bool) -> Self {
         let stop = Arc::new(AtomicBool::new(false));
         let ticks = Arc::new(AtomicU64::new(0));
         let skipped = Arc::new(AtomicU64::new(0));
         let (s, t, k) = (Arc::clone(&stop), Arc::clone(&ticks), Arc::clone(&skipped));
         let thread = std::thread::spawn(move || {
-            realtime::apply(&RealtimeRequest {
-                fifo_priority: Some(80),
-                ..Default::default()
-            });
-            let mut lp = DeadlineLoop::starting_now(1_000_000);
+            if fifo {
+                realtime::apply(&RealtimeRequest {
+                    fifo_priority: Some(80),
+                    ..Default::default()
+                });
+            }
+            let mut lp = DeadlineLoop::starting_now(period_ns);
             while let Some(tick) = lp.wait(&s) {
                 t.fetch_add(1, Ordering::Relaxed);
                 k.fetch_add(tick.skipped, Ordering::Relaxed);

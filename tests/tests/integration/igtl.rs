@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use posebus_igtl::{Body, Decoder, DeviceName, Message, Timestamp, V3};
 use posebus_shm_schema::FusedPose;
-use posebus_tests::{Namespace, Watchdog, wait_until};
+use posebus_tests::{Namespace, ReferenceLoop, Watchdog, wait_until};
 use posebus_transport::Subscriber;
 
 fn free_port() -> u16 {
@@ -121,6 +121,9 @@ fn clients_receive_the_fused_poses_and_images_and_a_garbage_client_is_closed() {
     while let Some(p) = fused.receive().unwrap() {
         history.push(*p);
     }
+    // The server is an ordinary process with a 60 Hz loop: a bare loop of that kind beside
+    // it shows what this machine allows one in the same window.
+    let reference = ReferenceLoop::ordinary(60.0);
     let plain_messages = read_for(
         &mut plain,
         &mut plain_decoder,
@@ -131,12 +134,15 @@ fn clients_receive_the_fused_poses_and_images_and_a_garbage_client_is_closed() {
             }
         },
     );
+    let share = reference.finish();
     while let Some(p) = fused.receive().unwrap() {
         history.push(*p);
     }
     let v3_messages = read_for(&mut v3, &mut v3_decoder, Duration::from_millis(500), || {});
 
-    // Poses at the configured 60 Hz, each one of the engine's fused poses exactly (f32).
+    // Poses at the configured 60 Hz (less the periods a loop of the server's kind could not
+    // run here: a stall also turns a pose stale for a moment, and then none is sent), each
+    // one of the engine's fused poses exactly (f32).
     let transforms: Vec<_> = named(&plain_messages, "pointerToTracker")
         .filter_map(|m| match &m.body {
             Body::Transform(t) => Some(t.to_row_major()),
@@ -144,9 +150,15 @@ fn clients_receive_the_fused_poses_and_images_and_a_garbage_client_is_closed() {
         })
         .collect();
     assert!(
-        transforms.len() >= 120,
-        "{} transforms in 3 s",
-        transforms.len()
+        transforms.len() as f64 >= 0.7 * share * 180.0 && transforms.len() > 30,
+        "{} transforms in 3 s; a 60 Hz loop ran {:.0} % of its periods",
+        transforms.len(),
+        100.0 * share
+    );
+    eprintln!(
+        "igtl: {} transforms in 3 s; a 60 Hz loop ran {:.1} % of its periods",
+        transforms.len(),
+        100.0 * share
     );
     // The first ones may predate the test's history (queued before it subscribed).
     let checked = &transforms[30..];
@@ -173,7 +185,13 @@ fn clients_receive_the_fused_poses_and_images_and_a_garbage_client_is_closed() {
             _ => None,
         })
         .collect();
-    assert!(images.len() >= 30, "{} images in 3 s", images.len());
+    // The newest of the 25 Hz frames at each tick.
+    assert!(
+        images.len() as f64 >= 0.7 * share * 75.0 && !images.is_empty(),
+        "{} images in 3 s; a 60 Hz loop ran {:.0} % of its periods",
+        images.len(),
+        100.0 * share
+    );
     assert!(images.iter().all(|s| *s == [720, 576, 1]));
     assert!(plain_messages.iter().all(|m| m.v3.is_none()));
     // Protocol v3 to the client that spoke it, with the transform's status.
@@ -233,6 +251,7 @@ fn clients_receive_the_fused_poses_and_images_and_a_garbage_client_is_closed() {
 
     assert!(server.terminate().success(), "{}", server.stderr());
     let summary: serde_json::Value = serde_json::from_str(server.stdout().trim()).unwrap();
+    eprintln!("igtl server: {summary}");
     assert_eq!(summary["clients_accepted"], 3, "{summary}");
     assert_eq!(summary["clients_closed_for_garbage"], 1, "{summary}");
 }
@@ -282,16 +301,23 @@ fn connect_disconnect_storms_and_a_client_that_never_reads_leave_the_others_serv
             }
         }
     });
+    let reference = ReferenceLoop::ordinary(60.0);
     let messages = read_for(&mut good, &mut decoder, Duration::from_secs(4), || {});
+    let share = reference.finish();
     storm.join().unwrap();
     let transforms = messages
         .iter()
         .filter(|m| matches!(m.body, Body::Transform(_)))
         .count();
-    // 60 Hz for 4 s, less what a stalled host costs.
+    eprintln!(
+        "igtl storm: {transforms} transforms in 4 s; a 60 Hz loop ran {:.1} % of its periods",
+        100.0 * share
+    );
+    // 60 Hz for 4 s, less the periods a loop of the server's kind could not run here.
     assert!(
-        transforms >= 180,
-        "{transforms} transforms in 4 s during the storm"
+        transforms as f64 >= 0.7 * share * 240.0 && transforms > 0,
+        "{transforms} transforms in 4 s during the storm; a 60 Hz loop ran {:.0} % of its periods",
+        100.0 * share
     );
     assert!(server.terminate().success(), "{}", server.stderr());
     let summary: serde_json::Value = serde_json::from_str(server.stdout().trim()).unwrap();

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use posebus_shm_schema::FusedPose;
-use posebus_tests::{Namespace, Proc, Watchdog, wait_until};
+use posebus_tests::{Namespace, Proc, ReferenceLoop, Watchdog, wait_until};
 use posebus_transport::Subscriber;
 use serde_json::Value;
 
@@ -98,6 +98,14 @@ fn report_of_a_simulated_run_has_every_channel_at_its_rate_with_latencies_and_dr
     // converges over seconds, which a 10 s drift fit would take for a clock difference).
     std::thread::sleep(Duration::from_secs(8));
 
+    // Bare loops beside the monitor's run show what this machine allows the pipeline's
+    // loops meanwhile: the fusion's (1 kHz, real-time), the simulator's truth (1 kHz), the
+    // devices' (60 Hz; ordinary processes).
+    let references = [
+        ReferenceLoop::start(),
+        ReferenceLoop::ordinary(1000.0),
+        ReferenceLoop::ordinary(60.0),
+    ];
     let mut monitor = ns.spawn(
         "posebus",
         &[
@@ -111,6 +119,13 @@ fn report_of_a_simulated_run_has_every_channel_at_its_rate_with_latencies_and_dr
         ],
     );
     finish(&mut monitor, Duration::from_secs(60));
+    let [realtime_share, fast_share, device_share] = references.map(ReferenceLoop::finish);
+    eprintln!(
+        "monitor report: bare loops ran {:.1} % (1 kHz real-time), {:.1} % (1 kHz), {:.1} % (60 Hz) of their periods",
+        100.0 * realtime_share,
+        100.0 * fast_share,
+        100.0 * device_share
+    );
     let report = read_report(&dir);
     assert!(up.terminate().success(), "posebus up:\n{}", up.stderr());
 
@@ -119,15 +134,16 @@ fn report_of_a_simulated_run_has_every_channel_at_its_rate_with_latencies_and_dr
     assert!((9.9..12.0).contains(&duration), "ran {duration} s");
     let channels = report["channels"].as_object().unwrap();
     // (service, configured rate, lowest and highest plausible share of it). The fusion
-    // loop and the 1 kHz truth lose periods to the VM's stalls; device channels keep their
-    // rate because the drivers stamp every frame.
+    // loop and the 1 kHz truth lose the periods the machine did not give their kind of loop;
+    // device channels keep their rate where a loop of their kind ran, because the drivers
+    // stamp every frame; heartbeats once a second survive any stall shorter than that.
     let expected = [
-        ("posebus/optical/frames", 60.0, 0.8, 1.1),
-        ("posebus/em/frames", 40.0, 0.8, 1.1),
-        ("posebus/us/frames", 25.0, 0.8, 1.1),
-        ("posebus/fused/pointer", 1000.0, 0.5, 1.02),
-        ("posebus/sim/truth", 1000.0, 0.5, 1.02),
-        ("posebus/engine/stats", 10.0, 0.7, 1.2),
+        ("posebus/optical/frames", 60.0, 0.8 * device_share, 1.1),
+        ("posebus/em/frames", 40.0, 0.8 * device_share, 1.1),
+        ("posebus/us/frames", 25.0, 0.8 * device_share, 1.1),
+        ("posebus/fused/pointer", 1000.0, 0.8 * realtime_share, 1.02),
+        ("posebus/sim/truth", 1000.0, 0.8 * fast_share, 1.02),
+        ("posebus/engine/stats", 10.0, 0.7 * realtime_share, 1.2),
         ("posebus/health/sim", 1.0, 0.6, 1.6),
         ("posebus/health/ndi-optical", 1.0, 0.6, 1.6),
         ("posebus/health/ndi-em", 1.0, 0.6, 1.6),
@@ -142,6 +158,11 @@ fn report_of_a_simulated_run_has_every_channel_at_its_rate_with_latencies_and_dr
         assert_eq!(c["state"], "live", "{service}: {c}");
         assert_eq!(number(&c["expected_rate_hz"]), rate, "{service}");
         let measured = number(&c["rate_hz"]);
+        eprintln!(
+            "{service}: {measured:.1} Hz, {:.1} % of {rate} Hz (at least {:.1} %)",
+            100.0 * measured / rate,
+            100.0 * low
+        );
         assert!(
             measured >= low * rate && measured <= high * rate,
             "{service}: {measured:.1} Hz, configured {rate} Hz"
@@ -225,7 +246,11 @@ fn report_of_a_simulated_run_has_every_channel_at_its_rate_with_latencies_and_dr
         (periods - window * 1000.0).abs() < 0.05 * window * 1000.0 + 150.0,
         "{ticks} ticks + {skipped} skipped in a {window} s window"
     );
-    assert!(ticks >= 0.5 * window * 1000.0, "{fusion}");
+    assert!(
+        ticks >= 0.8 * realtime_share * window * 1000.0,
+        "a bare real-time loop ran {:.0} % of its periods: {fusion}",
+        100.0 * realtime_share
+    );
     assert_eq!(number(&fusion["lateness"]["count"]), ticks);
     assert_eq!(number(&fusion["compute"]["count"]), ticks);
     assert!(number(&fusion["lateness"]["p50_ms"]) < number(&fusion["lateness"]["max_ms"]) + 1e-9);

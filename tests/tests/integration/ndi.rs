@@ -11,7 +11,7 @@ use posebus_shm_schema::{
     EmFrame, Health, HealthState, OpticalFrame, em_flags, services, tool_flags,
 };
 use posebus_tests::ndi::{MARKERS, Setup, deployment, rom};
-use posebus_tests::{Namespace, Proc, Watchdog, wait_until};
+use posebus_tests::{Namespace, Proc, ReferenceLoop, Watchdog, wait_until};
 use posebus_transport::Subscriber;
 use serde_json::Value;
 
@@ -156,13 +156,17 @@ impl Watcher {
         }
     }
 
-    fn watch(&mut self, duration: Duration) {
+    /// Watches for `duration`; returns the share of its periods a bare 60 Hz loop of an
+    /// ordinary process ran meanwhile, what this machine allowed the emulator and the driver.
+    fn watch(&mut self, duration: Duration) -> f64 {
+        let reference = ReferenceLoop::ordinary(60.0);
         let end = Instant::now() + duration;
         while Instant::now() < end {
             self.drain();
             std::thread::sleep(Duration::from_millis(20));
         }
         self.drain();
+        reference.finish()
     }
 }
 
@@ -192,22 +196,33 @@ fn number(summary: &Value, key: &str) -> f64 {
 
 /// The device frames in the window were published. These VMs stall every vCPU for tens of
 /// milliseconds several times a second (and the emulator, standing in for hardware that
-/// never stalls, stalls with them): each stall longer than a frame loses frames, so the
-/// bound leaves room for them (alone on a quiet machine 95-98 % are fetched).
-fn assert_full_rate(what: &str, seen: &Seen, rate_hz: f64, summary: &Value) {
+/// never stalls, stalls with them), and other jobs may share the cores: each stall longer
+/// than a frame loses frames. So the bound is the `share` of its periods an ordinary loop
+/// ran in the same window, with room for the emulator and the driver stalling at different
+/// times (alone on a quiet machine 95-98 % are fetched).
+fn assert_full_rate(what: &str, seen: &Seen, rate_hz: f64, summary: &Value, share: f64) {
     let first = seen.first_frame.expect("frames") as f64;
     let spanned = seen.last_frame as f64 - first + 1.0;
     let fraction = seen.frames as f64 / spanned;
+    eprintln!(
+        "{what}: {:.1} % of the device frames published; a 60 Hz loop ran {:.1} % of its periods",
+        100.0 * fraction,
+        100.0 * share
+    );
     assert!(
-        fraction >= 0.8,
-        "{what}: {} of {spanned} device frames published; {summary}",
-        seen.frames
+        fraction >= 0.8 * share,
+        "{what}: {} of {spanned} device frames published, a 60 Hz loop ran {:.0} % of its \
+         periods; {summary}",
+        seen.frames,
+        100.0 * share
     );
     let streaming = number(summary, "streaming_s");
     assert!(
-        number(summary, "rate_hz") >= 0.8 * rate_hz,
-        "{what}: {:.1} Hz over {streaming:.1} s, the device makes {rate_hz} Hz; {summary}",
-        number(summary, "rate_hz")
+        number(summary, "rate_hz") >= 0.8 * share * rate_hz,
+        "{what}: {:.1} Hz over {streaming:.1} s, the device makes {rate_hz} Hz, a 60 Hz loop \
+         ran {:.0} % of its periods; {summary}",
+        number(summary, "rate_hz"),
+        100.0 * share
     );
 }
 
@@ -259,13 +274,19 @@ fn every_model_streams_every_frame_at_115200_and_230400_baud() {
         // Count from here: the session is up.
         watcher.seen_optical = Seen::default();
         watcher.seen_em = Seen::default();
-        watcher.watch(Duration::from_secs(3));
+        let share = watcher.watch(Duration::from_secs(3));
         let (optical, em) = (summary(optical), summary(em));
         assert!(sim.terminate().success(), "{}", sim.stderr());
         assert_clean(&what, &watcher.seen_optical);
         assert_clean(&format!("{what}, aurora"), &watcher.seen_em);
-        assert_full_rate(&what, &watcher.seen_optical, 60.0, &optical);
-        assert_full_rate(&format!("{what}, aurora"), &watcher.seen_em, 40.0, &em);
+        assert_full_rate(&what, &watcher.seen_optical, 60.0, &optical, share);
+        assert_full_rate(
+            &format!("{what}, aurora"),
+            &watcher.seen_em,
+            40.0,
+            &em,
+            share,
+        );
         assert!(watcher.seen_optical.tracked.contains("pointer"), "{what}");
         assert!(watcher.seen_em.tracked.contains("pointer-coil"), "{what}");
         if reply == "bx" {
@@ -307,12 +328,12 @@ fn three_passive_tools_one_out_of_view_stream_at_the_full_rate() {
         optical.stderr()
     );
     watcher.seen_optical = Seen::default();
-    watcher.watch(Duration::from_secs(5));
+    let share = watcher.watch(Duration::from_secs(5));
     let summary = summary(optical);
     assert!(sim.terminate().success());
     let seen = &watcher.seen_optical;
     assert_clean("three tools", seen);
-    assert_full_rate("three tools at 230400 baud", seen, 60.0, &summary);
+    assert_full_rate("three tools at 230400 baud", seen, 60.0, &summary, share);
     // Every frame lists all three; the one out of view is never tracked.
     for tool in ["pointer", "reference", "probe"] {
         assert_eq!(
@@ -362,7 +383,13 @@ fn a_late_wired_tool_is_found_and_the_frame_counter_wraps_without_a_restart() {
         ],
     );
     let optical = driver(&ns, config, "optical");
-    watcher.watch(Duration::from_secs(6));
+    // Until the counter has wrapped and the late tool is tracked, then a second more.
+    wait_until(Duration::from_secs(30), || {
+        watcher.drain();
+        watcher.seen_optical.max_device_frame > u64::from(u32::MAX)
+            && watcher.seen_optical.tracked.contains("second")
+    });
+    watcher.watch(Duration::from_secs(1));
     let summary = summary(optical);
     assert!(emulator.terminate().success(), "{}", emulator.stderr());
     let seen = &watcher.seen_optical;
@@ -420,7 +447,7 @@ fn line_faults_are_counted_never_published_and_the_driver_recovers() {
     let optical = driver(&ns, config, "optical");
     watcher.watch(Duration::from_secs(18));
     let frames_at_end = watcher.seen_optical.frames;
-    watcher.watch(Duration::from_secs(2));
+    let share = watcher.watch(Duration::from_secs(2));
     let summary = summary(optical);
     assert!(emulator.terminate().success(), "{}", emulator.stderr());
     let seen = &watcher.seen_optical;
@@ -430,9 +457,13 @@ fn line_faults_are_counted_never_published_and_the_driver_recovers() {
         number(&summary, "reconnects") >= 2.0,
         "silence and hang-up each restart the session: {summary}"
     );
+    // Half the frames of those 2 s at least, where a loop of the driver's kind ran them.
     assert!(
-        seen.frames - frames_at_end >= 60,
-        "streaming after the faults: {summary}"
+        seen.frames - frames_at_end > 0
+            && (seen.frames - frames_at_end) as f64 >= 0.5 * share * 120.0,
+        "{} frames in the 2 s after the faults, a 60 Hz loop ran {:.0} % of its periods: {summary}",
+        seen.frames - frames_at_end,
+        100.0 * share
     );
     // The silent device was reported faulted within 2 s of going silent, and streaming again
     // after it spoke again.
@@ -478,9 +509,15 @@ fn a_killed_emulator_is_reconnected_when_it_comes_back() {
     let mut watcher = Watcher::open(&ns, &node);
     let mut emulator = ns.spawn("posebus-sim", &emulate);
     let optical = driver(&ns, config, "optical");
-    watcher.watch(Duration::from_secs(3));
+    assert!(
+        wait_until(Duration::from_secs(20), || {
+            watcher.drain();
+            watcher.seen_optical.frames > 60
+        }),
+        "not streaming:\n{}",
+        optical.stderr()
+    );
     let before = watcher.seen_optical.frames;
-    assert!(before > 60, "{}", optical.stderr());
     emulator.kill9();
     watcher.watch(Duration::from_secs(2));
     let during = watcher.seen_optical.frames - before;

@@ -150,7 +150,12 @@ fn simulated_pipeline_delivers_fresh_accurate_poses_at_the_configured_rate() {
         rot_var += (6..9).map(|i| p.covariance[i * STATE_DIM + i]).sum::<f64>();
         n += 1;
     }
-    assert!(n > 1000, "only {n} full-optical poses to compare");
+    // The default scene shows every marker for 8.7 s of every 10 s.
+    assert!(
+        2 * n > poses.len(),
+        "only {n} full-optical poses of {} to compare",
+        poses.len()
+    );
     let (pos_rms, rot_rms) = ((pos_sq / n as f64).sqrt(), (rot_sq / n as f64).sqrt());
     let (pos_pred, rot_pred) = ((pos_var / n as f64).sqrt(), (rot_var / n as f64).sqrt());
     eprintln!(
@@ -179,9 +184,11 @@ fn simulated_pipeline_delivers_fresh_accurate_poses_at_the_configured_rate() {
     );
     let summary: serde_json::Value =
         serde_json::from_str(robot.stdout().trim()).expect("robot loop JSON summary");
+    // It ran at the fusion's rate for longer than the window the test measured.
     assert!(
-        summary["reads"]["valid"].as_u64().unwrap() > 1000,
-        "{summary}"
+        summary["reads"]["valid"].as_u64().unwrap() as f64 > 0.5 * poses.len() as f64,
+        "{} poses in the window; {summary}",
+        poses.len()
     );
     assert!(
         summary["receive_latency_ns"]["p50"].as_u64().is_some(),

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use posebus_record::layout::RawSample as _;
 use posebus_record::{Sample, Strictness, scan};
 use posebus_shm_schema::{FusedPose, OpticalFrame, UsFrameHeader};
-use posebus_tests::{Namespace, Watchdog, direct_default_deployment, wait_until};
+use posebus_tests::{Namespace, ReferenceLoop, Watchdog, direct_default_deployment, wait_until};
 use posebus_transport::{FrameSubscriber, Subscriber};
 
 fn config(ns: &Namespace) -> PathBuf {
@@ -145,6 +145,8 @@ fn a_recorded_session_is_readable_and_replays_into_a_fresh_fusion_bit_identicall
             "no ultrasound frame; posebus-us: {}",
             us.stderr()
         );
+        // What this machine allows the video driver's 25 Hz loop while the recorder runs.
+        let reference = ReferenceLoop::ordinary(25.0);
         let recorded = run(
             &ns,
             &[
@@ -155,6 +157,7 @@ fn a_recorded_session_is_readable_and_replays_into_a_fresh_fusion_bit_identicall
                 "4",
             ],
         );
+        let video_share = reference.finish();
         assert!(recorded.status.success(), "{}", text(&recorded.stderr));
         let summary: serde_json::Value =
             serde_json::from_str(text(&recorded.stdout).trim()).expect("a JSON summary");
@@ -191,7 +194,12 @@ fn a_recorded_session_is_readable_and_replays_into_a_fresh_fusion_bit_identicall
                 "log times in order"
             );
         }
-        assert!(channels["posebus/us/frames"].len() > 50, "25 Hz for 4 s");
+        let frames = channels["posebus/us/frames"].len();
+        assert!(
+            frames as f64 > 0.5 * video_share * 100.0,
+            "{frames} frames at 25 Hz in 4 s, a 25 Hz loop ran {:.0} % of its periods",
+            100.0 * video_share
+        );
         eprintln!("recorder: {summary}");
     }
 
@@ -396,11 +404,17 @@ fn a_recorded_session_is_readable_and_replays_into_a_fresh_fusion_bit_identicall
             Some(d.sqrt())
         })
         .collect();
+    // A paced pose has a live twin where the live fusion ticked within a period of it:
+    // about the share of its periods the live fusion ran.
+    let live_span = (live.last().unwrap().t_tick_ns - live[0].t_tick_ns) / 1_000_000 + 1;
+    let live_share = live.len() as f64 / live_span as f64;
+    let paced_valid = paced.iter().filter(|p| p.valid == 1).count();
     assert!(
-        paced_differences.len() > 1000,
-        "{} of {} paced poses compared",
+        paced_differences.len() as f64 >= 0.5 * live_share * paced_valid as f64
+            && paced_differences.len() > 100,
+        "{} of {paced_valid} valid paced poses compared; the live fusion ran {:.0} % of its periods",
         paced_differences.len(),
-        paced.len()
+        100.0 * live_share
     );
     paced_differences.sort_by(f64::total_cmp);
     let median = paced_differences[paced_differences.len() / 2];

@@ -23,8 +23,9 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use posebus_client::PoseReader;
-use posebus_rt::{DeadlineLoop, RealtimeRequest, Shutdown, clock, realtime};
+use posebus_rt::{DeadlineLoop, RealtimeRequest, Shutdown, realtime};
 use posebus_shm_schema::FusedPose;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::services::Topic;
 use posebus_tests::{Namespace, Proc};
 use posebus_transport::iceoryx2::prelude::*;

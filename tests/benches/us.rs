@@ -19,8 +19,8 @@
 
 use std::time::{Duration, Instant};
 
-use posebus_rt::clock;
 use posebus_shm_schema::UsFrameHeader;
+use posebus_shm_schema::clock;
 use posebus_tests::{Namespace, Proc};
 use posebus_transport::FrameSubscriber;
 use posebus_transport::iceoryx2;

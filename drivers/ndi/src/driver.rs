@@ -17,7 +17,8 @@ use posebus_ndi_capi::bx::{BxHandle, MARKER_MISSING};
 use posebus_ndi_capi::rom::ToolDefinition;
 use posebus_ndi_capi::tx::TxStatus;
 use posebus_ndi_capi::{Baud, HandleStatus, Transform, port_status};
-use posebus_rt::{Shutdown, clock};
+use posebus_rt::Shutdown;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::{
     EmFrame, EmSensor, HealthState, MAX_MARKERS_PER_TOOL, Name, OpticalFrame, OpticalTool, Pose,
     Stamp, em_flags, tool_flags,

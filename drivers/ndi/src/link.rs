@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use posebus_ndi_capi::bx;
 use posebus_ndi_capi::command::Command;
-use posebus_rt::clock;
+use posebus_shm_schema::clock;
 use serialport::{ClearBuffer, SerialPort, TTYPort};
 use thiserror::Error;
 

@@ -7,7 +7,8 @@ use anyhow::Context as _;
 use clap::Parser;
 use posebus_config::{Deployment, Driver};
 use posebus_ndi::driver::{NdiDriver, process_name};
-use posebus_rt::{Shutdown, clock};
+use posebus_rt::Shutdown;
+use posebus_shm_schema::clock;
 
 /// The posebus driver for NDI Combined API trackers (Polaris, Vega, Aurora).
 #[derive(Parser)]

@@ -8,16 +8,17 @@
 
 use anyhow::Context as _;
 use posebus_config::{Deployment, DeviceKind};
-use posebus_engine::geometry::parts_from_isometry;
-use posebus_rt::{Shutdown, clock};
+use posebus_math::geometry::parts_from_isometry;
+use posebus_rt::Shutdown;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::{
-    EmFrame, EmSensor, HealthState, Name, OpticalFrame, OpticalTool, Pose, TruthFrame, TruthTool,
-    em_flags, services, tool_flags,
+    EmFrame, HealthState, Name, OpticalFrame, Pose, TruthFrame, TruthTool, services,
 };
 use posebus_transport::{HealthReporter, Node, Publisher};
 use tracing::{info, warn};
 
-use crate::scene::{CoilPose, Scene, ToolMarkers};
+use posebus_scene::Scene;
+use posebus_scene::frames::{em_sensor, optical_tool};
 
 /// A frame more than this late is not sent: the simulator jumps to the current frame (as a
 /// polled device would after the host stalled) and counts the frames it skipped.
@@ -271,52 +272,5 @@ impl DirectSim {
         if self.truth.publish(out).is_err() {
             self.health.counters().errors += 1;
         }
-    }
-}
-
-/// The schema slot of one tool's optical measurement, as a driver would fill it.
-pub fn optical_tool(name: Name, m: &ToolMarkers) -> OpticalTool {
-    let mut tool = OpticalTool::EMPTY;
-    tool.name = name;
-    tool.port_handle = m.tool as u32 + 1;
-    tool.marker_count = m.marker_count as u32;
-    tool.marker_visible = m.visible;
-    for (slot, marker) in tool
-        .markers_mm
-        .iter_mut()
-        .zip(&m.markers_mm)
-        .take(m.marker_count)
-    {
-        *slot = (*marker).into();
-    }
-    match m.device_pose {
-        Some((pose, rms)) => {
-            let (position_mm, orientation_wxyz) = parts_from_isometry(&pose);
-            tool.tracker_from_tool = Pose {
-                position_mm,
-                orientation_wxyz,
-            };
-            tool.rms_error_mm = rms;
-            tool.flags = tool_flags::TRANSFORM_VALID;
-        }
-        None => tool.flags = tool_flags::MISSING,
-    }
-    tool
-}
-
-/// The schema slot of one coil's EM measurement, as a driver would fill it.
-pub fn em_sensor(name: Name, c: &CoilPose) -> EmSensor {
-    let (position_mm, orientation_wxyz) = parts_from_isometry(&c.tracker_from_sensor);
-    EmSensor {
-        tracker_from_sensor: Pose {
-            position_mm,
-            orientation_wxyz,
-        },
-        error_rms_mm: c.error_rms_mm,
-        name,
-        port_handle: c.tool as u32 + 1,
-        port_status: 0,
-        flags: em_flags::POSE_VALID,
-        reserved: 0,
     }
 }

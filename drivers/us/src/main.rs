@@ -6,7 +6,8 @@ use std::process::ExitCode;
 use anyhow::Context as _;
 use clap::Parser;
 use posebus_config::{Deployment, Driver};
-use posebus_rt::{Shutdown, clock};
+use posebus_rt::Shutdown;
+use posebus_shm_schema::clock;
 use posebus_us::driver::{UsDriver, process_name};
 
 /// The posebus video driver (ultrasound through OpenCV: V4L2 grabbers, files, synthetic).

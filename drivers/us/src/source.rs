@@ -18,7 +18,7 @@ use opencv::core::{Mat, Size};
 use opencv::prelude::*;
 use opencv::{imgproc, videoio};
 use posebus_config::{PixelFormat, UsDevice, VideoSource};
-use posebus_rt::clock;
+use posebus_shm_schema::clock;
 
 /// Why a source failed.
 #[derive(Debug, thiserror::Error)]

@@ -12,7 +12,8 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use posebus_config::Deployment;
 use posebus_fusion::Fusion;
 use posebus_fusion::events::EventSink;
-use posebus_rt::{DeadlineLoop, clock};
+use posebus_rt::DeadlineLoop;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::{Name, OpticalFrame, OpticalTool, Stamp, tool_flags};
 use posebus_transport::{Publisher, create_node_with_prefix, remove_namespace_files};
 

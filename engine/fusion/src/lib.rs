@@ -27,15 +27,14 @@ pub mod queue;
 use anyhow::Context as _;
 use nalgebra::Vector3;
 use posebus_config::{Deployment, DeviceKind, EstimatorKind};
-use posebus_engine::MAX_MARKERS;
-use posebus_engine::closed_form::ClosedForm;
-use posebus_engine::estimator::{
-    EmObservation, Estimate, OpticalObservation, PoseEstimator, Source,
-};
-use posebus_engine::geometry::{isometry_from_parts, parts_from_isometry};
-use posebus_engine::tool_filter::{EmAiding, FilterSettings, ToolFilter};
-use posebus_engine::ukf::ProcessNoise;
-use posebus_rt::{RealtimeStatus, Tick, clock};
+use posebus_math::MAX_MARKERS;
+use posebus_math::closed_form::ClosedForm;
+use posebus_math::estimator::{EmObservation, Estimate, OpticalObservation, PoseEstimator, Source};
+use posebus_math::geometry::{isometry_from_parts, parts_from_isometry};
+use posebus_math::tool_filter::{EmAiding, FilterSettings, ToolFilter};
+use posebus_math::ukf::ProcessNoise;
+use posebus_rt::{RealtimeStatus, Tick};
+use posebus_shm_schema::clock;
 use posebus_shm_schema::{
     EmFrame, EngineStats, FusedPose, InputStats, MAX_INPUTS, MAX_MARKERS_PER_TOOL, Name,
     OpticalFrame, Pose, STATE_DIM, ToolStats, em_flags, rt_flags, services, status, tool_flags,

@@ -9,8 +9,9 @@ use clap::Parser;
 use posebus_config::Deployment;
 use posebus_fusion::events::{self, EventLogger};
 use posebus_fusion::{Fusion, InputDrivenPoll};
-use posebus_rt::{DeadlineLoop, Shutdown, clock, realtime};
+use posebus_rt::{DeadlineLoop, Shutdown, realtime};
 use posebus_shm_schema::HealthState;
+use posebus_shm_schema::clock;
 use posebus_transport::{HealthReporter, TransportError};
 use tracing::info;
 
@@ -55,7 +56,7 @@ fn run(deployment: &Deployment, args: &Args) -> anyhow::Result<()> {
             .is_some_and(TransportError::is_transient)
     };
     let mut fusion =
-        posebus_transport::retry("opening the fusion channels", &shutdown, transient, || {
+        posebus_rt::retry("opening the fusion channels", &shutdown, transient, || {
             Fusion::build(&node, deployment, sink.clone())
         })?;
     let logger = EventLogger::spawn(source, fusion.input_names(), fusion.tool_names())?;

@@ -4,7 +4,7 @@
 //! queue and then feeds the estimators, oldest measurement first, only with measurements taken
 //! at or before the tick's time. Later ones wait for the next tick. Allocation-free.
 
-use posebus_engine::estimator::{EmObservation, OpticalObservation};
+use posebus_math::estimator::{EmObservation, OpticalObservation};
 
 /// What was measured.
 #[derive(Debug, Clone, Copy, PartialEq)]

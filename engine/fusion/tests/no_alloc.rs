@@ -14,10 +14,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use posebus_config::{Deployment, DeviceKind};
 use posebus_fusion::Fusion;
 use posebus_fusion::events::EventSink;
-use posebus_rt::{DeadlineLoop, clock};
+use posebus_rt::DeadlineLoop;
+use posebus_scene::Scene;
+use posebus_scene::frames::{em_sensor, optical_tool};
+use posebus_shm_schema::clock;
 use posebus_shm_schema::{EmFrame, FusedPose, Name, OpticalFrame, Stamp, status};
-use posebus_sim::direct::{em_sensor, optical_tool};
-use posebus_sim::scene::Scene;
 use posebus_transport::{Publisher, Subscriber, create_node_with_prefix, remove_namespace_files};
 
 struct Counting;

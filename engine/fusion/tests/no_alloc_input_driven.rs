@@ -12,10 +12,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use posebus_config::{Deployment, DeviceKind};
 use posebus_fusion::events::EventSink;
 use posebus_fusion::{Fusion, InputDrivenPoll};
-use posebus_rt::clock;
+use posebus_scene::Scene;
+use posebus_scene::frames::{em_sensor, optical_tool};
+use posebus_shm_schema::clock;
 use posebus_shm_schema::{EmFrame, FusedPose, Name, OpticalFrame, Stamp};
-use posebus_sim::direct::{em_sensor, optical_tool};
-use posebus_sim::scene::Scene;
 use posebus_transport::{Publisher, Subscriber, create_node_with_prefix, remove_namespace_files};
 
 struct Counting;

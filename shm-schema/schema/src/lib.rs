@@ -3,7 +3,8 @@
 //! Drivers, the fusion process and every consumer exchange these `#[repr(C)]`, fixed-size,
 //! plain-data samples over iceoryx2 services. The crate holds the layouts, the service names,
 //! the quality of service each service is opened with ([`services`]), the status bits, the
-//! units and the time base, and nothing else: no math types, no I/O. A C header generated from
+//! units and the time base ([`clock`]: reading the host's one clock and sleeping on it), and
+//! nothing else: no math types, no I/O. A C header generated from
 //! it (`include/posebus_schema.h`) lets C, C++ and Python consumers read the same memory; a test
 //! fails when the header drifts from these types.
 //!
@@ -30,6 +31,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod clock;
 mod common;
 mod em;
 mod fused;

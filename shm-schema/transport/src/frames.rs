@@ -13,8 +13,8 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use posebus_rt::clock;
 use posebus_shm_schema::InvalidSample;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::services::Topic;
 
 use crate::{

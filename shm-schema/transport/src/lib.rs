@@ -40,8 +40,8 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use posebus_rt::clock;
 use posebus_shm_schema::InvalidSample;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::services::{EVENT_QOS, Topic};
 
 pub use iceoryx2;
@@ -582,32 +582,6 @@ impl HealthReporter {
         // A lost health report is superseded by the next one within a second.
         let _ = self.publisher.publish(&mut self.report);
         self.next_report_ns = clock::now_ns() + HEALTH_PERIOD_NS;
-    }
-}
-
-/// Runs `attempt` until it succeeds, its error is not `transient`, or a shutdown is
-/// requested; logs each failure and backs off from 100 ms to 2 s between tries. For setup
-/// only (it sleeps and logs).
-///
-/// # Errors
-/// The last error, when it is not transient or a shutdown was requested.
-pub fn retry<T, E: core::fmt::Display>(
-    what: &str,
-    shutdown: &posebus_rt::Shutdown,
-    transient: impl Fn(&E) -> bool,
-    mut attempt: impl FnMut() -> Result<T, E>,
-) -> Result<T, E> {
-    let mut backoff_ms = 100;
-    loop {
-        match attempt() {
-            Ok(value) => return Ok(value),
-            Err(e) if transient(&e) && !shutdown.requested() => {
-                tracing::warn!("{what}: {e}; retrying in {backoff_ms} ms");
-                let _ = clock::sleep_ns(backoff_ms * 1_000_000, || shutdown.requested());
-                backoff_ms = (backoff_ms * 2).min(2_000);
-            }
-            Err(e) => return Err(e),
-        }
     }
 }
 

@@ -3,10 +3,10 @@
 use std::time::{Duration, Instant};
 
 use posebus_config::{Deployment, DeviceKind};
+use posebus_scene::Scene;
+use posebus_scene::frames::optical_tool;
 use posebus_shm_schema::services::ENGINE_STATS;
 use posebus_shm_schema::{EngineStats, FusedPose, Name, OpticalFrame, Stamp};
-use posebus_sim::direct::optical_tool;
-use posebus_sim::scene::Scene;
 use posebus_tests::{Namespace, Watchdog, wait_until};
 use posebus_transport::iceoryx2::prelude::*;
 use posebus_transport::{Publisher, Subscriber};
@@ -149,9 +149,9 @@ fn nan_and_out_of_range_frames_are_rejected_and_counted_by_the_fusion() {
         .position(|d| d.kind == DeviceKind::Optical)
         .unwrap();
     let (mut good, mut bad) = (0u64, 0u64);
-    let start = posebus_rt::clock::now_ns();
+    let start = posebus_shm_schema::clock::now_ns();
     for frame_index in 0..120u64 {
-        let now = posebus_rt::clock::now_ns();
+        let now = posebus_shm_schema::clock::now_ns();
         let mut frame = OpticalFrame::EMPTY;
         frame.stamp = Stamp {
             seq: 0,

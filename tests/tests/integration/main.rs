@@ -1,12 +1,14 @@
 //! posebus's cross-process integration tests, in one test binary: each test starts the
 //! real binaries in its own iceoryx2 namespace. Build the binaries first
-//! (`cargo build --workspace`; `./dev test` does).
+//! (`cargo build --workspace --all-targets`; `./dev test` does). `layers` checks the
+//! workspace's manifests against the crate table.
 
 mod calibrate;
 mod cli;
 mod display;
 mod faults;
 mod igtl;
+mod layers;
 mod monitor;
 mod ndi;
 mod pipeline;

@@ -6,7 +6,7 @@
 use std::time::{Duration, Instant};
 
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
-use posebus_engine::geometry::fit_rigid;
+use posebus_math::geometry::fit_rigid;
 use posebus_shm_schema::{
     EmFrame, Health, HealthState, OpticalFrame, em_flags, services, tool_flags,
 };

@@ -7,7 +7,8 @@ use std::io::Write as _;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use posebus_rt::{Shutdown, clock};
+use posebus_rt::Shutdown;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::services::Topic;
 use posebus_shm_schema::{
     EmFrame, EngineStats, FusedPose, Health, OpticalFrame, TruthFrame, status,

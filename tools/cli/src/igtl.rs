@@ -28,7 +28,8 @@ use posebus_igtl::{
     Body, Decoder, DeviceName, HeaderVersion, Image, ImageHeader, Message, MetaEntry, PixelFormat,
     Status, StatusCode, Timestamp, Transform, V3,
 };
-use posebus_rt::{Shutdown, clock};
+use posebus_rt::Shutdown;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::{HealthState, UsFrameHeader, pixel_format};
 use posebus_transport::{FrameSubscriber, HealthReporter};
 use serde::Serialize;

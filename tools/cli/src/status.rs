@@ -3,7 +3,7 @@
 //! wake-up lateness and skipped periods, and each process's health state.
 
 use posebus_config::{Deployment, DeviceKind};
-use posebus_rt::clock;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::services::Topic;
 use posebus_shm_schema::{
     EmFrame, EngineStats, FusedPose, Health, OpticalFrame, UsFrameHeader, services, status,

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Vector3;
 use plotters::prelude::*;
-use posebus_engine::calibration::temporal::{
+use posebus_math::calibration::temporal::{
     self, GrayImage, LagEstimate, LagMetric, LagOptions, LineParams, Polarity, Roi, Signal,
 };
 use posebus_seqfile::{ImageStatus, Sequence};
@@ -297,7 +297,7 @@ fn draw(
     estimate: &LagEstimate,
     second_unit: &str,
 ) -> anyhow::Result<()> {
-    posebus_evaluate::plot::register_font()?;
+    posebus_plot::register_font()?;
     let root = BitMapBackend::new(path, (1100, 800)).into_drawing_area();
     let fail = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("plot {}: {e}", path.display());
     root.fill(&WHITE).map_err(fail)?;
@@ -349,8 +349,7 @@ fn draw(
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(fail)?;
-    let blue = RGBColor(31, 119, 180);
-    let red = RGBColor(214, 39, 40);
+    let [blue, red, ..] = posebus_plot::PALETTE;
     chart
         .draw_series(LineSeries::new(a, blue.stroke_width(2)))
         .map_err(fail)?

@@ -17,7 +17,8 @@ use std::process::{Child, Command, ExitCode, Stdio};
 
 use anyhow::Context as _;
 use posebus_config::{Deployment, Driver};
-use posebus_rt::{Shutdown, clock};
+use posebus_rt::Shutdown;
+use posebus_shm_schema::clock;
 use tracing::{error, info, warn};
 
 use crate::status::StatusBoard;

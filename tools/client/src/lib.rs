@@ -18,7 +18,7 @@
 //!
 //! // The fusion process publishes (here, in the same process for the example).
 //! let mut fusion = Publisher::<FusedPose>::open(&node, "posebus/fused/pointer").unwrap();
-//! let now = posebus_rt::clock::now_ns();
+//! let now = posebus_shm_schema::clock::now_ns();
 //! let mut pose = FusedPose::EMPTY;
 //! pose.tool = Name::new("pointer").unwrap();
 //! pose.status = status::FULL_OPTICAL;
@@ -37,7 +37,7 @@
 use core::time::Duration;
 
 use nalgebra::Isometry3;
-use posebus_rt::clock;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::{FusedPose, services, status};
 use posebus_transport::{Node, ReceiveCounters, Subscriber, TransportError};
 

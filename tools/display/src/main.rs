@@ -22,7 +22,8 @@ use posebus_display::layout::{CANVAS_HEIGHT, CANVAS_WIDTH, PixelRect, image_area
 use posebus_display::trail::Trail;
 use posebus_display::video::VideoPane;
 use posebus_display::{Banner, Layout, Model, Renderer, ToolModel};
-use posebus_rt::{DeadlineLoop, Shutdown, clock};
+use posebus_rt::{DeadlineLoop, Shutdown};
+use posebus_shm_schema::clock;
 use posebus_shm_schema::{HealthState, UsFrameHeader};
 use posebus_transport::{FrameSubscriber, HealthReporter};
 use tracing::{error, info, warn};

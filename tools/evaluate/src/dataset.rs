@@ -6,9 +6,9 @@
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use posebus_config::{Distortion, PoseConfig, SceneTool, TrajectoryKind};
-use posebus_engine::MAX_MARKERS;
-use posebus_sim::scene::distort;
-use posebus_sim::trajectory::Trajectory;
+use posebus_math::MAX_MARKERS;
+use posebus_scene::distort;
+use posebus_scene::trajectory::Trajectory;
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -132,7 +132,7 @@ pub struct Recording {
 }
 
 fn pose(p: &PoseConfig) -> Isometry3<f64> {
-    posebus_engine::geometry::isometry_from_parts(&p.position_mm, &p.orientation_wxyz)
+    posebus_math::geometry::isometry_from_parts(&p.position_mm, &p.orientation_wxyz)
 }
 
 fn gaussian(rng: &mut StdRng) -> f64 {

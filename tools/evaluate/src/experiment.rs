@@ -18,9 +18,9 @@ use std::collections::BTreeMap;
 
 use nalgebra::Isometry3;
 use posebus_config::TrajectoryKind;
-use posebus_engine::estimator::{EmObservation, OpticalObservation, PoseEstimator};
-use posebus_engine::tool_filter::{EmAiding, FilterSettings, ToolFilter};
-use posebus_engine::ukf::ProcessNoise;
+use posebus_math::estimator::{EmObservation, OpticalObservation, PoseEstimator};
+use posebus_math::tool_filter::{EmAiding, FilterSettings, ToolFilter};
+use posebus_math::ukf::ProcessNoise;
 
 use crate::dataset::{Recording, Sample, Setup, class_key};
 

@@ -9,32 +9,11 @@ use plotters::prelude::*;
 use crate::EvaluateError;
 use crate::experiment::{Algorithm, Condition, LagMoments};
 
-/// Where the font for plot labels is read from (Debian's fonts-dejavu-core).
-pub const FONT_PATH: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
-
-/// Registers the label font (once per process).
-///
-/// # Errors
-/// [`EvaluateError::Font`] when the font file is missing or unreadable.
-pub fn register_font() -> Result<(), EvaluateError> {
-    static REGISTERED: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
-    REGISTERED
-        .get_or_init(|| {
-            let bytes = std::fs::read(FONT_PATH)
-                .map_err(|e| format!("{FONT_PATH}: {e} (install Debian's fonts-dejavu-core)"))?;
-            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-            plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-                .map_err(|_| format!("{FONT_PATH} is not a usable font"))
-        })
-        .clone()
-        .map_err(EvaluateError::Font)
-}
-
 fn colour(a: Algorithm) -> RGBColor {
     match a {
-        Algorithm::Sf => RGBColor(31, 119, 180),
-        Algorithm::Nsf => RGBColor(214, 39, 40),
-        Algorithm::Em => RGBColor(120, 120, 120),
+        Algorithm::Sf => posebus_plot::PALETTE[0],
+        Algorithm::Nsf => posebus_plot::PALETTE[1],
+        Algorithm::Em => posebus_plot::REFERENCE_GREY,
     }
 }
 
@@ -113,7 +92,7 @@ pub fn figure(
     title: &str,
     by_hidden: &std::collections::BTreeMap<usize, std::collections::BTreeMap<Algorithm, Condition>>,
 ) -> Result<(), EvaluateError> {
-    register_font()?;
+    posebus_plot::register_font().map_err(|e| EvaluateError::Font(e.to_string()))?;
     let rows = by_hidden.len().max(1);
     let root = BitMapBackend::new(path, (1400, 360 * rows as u32 + 60)).into_drawing_area();
     let draw = |e: DrawingAreaErrorKind<_>| EvaluateError::Plot(format!("{}: {e}", path.display()));

@@ -40,7 +40,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use posebus_config::Deployment;
-use posebus_rt::{Shutdown, clock};
+use posebus_rt::Shutdown;
+use posebus_shm_schema::clock;
 use posebus_transport::iceoryx2::port::listener::Listener;
 use posebus_transport::iceoryx2::prelude::*;
 

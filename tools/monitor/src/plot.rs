@@ -17,15 +17,6 @@ use crate::stats::Distribution;
 /// Bars per histogram.
 const BARS: usize = 60;
 
-const COLOURS: [RGBColor; 6] = [
-    RGBColor(31, 119, 180),
-    RGBColor(214, 39, 40),
-    RGBColor(44, 160, 44),
-    RGBColor(255, 127, 14),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-];
-
 /// A histogram re-binned into equal bars: `(low ms, high ms, count)`, from the smallest
 /// value to the 99.9th percentile; larger values go into the last bar (counted in
 /// the returned overflow).
@@ -114,11 +105,12 @@ fn bars_panel(area: &Area, title: &str, values: &[(f64, u64)]) -> Result<(), Str
         .draw()
         .map_err(err)?;
     chart
-        .draw_series(
-            bars.iter().map(|(lo, hi, c)| {
-                Rectangle::new([(*lo, 0.0), (*hi, *c as f64)], COLOURS[0].filled())
-            }),
-        )
+        .draw_series(bars.iter().map(|(lo, hi, c)| {
+            Rectangle::new(
+                [(*lo, 0.0), (*hi, *c as f64)],
+                posebus_plot::PALETTE[0].filled(),
+            )
+        }))
         .map_err(err)?;
     Ok(())
 }
@@ -164,7 +156,7 @@ fn lines_panel(area: &Area, title: &str, y_desc: &str, lines: &[Line]) -> Result
         .draw()
         .map_err(err)?;
     for (i, line) in lines.iter().enumerate() {
-        let colour = COLOURS[i % COLOURS.len()];
+        let colour = posebus_plot::PALETTE[i % posebus_plot::PALETTE.len()];
         chart
             .draw_series(LineSeries::new(
                 line.points.iter().copied(),
@@ -214,8 +206,7 @@ fn figure(
         path: path.display().to_string(),
         message,
     };
-    // The label font, registered once per process as for the evaluation's figures.
-    posebus_evaluate::plot::register_font().map_err(|e| plot(e.to_string()))?;
+    posebus_plot::register_font().map_err(|e| plot(e.to_string()))?;
     {
         let root = BitMapBackend::new(&path, size).into_drawing_area();
         root.fill(&WHITE).map_err(|e| plot(err(e)))?;

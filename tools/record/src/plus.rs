@@ -10,7 +10,7 @@
 
 use std::path::Path;
 
-use posebus_engine::geometry::parts_from_isometry;
+use posebus_math::geometry::parts_from_isometry;
 use posebus_seqfile::Sequence;
 use posebus_shm_schema::{
     MAX_TOOLS, Name, OpticalFrame, OpticalTool, Pose, Stamp, UsFrameHeader, pixel_format,

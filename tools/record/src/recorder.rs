@@ -21,7 +21,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use crossbeam_channel::{Receiver, SendTimeoutError, Sender};
-use posebus_rt::clock;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::services::{PREFIX, Topic};
 use posebus_shm_schema::{
     EmFrame, EngineStats, FusedPose, Health, OpticalFrame, TruthFrame, UsFrameHeader,

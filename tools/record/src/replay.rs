@@ -20,7 +20,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use posebus_rt::clock;
+use posebus_shm_schema::clock;
 use posebus_shm_schema::services::ENGINE_STATS;
 use posebus_shm_schema::{
     EmFrame, EngineStats, OpticalFrame, Stamp, TruthFrame, UsFrameHeader, rt_flags,

@@ -12,12 +12,12 @@ use posebus_record::reader::Problem;
 use posebus_record::{
     ChannelKind, Compression, ReadError, RecordingWriter, Sample, Strictness, WriterOptions, scan,
 };
+use posebus_scene::Scene;
+use posebus_scene::frames::{em_sensor, optical_tool};
 use posebus_shm_schema::{
     EmFrame, FusedPose, Health, HealthState, Name, OpticalFrame, Stamp, UsFrameHeader,
     pixel_format, status,
 };
-use posebus_sim::direct::{em_sensor, optical_tool};
-use posebus_sim::scene::Scene;
 
 fn stamp(t: u64, seq: u64) -> Stamp {
     Stamp {

@@ -13,8 +13,9 @@ use hdrhistogram::Histogram;
 use nalgebra::Vector3;
 use posebus_client::{Freshness, PoseReader};
 use posebus_config::{Deployment, RealtimeRequest};
-use posebus_rt::{DeadlineLoop, Shutdown, clock, realtime};
+use posebus_rt::{DeadlineLoop, Shutdown, realtime};
 use posebus_shm_schema::HealthState;
+use posebus_shm_schema::clock;
 use posebus_transport::HealthReporter;
 use tracing::{error, info};
 

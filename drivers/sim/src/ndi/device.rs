@@ -2,7 +2,7 @@
 //! tracking replies, driven by the scene. No I/O: the runner ([`super::run`]) moves bytes.
 
 use posebus_config::{Deployment, NdiModel};
-use posebus_engine::geometry::parts_from_isometry;
+use posebus_math::geometry::parts_from_isometry;
 use posebus_ndi_capi::bx::{self, MarkerInfo, MarkerPositions};
 use posebus_ndi_capi::command::{Command, CommandError, TrackingPriority, phsr_option};
 use posebus_ndi_capi::reply::{self, PhsrEntry};
@@ -13,7 +13,7 @@ use posebus_ndi_capi::{
 };
 
 use super::EmulatorOptions;
-use crate::scene::{Scene, ToolMarkers};
+use posebus_scene::{Scene, ToolMarkers};
 
 /// CAPI error codes the emulator answers with.
 mod error_code {

@@ -17,13 +17,14 @@ use std::str::FromStr;
 use anyhow::Context as _;
 use posebus_config::{Deployment, NdiModel};
 use posebus_ndi_capi::Baud;
-use posebus_rt::{Shutdown, clock};
+use posebus_rt::Shutdown;
+use posebus_shm_schema::clock;
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use tracing::{info, warn};
 
-use crate::scene::Scene;
 use device::{EmulatedDevice, LatePlug};
+use posebus_scene::Scene;
 use pty::Pty;
 
 /// A fault the emulator injects on the line.

@@ -1,0 +1,394 @@
+//! The simulated scene: the deployment's tools moving along the thesis' trajectory classes
+//! ([`trajectory`]), seen by models of the simulated devices: an optical tracker (marker
+//! geometry, per-axis noise, occlusion schedules hiding 1..all markers) and an EM tracker
+//! (the coil on the same tool, noise, an optional static distortion field).
+//!
+//! The scene knows nothing of channels, processes or wire protocols: a device model turns
+//! the truth at an instant into what that device would measure, and [`frames`] puts a
+//! measurement into the schema's sample slots as a driver would. The simulator process
+//! (`posebus-sim`) publishes them or speaks a device's wire protocol with them; the
+//! evaluation, the benchmarks and the tests use the scene without any of that.
+#![deny(missing_docs)]
+
+pub mod frames;
+pub mod trajectory;
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use posebus_config::{
+    Deployment, DeviceKind, Distortion, Driver, Occlusion, PoseConfig, SimDevice,
+};
+use posebus_math::MAX_MARKERS;
+use posebus_math::geometry::{fit_rigid, isometry_from_parts};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::trajectory::{Motion, Trajectory};
+
+/// One simulated tool.
+#[derive(Debug, Clone)]
+pub struct SimTool {
+    /// Its name.
+    pub name: String,
+    /// Marker geometry, tool frame, mm.
+    pub markers_mm: Vec<Vector3<f64>>,
+    /// Its motion (`None`: the scene does not move it, it is never seen).
+    pub trajectory: Option<Trajectory>,
+    /// Pose of its EM coil in the tool frame (X).
+    pub tool_from_coil: Isometry3<f64>,
+    /// Its optical device.
+    pub optical_device: String,
+    /// Its EM device and sensor name.
+    pub em: Option<(String, String)>,
+}
+
+/// What an optical tracker measures of one tool.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ToolMarkers {
+    /// Index of the tool in [`Scene::tools`].
+    pub tool: usize,
+    /// Number of markers of the tool.
+    pub marker_count: usize,
+    /// Measured marker positions, tracker frame, mm (slot `i` valid if bit `i` of `visible`).
+    pub markers_mm: [Vector3<f64>; MAX_MARKERS],
+    /// Bit `i`: marker `i` seen.
+    pub visible: u32,
+    /// The device's own fit of the visible markers and its RMS residual, when at least three
+    /// are visible.
+    pub device_pose: Option<(Isometry3<f64>, f64)>,
+}
+
+/// What an EM tracker measures of one coil.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CoilPose {
+    /// Index of the tool in [`Scene::tools`].
+    pub tool: usize,
+    /// Pose of the coil in the EM tracker frame.
+    pub tracker_from_sensor: Isometry3<f64>,
+    /// The device's quality value (RMS error, mm).
+    pub error_rms_mm: f64,
+}
+
+/// A simulated device: its model and its random stream.
+#[derive(Debug)]
+pub struct SimDeviceModel {
+    /// Name in the deployment.
+    pub name: String,
+    /// What it measures.
+    pub kind: DeviceKind,
+    /// Nominal frame rate, Hz.
+    pub rate_hz: f64,
+    /// Delay between a measurement and its arrival, ns.
+    pub latency_ns: u64,
+    /// Whether the simulator publishes its frames directly (`driver = "sim"`), rather than
+    /// emulating the device for its real driver.
+    pub direct: bool,
+    /// The noise and clock model.
+    pub model: SimDevice,
+    rng: StdRng,
+}
+
+impl SimDeviceModel {
+    /// Host time between two frames, ns: the nominal period, shortened when the device's
+    /// clock runs fast (`clock_drift_ppm > 0`).
+    pub fn frame_period_ns(&self) -> f64 {
+        1e9 / self.rate_hz / (1.0 + self.model.clock_drift_ppm * 1e-6)
+    }
+
+    /// Independent zero-mean Gaussian noise with standard deviation `sigma[i]` on axis `i`.
+    fn noise(&mut self, sigma: [f64; 3]) -> Vector3<f64> {
+        Vector3::from_fn(|i, _| {
+            let unit: f64 = StandardNormal.sample(&mut self.rng);
+            sigma[i] * unit
+        })
+    }
+}
+
+/// The whole simulated scene of a deployment.
+#[derive(Debug)]
+pub struct Scene {
+    /// The tools, in deployment order.
+    pub tools: Vec<SimTool>,
+    /// The simulated devices.
+    pub devices: Vec<SimDeviceModel>,
+    occlusions: Vec<Occlusion>,
+    optical_from_em: Isometry3<f64>,
+    distortion: Option<Distortion>,
+    /// Rate of the ground-truth channel, Hz.
+    pub truth_rate_hz: f64,
+}
+
+/// Why a deployment cannot be simulated.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NoScene;
+
+impl std::fmt::Display for NoScene {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "the deployment has no [scene] section")
+    }
+}
+
+impl std::error::Error for NoScene {}
+
+fn pose(p: &PoseConfig) -> Isometry3<f64> {
+    isometry_from_parts(&p.position_mm, &p.orientation_wxyz)
+}
+
+impl Scene {
+    /// The scene of a deployment: every tool, and every device whose driver is the simulator.
+    ///
+    /// # Errors
+    /// [`NoScene`] when the deployment has no scene.
+    pub fn new(deployment: &Deployment) -> Result<Self, NoScene> {
+        let scene = deployment.scene.as_ref().ok_or(NoScene)?;
+        let tools = deployment
+            .tools
+            .iter()
+            .enumerate()
+            .map(|(i, tool)| {
+                let scene_tool = scene.tools.iter().find(|s| s.tool == tool.name);
+                SimTool {
+                    name: tool.name.clone(),
+                    markers_mm: tool.markers_mm.iter().map(|m| Vector3::from(*m)).collect(),
+                    trajectory: scene_tool
+                        .map(|s| Trajectory::new(s, scene.seed.wrapping_add(1000 + i as u64))),
+                    tool_from_coil: scene_tool
+                        .map(|s| pose(&s.tool_from_coil))
+                        .unwrap_or_else(Isometry3::identity),
+                    optical_device: tool.optical_device.clone(),
+                    em: tool
+                        .em
+                        .as_ref()
+                        .map(|e| (e.device.clone(), e.sensor.clone())),
+                }
+            })
+            .collect();
+        // Every device the simulator plays: published directly or emulated on its wire.
+        let devices = deployment
+            .devices
+            .iter()
+            .enumerate()
+            .filter_map(|(i, d)| {
+                let model = d.sim.as_ref()?;
+                Some(SimDeviceModel {
+                    name: d.name.clone(),
+                    kind: d.kind,
+                    rate_hz: d.rate_hz,
+                    latency_ns: d.latency_ns,
+                    direct: matches!(d.driver, Driver::Sim),
+                    model: model.clone(),
+                    rng: StdRng::seed_from_u64(scene.seed.wrapping_mul(31).wrapping_add(i as u64)),
+                })
+            })
+            .collect();
+        Ok(Self {
+            tools,
+            devices,
+            occlusions: scene.occlusions.clone(),
+            optical_from_em: pose(&scene.optical_from_em),
+            distortion: scene.distortion,
+            truth_rate_hz: scene.truth_rate_hz,
+        })
+    }
+
+    /// The true motion of tool `tool` at scene time `t_s`, if the scene moves it.
+    pub fn truth(&self, tool: usize, t_s: f64) -> Option<Motion> {
+        self.tools[tool]
+            .trajectory
+            .as_ref()
+            .map(|t| t.motion_at(t_s))
+    }
+
+    /// Markers of tool `tool` hidden by the occlusion schedule at `t_s`.
+    pub fn hidden_markers(&self, tool: usize, t_s: f64) -> u32 {
+        self.occlusions
+            .iter()
+            .filter(|o| o.tool_index == tool && o.active_at(t_s))
+            .fold(0, |mask, o| mask | o.hidden_mask)
+    }
+
+    /// The true pose of tool `tool`'s coil in the EM tracker frame at `t_s`.
+    pub fn true_coil_pose(&self, tool: usize, t_s: f64) -> Option<Isometry3<f64>> {
+        let truth = self.truth(tool, t_s)?;
+        Some(
+            self.optical_from_em.inverse()
+                * truth.tracker_from_tool
+                * self.tools[tool].tool_from_coil,
+        )
+    }
+
+    /// What optical device `device` measures of every tool it sees at `t_s`. Calls `emit`
+    /// once per tool (allocation-free for the caller).
+    pub fn measure_optical(&mut self, device: usize, t_s: f64, mut emit: impl FnMut(ToolMarkers)) {
+        for tool in 0..self.tools.len() {
+            if self.tools[tool].optical_device != self.devices[device].name {
+                continue;
+            }
+            let count = self.tools[tool].markers_mm.len();
+            let mut markers = [Vector3::zeros(); MAX_MARKERS];
+            let mut visible = 0;
+            if let Some(truth) = self.truth(tool, t_s) {
+                visible = ((1u32 << count) - 1) & !self.hidden_markers(tool, t_s);
+                let sigma = self.devices[device].model.noise_mm;
+                for (i, slot) in markers.iter_mut().enumerate().take(count) {
+                    let exact =
+                        truth.tracker_from_tool * Point3::from(self.tools[tool].markers_mm[i]);
+                    *slot = exact.coords + self.devices[device].noise(sigma);
+                }
+            }
+            let device_pose = fit_rigid(&self.tools[tool].markers_mm, &markers[..count], visible)
+                .ok()
+                .map(|fit| (fit.tracker_from_tool, fit.rms_mm));
+            emit(ToolMarkers {
+                tool,
+                marker_count: count,
+                markers_mm: markers,
+                visible,
+                device_pose,
+            });
+        }
+    }
+
+    /// What EM device `device` measures of every coil it tracks at `t_s`.
+    pub fn measure_em(&mut self, device: usize, t_s: f64, mut emit: impl FnMut(CoilPose)) {
+        for tool in 0..self.tools.len() {
+            let tracked = self.tools[tool]
+                .em
+                .as_ref()
+                .is_some_and(|(d, _)| *d == self.devices[device].name);
+            if !tracked {
+                continue;
+            }
+            let Some(exact) = self.true_coil_pose(tool, t_s) else {
+                continue;
+            };
+            let (distorted, extra_error) = self.distort(&exact);
+            let dev = &mut self.devices[device];
+            let sigma = dev.model.noise_mm;
+            let position_noise = dev.noise(sigma);
+            let rotation_noise = dev.noise([dev.model.noise_rad; 3]);
+            let measured = Isometry3::from_parts(
+                Translation3::from(distorted.translation.vector + position_noise),
+                distorted.rotation * UnitQuaternion::from_scaled_axis(rotation_noise),
+            );
+            let nominal = (sigma[0] * sigma[0] + sigma[1] * sigma[1] + sigma[2] * sigma[2]).sqrt();
+            emit(CoilPose {
+                tool,
+                tracker_from_sensor: measured,
+                error_rms_mm: nominal + extra_error,
+            });
+        }
+    }
+
+    /// Applies the scene's static distortion field (if any) to a true EM pose.
+    fn distort(&self, exact: &Isometry3<f64>) -> (Isometry3<f64>, f64) {
+        match &self.distortion {
+            Some(d) => distort(d, exact),
+            None => (*exact, 0.0),
+        }
+    }
+}
+
+/// Applies a static distortion field to a true EM pose (EM frame); also returns how much the
+/// device's own error indicator rises there (a fraction of the offset).
+pub fn distort(d: &Distortion, exact: &Isometry3<f64>) -> (Isometry3<f64>, f64) {
+    let p = exact.translation.vector;
+    let offset = Vector3::from(d.offset_mm);
+    let weight = (-(p - Vector3::from(d.center_mm)).norm_squared()
+        / (2.0 * d.radius_mm * d.radius_mm))
+        .exp();
+    let rotation = UnitQuaternion::from_scaled_axis(Vector3::z() * (d.rotation_rad * weight));
+    let distorted = Isometry3::from_parts(
+        Translation3::from(p + offset * weight),
+        rotation * exact.rotation,
+    );
+    (distorted, 0.3 * weight * offset.norm())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn deployment() -> Deployment {
+        Deployment::embedded_default()
+    }
+
+    #[test]
+    fn optical_markers_follow_the_truth_within_the_noise() {
+        let mut scene = Scene::new(&deployment()).unwrap();
+        let optical = scene
+            .devices
+            .iter()
+            .position(|d| d.kind == DeviceKind::Optical)
+            .unwrap();
+        let mut seen = Vec::new();
+        scene.measure_optical(optical, 1.0, |m| seen.push(m));
+        assert_eq!(seen.len(), 1);
+        let m = seen[0];
+        assert_eq!(m.visible, 0b1111, "nothing hidden at t = 1 s");
+        let truth = scene.truth(0, 1.0).unwrap().tracker_from_tool;
+        for i in 0..4 {
+            let exact = truth * Point3::from(scene.tools[0].markers_mm[i]);
+            assert!(
+                (m.markers_mm[i] - exact.coords).norm() < 2.5,
+                "within 5 sigma"
+            );
+        }
+        let (fit, rms) = m.device_pose.unwrap();
+        assert!((fit.translation.vector - truth.translation.vector).norm() < 2.0 && rms < 2.0);
+    }
+
+    #[test]
+    fn occlusions_hide_the_scheduled_markers() {
+        let mut scene = Scene::new(&deployment()).unwrap();
+        let optical = scene
+            .devices
+            .iter()
+            .position(|d| d.kind == DeviceKind::Optical)
+            .unwrap();
+        let mut at = |t: f64| {
+            let mut out = None;
+            scene.measure_optical(optical, t, |m| out = Some(m));
+            out.unwrap()
+        };
+        assert_eq!(at(4.5).visible, 0b0111, "marker 3 hidden from 4 s to 5 s");
+        let all_hidden = at(7.1);
+        assert_eq!(all_hidden.visible, 0);
+        assert!(all_hidden.device_pose.is_none());
+        assert_eq!(at(14.5).visible, 0b0111, "the schedule repeats every 10 s");
+    }
+
+    #[test]
+    fn em_sees_the_coil_through_the_calibration_chain() {
+        let mut scene = Scene::new(&deployment()).unwrap();
+        let em = scene
+            .devices
+            .iter()
+            .position(|d| d.kind == DeviceKind::Em)
+            .unwrap();
+        let mut seen = Vec::new();
+        scene.measure_em(em, 2.0, |c| seen.push(c));
+        let coil = seen[0];
+        let exact = scene.true_coil_pose(0, 2.0).unwrap();
+        assert!(
+            (coil.tracker_from_sensor.translation.vector - exact.translation.vector).norm() < 3.0
+        );
+        // The chain: optical_from_em * coil * coil_from_tool = the tool pose.
+        let tool = scene.optical_from_em * exact * scene.tools[0].tool_from_coil.inverse();
+        let truth = scene.truth(0, 2.0).unwrap().tracker_from_tool;
+        assert!((tool.translation.vector - truth.translation.vector).norm() < 1e-9);
+    }
+
+    #[test]
+    fn distortion_shifts_em_poses_near_its_centre_only() {
+        let text = posebus_config::DEFAULT_DEPLOYMENT.replace(
+            "[[scene.tools]]",
+            "distortion = { center_mm = [0, 0, -300], radius_mm = 80, offset_mm = [10, 0, 0] }\n\n[[scene.tools]]",
+        );
+        let scene = Scene::new(&Deployment::from_toml(&text, "t").unwrap()).unwrap();
+        let near = Isometry3::translation(0.0, 0.0, -300.0);
+        let far = Isometry3::translation(0.0, 0.0, -1000.0);
+        assert!((scene.distort(&near).0.translation.vector.x - 10.0).abs() < 1e-9);
+        assert!(scene.distort(&far).0.translation.vector.x.abs() < 1e-6);
+    }
+}

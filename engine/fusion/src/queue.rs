@@ -4,7 +4,7 @@
 //! queue and then feeds the estimators, oldest measurement first, only with measurements taken
 //! at or before the tick's time. Later ones wait for the next tick. Allocation-free.
 
-use posebus_math::estimator::{EmObservation, OpticalObservation};
+use posebus_math::estimator::{EmObservation, MeasurementStamp, OpticalObservation};
 
 /// What was measured.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -22,32 +22,21 @@ pub struct Measurement {
     pub tool: usize,
     /// Index of the input channel.
     pub input: usize,
-    /// Measurement time.
-    pub t_meas_ns: u64,
-    /// Arrival time at the driver.
-    pub t_arrival_ns: u64,
-    /// Device frame counter.
-    pub device_frame: u64,
-    /// The data.
+    /// The data, with its stamp.
     pub payload: Payload,
 }
 
 impl Measurement {
-    /// A measurement of tool `tool` from input `input`, stamped like its frame.
-    pub fn of(
-        tool: usize,
-        input: usize,
-        stamp: &posebus_shm_schema::Stamp,
-        payload: Payload,
-    ) -> Self {
-        Self {
-            tool,
-            input,
-            t_meas_ns: stamp.t_meas_ns,
-            t_arrival_ns: stamp.t_arrival_ns,
-            device_frame: stamp.device_frame,
-            payload,
+    /// When it was measured, and by which device frame.
+    pub fn stamp(&self) -> &MeasurementStamp {
+        match &self.payload {
+            Payload::Optical(o) => &o.stamp,
+            Payload::Em(e) => &e.stamp,
         }
+    }
+
+    fn t_meas_ns(&self) -> u64 {
+        self.stamp().t_meas_ns
     }
 }
 
@@ -91,9 +80,10 @@ impl<const N: usize> MeasurementQueue<N> {
         if self.len == N {
             return Err(QueueFull);
         }
-        let key = (m.t_meas_ns, m.input);
+        let key = (m.t_meas_ns(), m.input);
         let mut at = self.len;
-        while at > 0 && self.items[at - 1].is_some_and(|prev| (prev.t_meas_ns, prev.input) > key) {
+        while at > 0 && self.items[at - 1].is_some_and(|prev| (prev.t_meas_ns(), prev.input) > key)
+        {
             self.items[at] = self.items[at - 1];
             at -= 1;
         }
@@ -104,7 +94,7 @@ impl<const N: usize> MeasurementQueue<N> {
 
     /// Removes and returns the oldest measurement if it was taken at or before `t_ns`.
     pub fn pop_until(&mut self, t_ns: u64) -> Option<Measurement> {
-        let first = self.items[0].filter(|m| m.t_meas_ns <= t_ns)?;
+        let first = self.items[0].filter(|m| m.t_meas_ns() <= t_ns)?;
         self.items.copy_within(1..self.len, 0);
         self.len -= 1;
         self.items[self.len] = None;
@@ -127,11 +117,8 @@ mod tests {
         Measurement {
             tool: 0,
             input,
-            t_meas_ns: t,
-            t_arrival_ns: t,
-            device_frame: 0,
             payload: Payload::Em(EmObservation {
-                t_meas_ns: t,
+                stamp: MeasurementStamp::at(t),
                 tracker_from_sensor: Isometry3::identity(),
                 error_rms_mm: 0.0,
             }),
@@ -146,12 +133,12 @@ mod tests {
         }
         let mut out = Vec::new();
         while let Some(m) = q.pop_until(30) {
-            out.push((m.t_meas_ns, m.input));
+            out.push((m.t_meas_ns(), m.input));
         }
         assert_eq!(out, [(10, 1), (10, 2), (20, 0), (30, 0)]);
         assert_eq!(q.len(), 1, "the measurement after the tick waits");
         assert_eq!(q.pop_until(49), None);
-        assert_eq!(q.pop_until(50).unwrap().t_meas_ns, 50);
+        assert_eq!(q.pop_until(50).unwrap().t_meas_ns(), 50);
         let _ = Vector3::<f64>::zeros();
     }
 

@@ -9,7 +9,9 @@
 
 use nalgebra::{Isometry3, Vector3};
 
-use crate::estimator::{EmObservation, Estimate, OpticalObservation, PoseEstimator, Source};
+use crate::estimator::{
+    EmObservation, Estimate, MeasurementStamp, OpticalObservation, PoseEstimator, Source,
+};
 use crate::geometry::{fit_covariance, fit_rigid};
 use crate::{MAX_MARKERS, Matrix12};
 
@@ -21,7 +23,7 @@ const UNKNOWN_ANGULAR_VELOCITY_RAD_S: f64 = 10.0;
 /// A fit and when it was measured.
 #[derive(Debug, Clone, Copy)]
 struct Fitted {
-    t_meas_ns: u64,
+    stamp: MeasurementStamp,
     pose: Isometry3<f64>,
     markers: u32,
     visible: u32,
@@ -32,7 +34,7 @@ struct Fitted {
 /// ```
 /// use nalgebra::{Isometry3, Point3, Vector3};
 /// use posebus_math::closed_form::ClosedForm;
-/// use posebus_math::estimator::{OpticalObservation, PoseEstimator, Source};
+/// use posebus_math::estimator::{MeasurementStamp, OpticalObservation, PoseEstimator, Source};
 ///
 /// let geometry = [Vector3::new(0.0, 0.0, 0.0), Vector3::new(50.0, 0.0, 0.0), Vector3::new(0.0, 80.0, 0.0)];
 /// let mut estimator = ClosedForm::new(&geometry, 0.25);
@@ -41,7 +43,7 @@ struct Fitted {
 /// for (slot, m) in markers.iter_mut().zip(&geometry) {
 ///     *slot = (truth * Point3::from(*m)).coords;
 /// }
-/// estimator.optical(&OpticalObservation { t_meas_ns: 1_000, markers_mm: markers, visible: 0b111, device_pose: None });
+/// estimator.optical(&OpticalObservation { stamp: MeasurementStamp::at(1_000), markers_mm: markers, visible: 0b111, device_pose: None });
 /// let estimate = estimator.estimate(2_000).unwrap();
 /// assert_eq!(estimate.source, Source::FullOptical);
 /// assert!((estimate.tracker_from_tool.translation.vector.z + 1500.0).abs() < 1e-9);
@@ -95,14 +97,14 @@ impl PoseEstimator for ClosedForm {
             visible,
         ) {
             Ok(fit) => Some(Fitted {
-                t_meas_ns: observation.t_meas_ns,
+                stamp: observation.stamp,
                 pose: fit.tracker_from_tool,
                 markers: fit.markers,
                 visible,
             }),
             // A device that reports only its own pose (no marker positions).
             Err(_) if visible == 0 => observation.device_pose.map(|pose| Fitted {
-                t_meas_ns: observation.t_meas_ns,
+                stamp: observation.stamp,
                 pose,
                 markers: 0,
                 visible: self.all_markers(),
@@ -144,8 +146,8 @@ impl PoseEstimator for ClosedForm {
                 .copy_from(&cov.position_rotation.transpose());
         }
         let (velocity, angular_velocity) = match self.previous {
-            Some(previous) if latest.t_meas_ns > previous.t_meas_ns => {
-                let dt = (latest.t_meas_ns - previous.t_meas_ns) as f64 * 1e-9;
+            Some(previous) if latest.stamp.t_meas_ns > previous.stamp.t_meas_ns => {
+                let dt = (latest.stamp.t_meas_ns - previous.stamp.t_meas_ns) as f64 * 1e-9;
                 let v = (latest.pose.translation.vector - previous.pose.translation.vector) / dt;
                 let w =
                     (previous.pose.rotation.inverse() * latest.pose.rotation).scaled_axis() / dt;
@@ -171,8 +173,8 @@ impl PoseEstimator for ClosedForm {
             None => (Source::PartialOptical, latest.markers),
         };
         Some(Estimate {
-            t_pose_ns: latest.t_meas_ns,
-            t_meas_ns: latest.t_meas_ns,
+            t_pose_ns: latest.stamp.t_meas_ns,
+            measurement: latest.stamp,
             tracker_from_tool: latest.pose,
             velocity_mm_s: velocity,
             angular_velocity_rad_s: angular_velocity,
@@ -212,7 +214,7 @@ mod tests {
             *slot = (pose * Point3::from(m)).coords;
         }
         OpticalObservation {
-            t_meas_ns: t,
+            stamp: MeasurementStamp::at(t),
             markers_mm: markers,
             visible,
             device_pose: None,
@@ -239,7 +241,7 @@ mod tests {
         let held = estimator.estimate(3_000_000).unwrap();
         assert_eq!(held.source, Source::PredictedOnly);
         assert_eq!(
-            held.t_meas_ns, 2_000_000,
+            held.measurement.t_meas_ns, 2_000_000,
             "the held pose keeps its measurement time, so it ages"
         );
         estimator.reset();

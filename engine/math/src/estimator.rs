@@ -8,12 +8,43 @@ use nalgebra::{Isometry3, Vector3};
 
 use crate::{MAX_MARKERS, Matrix12};
 
+/// When a measurement was taken and where it came from: what a fused pose reports of the
+/// newest measurement its estimate used. Times on the host clock, ns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct MeasurementStamp {
+    /// Measurement time (best estimate of when the physical measurement happened).
+    pub t_meas_ns: u64,
+    /// When the driver read the measurement's bytes.
+    pub t_arrival_ns: u64,
+    /// The device's own frame counter.
+    pub device_frame: u64,
+}
+
+impl MeasurementStamp {
+    /// No measurement.
+    pub const NONE: Self = Self {
+        t_meas_ns: 0,
+        t_arrival_ns: 0,
+        device_frame: 0,
+    };
+
+    /// A measurement known only by its time (arrival at the same instant, frame 0): for
+    /// simulations and tests.
+    pub const fn at(t_meas_ns: u64) -> Self {
+        Self {
+            t_meas_ns,
+            t_arrival_ns: t_meas_ns,
+            device_frame: 0,
+        }
+    }
+}
+
 /// The markers of one tool in one optical frame, in the tracker frame (mm); slot `i` is
 /// marker `i` of the tool's geometry and is meaningful if bit `i` of `visible` is set.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OpticalObservation {
-    /// Measurement time.
-    pub t_meas_ns: u64,
+    /// When it was measured, and by which device frame.
+    pub stamp: MeasurementStamp,
     /// Measured marker positions.
     pub markers_mm: [Vector3<f64>; MAX_MARKERS],
     /// Bit `i`: marker `i` was seen.
@@ -25,8 +56,8 @@ pub struct OpticalObservation {
 /// One EM measurement of the coil on a tool, in the EM tracker frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EmObservation {
-    /// Measurement time.
-    pub t_meas_ns: u64,
+    /// When it was measured, and by which device frame.
+    pub stamp: MeasurementStamp,
     /// Pose of the coil in the EM tracker frame.
     pub tracker_from_sensor: Isometry3<f64>,
     /// The device's quality value (RMS fit error, mm).
@@ -51,8 +82,8 @@ pub enum Source {
 pub struct Estimate {
     /// The instant the pose describes.
     pub t_pose_ns: u64,
-    /// Measurement time of the newest measurement used.
-    pub t_meas_ns: u64,
+    /// The stamp of the newest measurement the estimate fused.
+    pub measurement: MeasurementStamp,
     /// The tool's pose in the tracker frame.
     pub tracker_from_tool: Isometry3<f64>,
     /// Linear velocity, tracker frame, mm/s.

@@ -6,7 +6,7 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::MAX_MARKERS;
-use crate::estimator::OpticalObservation;
+use crate::estimator::{MeasurementStamp, OpticalObservation};
 use crate::state::ToolState;
 use crate::ukf::ProcessNoise;
 
@@ -51,7 +51,7 @@ pub fn observe(
         *slot = (pose * Point3::from(*m)).coords + noise.vector(sigma);
     }
     OpticalObservation {
-        t_meas_ns: t_ns,
+        stamp: MeasurementStamp::at(t_ns),
         markers_mm: markers,
         visible,
         device_pose: None,

@@ -25,7 +25,8 @@
 use nalgebra::{Isometry3, Matrix3, Matrix6, Point3, Vector3, Vector6};
 
 use crate::estimator::{
-    EmObservation, Estimate, EstimatorCounters, OpticalObservation, PoseEstimator, Source,
+    EmObservation, Estimate, EstimatorCounters, MeasurementStamp, OpticalObservation,
+    PoseEstimator, Source,
 };
 use crate::geometry::{fit_covariance, fit_rigid, skew};
 use crate::state::{P, THETA, ToolState, V, W};
@@ -86,26 +87,56 @@ pub struct FilterSettings {
     pub optical_timeout_ns: u64,
 }
 
+/// The defaults of a tool's filter: what [`FilterSettings::new`] and an [`EmAiding`] start
+/// from, for a Polaris-class optical tracker, an Aurora-class EM tracker and freehand motion.
+/// A deployment overrides them in its `[engine]` table.
+pub mod defaults {
+    use super::{GATE_MARKER_P999, GATE_POSE_P999};
+
+    /// Linear process noise (white-noise acceleration density), mm/s^2 per sqrt(Hz).
+    pub const PROCESS_ACCEL_MM_S2: f64 = 300.0;
+    /// Angular process noise, rad/s^2 per sqrt(Hz) (about 30 degrees/s^2).
+    pub const PROCESS_ANGULAR_ACCEL_RAD_S2: f64 = 0.52;
+    /// Gate of one marker: chi-square, 3 degrees of freedom, p = 0.999.
+    pub const MARKER_GATE: f64 = GATE_MARKER_P999;
+    /// Gate of one EM pose: chi-square, 6 degrees of freedom, p = 0.999.
+    pub const POSE_GATE: f64 = GATE_POSE_P999;
+    /// Initial velocity uncertainty, mm/s.
+    pub const INITIAL_VELOCITY_SIGMA_MM_S: f64 = 300.0;
+    /// Initial angular velocity uncertainty, rad/s.
+    pub const INITIAL_ANGULAR_VELOCITY_SIGMA_RAD_S: f64 = 1.0;
+    /// Position uncertainty beyond which the filter re-initializes, mm.
+    pub const RESET_POSITION_SIGMA_MM: f64 = 100.0;
+    /// Consecutive frames with every visible marker rejected before a re-initialization.
+    pub const RESET_AFTER_REJECTED_FRAMES: u32 = 5;
+    /// Marker standard deviations within which a set of markers counts as rigid.
+    pub const RIGID_RMS_TOLERANCE: f64 = 3.0;
+    /// Age beyond which an optical frame no longer vouches for the markers, ns.
+    pub const OPTICAL_TIMEOUT_NS: u64 = 150_000_000;
+    /// Time constant of the optical-EM discrepancy's low-pass filter (E), s.
+    pub const DISCREPANCY_TAU_S: f64 = 1.0;
+    /// EM noise added per unit of discrepancy `|log E|`.
+    pub const DISTORTION_GAIN: f64 = 0.5;
+}
+
 impl FilterSettings {
-    /// Defaults for a Polaris-class optical tracker and an Aurora-class EM tracker, with
-    /// freehand-motion process noise.
+    /// The [`defaults`] with this marker noise and EM aiding.
     pub fn new(marker_sigma_mm: f64, em: Option<EmAiding>) -> Self {
         Self {
             marker_sigma_mm,
             process: ProcessNoise {
-                accel_mm_s2: 300.0,
-                // 30 degrees/s^2 per sqrt(Hz).
-                angular_accel_rad_s2: 0.52,
+                accel_mm_s2: defaults::PROCESS_ACCEL_MM_S2,
+                angular_accel_rad_s2: defaults::PROCESS_ANGULAR_ACCEL_RAD_S2,
             },
-            marker_gate: GATE_MARKER_P999,
-            pose_gate: GATE_POSE_P999,
+            marker_gate: defaults::MARKER_GATE,
+            pose_gate: defaults::POSE_GATE,
             em,
-            initial_velocity_sigma_mm_s: 300.0,
-            initial_angular_velocity_sigma_rad_s: 1.0,
-            reset_position_sigma_mm: 100.0,
-            reset_after_rejected_frames: 5,
-            rigid_rms_tolerance: 3.0,
-            optical_timeout_ns: 150_000_000,
+            initial_velocity_sigma_mm_s: defaults::INITIAL_VELOCITY_SIGMA_MM_S,
+            initial_angular_velocity_sigma_rad_s: defaults::INITIAL_ANGULAR_VELOCITY_SIGMA_RAD_S,
+            reset_position_sigma_mm: defaults::RESET_POSITION_SIGMA_MM,
+            reset_after_rejected_frames: defaults::RESET_AFTER_REJECTED_FRAMES,
+            rigid_rms_tolerance: defaults::RIGID_RMS_TOLERANCE,
+            optical_timeout_ns: defaults::OPTICAL_TIMEOUT_NS,
         }
     }
 }
@@ -120,8 +151,8 @@ enum Observation {
 impl Observation {
     fn t_ns(&self) -> u64 {
         match self {
-            Observation::Optical(o) => o.t_meas_ns,
-            Observation::Em(e) => e.t_meas_ns,
+            Observation::Optical(o) => o.stamp.t_meas_ns,
+            Observation::Em(e) => e.stamp.t_meas_ns,
         }
     }
 }
@@ -130,8 +161,8 @@ impl Observation {
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Core {
     ukf: Option<Ukf>,
-    /// Time of the newest measurement fused into the state (0: none).
-    t_fused_ns: u64,
+    /// The newest measurement fused into the state ([`MeasurementStamp::NONE`]: none).
+    fused: MeasurementStamp,
     /// The newest optical frame: time, markers visible, markers used.
     optical_t_ns: u64,
     optical_visible: u32,
@@ -154,7 +185,7 @@ struct Core {
 impl Core {
     const EMPTY: Self = Self {
         ukf: None,
-        t_fused_ns: 0,
+        fused: MeasurementStamp::NONE,
         optical_t_ns: 0,
         optical_visible: 0,
         optical_used: 0,
@@ -211,7 +242,7 @@ impl ToolFilter {
         padded[..geometry.len()].copy_from_slice(geometry);
         let empty = Entry {
             observation: Observation::Em(EmObservation {
-                t_meas_ns: 0,
+                stamp: MeasurementStamp::NONE,
                 tracker_from_sensor: Isometry3::identity(),
                 error_rms_mm: 0.0,
             }),
@@ -414,18 +445,18 @@ impl ToolFilter {
         core.ukf = Some(Ukf::new(
             state,
             self.initial_covariance(&fit.tracker_from_tool, visible),
-            o.t_meas_ns,
+            o.stamp.t_meas_ns,
         ));
-        core.t_fused_ns = o.t_meas_ns;
+        core.fused = o.stamp;
         core.optical_used = visible;
         core.rejected_frames = 0;
-        self.track_occlusion(core, o.t_meas_ns);
+        self.track_occlusion(core, o.stamp.t_meas_ns);
         true
     }
 
     fn fuse_optical(&mut self, core: &mut Core, o: &OpticalObservation) {
         let visible = o.visible & self.all_markers();
-        core.optical_t_ns = o.t_meas_ns;
+        core.optical_t_ns = o.stamp.t_meas_ns;
         core.optical_visible = visible;
         core.optical_used = 0;
         core.outlier = false;
@@ -443,7 +474,7 @@ impl ToolFilter {
             }
             return;
         };
-        ukf.predict(o.t_meas_ns, &self.settings.process);
+        ukf.predict(o.stamp.t_meas_ns, &self.settings.process);
         let update = ukf.update_markers(
             &self.geometry[..self.marker_count],
             &o.markers_mm,
@@ -455,11 +486,11 @@ impl ToolFilter {
         core.outlier = update.rejected != 0;
         core.optical_used = update.used;
         if update.used != 0 {
-            core.t_fused_ns = o.t_meas_ns;
+            core.fused = o.stamp;
             self.counters.fused += 1;
         }
         core.ukf = Some(ukf);
-        self.track_occlusion(core, o.t_meas_ns);
+        self.track_occlusion(core, o.stamp.t_meas_ns);
         if update.rejected != 0 && self.markers_agree(o, visible) {
             // The rejected markers form a rigid set with the accepted ones: the markers are
             // right and the filter is wrong (it diverged). Start again from their fit.
@@ -505,19 +536,20 @@ impl ToolFilter {
         let optical_complete = self.marker_count > 0
             && core.optical_visible == self.all_markers()
             && core.optical_used == self.all_markers()
-            && e.t_meas_ns.saturating_sub(core.optical_t_ns) <= self.settings.optical_timeout_ns;
-        ukf.predict(e.t_meas_ns, &self.settings.process);
+            && e.stamp.t_meas_ns.saturating_sub(core.optical_t_ns)
+                <= self.settings.optical_timeout_ns;
+        ukf.predict(e.stamp.t_meas_ns, &self.settings.process);
         if optical_complete {
             // Optical data is complete: learn the discrepancy E = A^-1 (Y B X^-1).
             let measured = log_se3(&(ukf.state.pose().inverse() * from_em));
             let alpha = if core.discrepancy_valid {
-                let dt = e.t_meas_ns.saturating_sub(core.discrepancy_t_ns) as f64 * 1e-9;
+                let dt = e.stamp.t_meas_ns.saturating_sub(core.discrepancy_t_ns) as f64 * 1e-9;
                 (dt / aiding.discrepancy_tau_s).min(1.0)
             } else {
                 1.0
             };
             core.discrepancy += (measured - core.discrepancy) * alpha;
-            core.discrepancy_t_ns = e.t_meas_ns;
+            core.discrepancy_t_ns = e.stamp.t_meas_ns;
             core.discrepancy_valid = true;
             return;
         }
@@ -532,8 +564,8 @@ impl ToolFilter {
         let update = ukf.update_pose(&estimate, &covariance, self.settings.pose_gate);
         core.ukf = Some(ukf);
         if update.accepted {
-            core.t_fused_ns = e.t_meas_ns;
-            core.em_fused_ns = e.t_meas_ns;
+            core.fused = e.stamp;
+            core.em_fused_ns = e.stamp.t_meas_ns;
             self.counters.fused += 1;
         } else {
             core.outlier = true;
@@ -547,7 +579,8 @@ impl ToolFilter {
         // began, the newest recently enough to matter.
         let em_aiding = core.occlusion_start_ns != 0
             && core.em_fused_ns >= core.occlusion_start_ns
-            && core.t_fused_ns.saturating_sub(core.em_fused_ns) <= self.settings.optical_timeout_ns;
+            && core.fused.t_meas_ns.saturating_sub(core.em_fused_ns)
+                <= self.settings.optical_timeout_ns;
         if core.occlusion_start_ns == 0 && core.optical_used == self.all_markers() {
             Source::FullOptical
         } else if em_aiding {
@@ -643,7 +676,7 @@ impl PoseEstimator for ToolFilter {
         let reset = std::mem::take(&mut self.reset_pending);
         Some(Estimate {
             t_pose_ns: ukf.t_ns.max(t_ns),
-            t_meas_ns: self.core.t_fused_ns,
+            measurement: self.core.fused,
             tracker_from_tool: ukf.state.pose(),
             velocity_mm_s: ukf.state.velocity_mm_s,
             angular_velocity_rad_s: ukf.state.angular_velocity_rad_s,
@@ -707,7 +740,7 @@ mod tests {
             coil.rotation * nalgebra::UnitQuaternion::from_scaled_axis(noise.vector(a.sigma_rad)),
         );
         EmObservation {
-            t_meas_ns: t,
+            stamp: MeasurementStamp::at(t),
             tracker_from_sensor: noisy,
             error_rms_mm: 0.0,
         }
@@ -848,7 +881,7 @@ mod tests {
                 assert_eq!(e.source, Source::FullOptical, "step {k}");
             } else {
                 assert_eq!(
-                    (e.source, e.t_meas_ns),
+                    (e.source, e.measurement.t_meas_ns),
                     (Source::EmAided, t + 5 * MS),
                     "step {k}"
                 );
@@ -894,7 +927,7 @@ mod tests {
                     late.ingest(*o);
                     let (due, keep): (Vec<_>, Vec<_>) = pending
                         .iter()
-                        .partition(|p| p.t_ns() + 30 * MS <= opt.t_meas_ns);
+                        .partition(|p| p.t_ns() + 30 * MS <= opt.stamp.t_meas_ns);
                     for p in due {
                         late.ingest(p);
                     }

@@ -17,6 +17,7 @@
 #![deny(missing_docs)]
 
 pub mod calibration_file;
+pub mod defaults;
 mod raw;
 mod resolve;
 
@@ -80,10 +81,40 @@ pub struct Engine {
     pub stats_period_ns: u64,
     /// Real-time setup of the loop thread.
     pub realtime: RealtimeRequest,
+    /// The tool filter's gates, timeouts and reset thresholds (`[engine.filter]`).
+    pub filter: FilterTuning,
+}
+
+/// What a deployment tunes of each tool's filter (`[engine.filter]`; every key defaults to
+/// [`defaults::filter`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterTuning {
+    /// Gate of one marker: squared Mahalanobis distance beyond which it is an outlier.
+    pub marker_gate: f64,
+    /// Gate of one EM pose (6 degrees of freedom).
+    pub pose_gate: f64,
+    /// Age beyond which an optical frame no longer vouches for the tool's markers, ns.
+    pub optical_timeout_ns: u64,
+    /// Initial velocity uncertainty, mm/s.
+    pub initial_velocity_sigma_mm_s: f64,
+    /// Initial angular velocity uncertainty, rad/s.
+    pub initial_angular_velocity_sigma_rad_s: f64,
+    /// Position uncertainty beyond which the filter re-initializes, mm.
+    pub reset_position_sigma_mm: f64,
+    /// Consecutive frames with every visible marker rejected before a re-initialization.
+    pub reset_after_rejected_frames: u32,
+    /// Marker standard deviations within which rejected markers still form a rigid set
+    /// (then the filter, not the markers, is wrong: it re-initializes).
+    pub rigid_rms_tolerance: f64,
+    /// Time constant of the optical-EM discrepancy filter (E), s.
+    pub discrepancy_tau_s: f64,
+    /// EM noise added per unit of discrepancy `|log E|`.
+    pub distortion_gain: f64,
 }
 
 /// The per-tool estimator of the engine.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum EstimatorKind {
     /// The quaternion UKF: SF (EM-aided) for tools with a calibrated EM coil, NSF (optical
     /// only) for the others.
@@ -102,7 +133,8 @@ pub struct ProcessNoiseConfig {
 }
 
 /// What a device measures.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum DeviceKind {
     /// An optical tracker: tool poses and marker positions.
     Optical,
@@ -187,11 +219,13 @@ pub enum VideoSource {
 }
 
 /// Pixel layouts of published video frames.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
 pub enum PixelFormat {
-    /// 8-bit gray.
+    /// 8-bit gray (`"gray"` in the file).
+    #[serde(rename = "gray")]
     Gray8,
-    /// 8-bit blue, green, red.
+    /// 8-bit blue, green, red (`"bgr"` in the file).
+    #[serde(rename = "bgr")]
     Bgr8,
 }
 
@@ -234,7 +268,8 @@ pub struct NdiDevice {
 }
 
 /// The tracking command the NDI driver polls with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum NdiReply {
     /// `BX`: binary, with marker positions.
     Bx,
@@ -243,7 +278,8 @@ pub enum NdiReply {
 }
 
 /// Which device an emulator plays.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum NdiModel {
     /// Polaris Spectra/Vicra: optical, 60 Hz.
     Polaris,
@@ -416,7 +452,8 @@ pub struct Distortion {
 }
 
 /// The thesis' trajectory classes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum TrajectoryKind {
     /// Back and forth along a circular arc.
     Arcs,
@@ -571,11 +608,11 @@ impl Default for NavigationDisplay {
     fn default() -> Self {
         Self {
             enabled: true,
-            rate_hz: 60.0,
+            rate_hz: defaults::DISPLAY_RATE_HZ,
             target_mm: None,
-            volume_min_mm: [-500.0, -500.0, -2400.0],
-            volume_max_mm: [500.0, 500.0, -950.0],
-            trail_s: 1.5,
+            volume_min_mm: defaults::DISPLAY_VOLUME_MIN_MM,
+            volume_max_mm: defaults::DISPLAY_VOLUME_MAX_MM,
+            trail_s: defaults::DISPLAY_TRAIL_S,
         }
     }
 }

@@ -3,6 +3,8 @@
 use serde::Deserialize;
 use toml::Spanned;
 
+use crate::{DeviceKind, EstimatorKind, NdiModel, NdiReply, PixelFormat, TrajectoryKind};
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct File {
@@ -50,11 +52,27 @@ pub struct Igtl {
 pub struct Engine {
     pub rate_hz: Option<Spanned<f64>>,
     pub valid_for_ms: Option<Spanned<f64>>,
-    pub estimator: Option<Spanned<String>>,
+    pub estimator: Option<EstimatorKind>,
     pub stats_rate_hz: Option<Spanned<f64>>,
     pub process_accel_mm_s2: Option<Spanned<f64>>,
     pub process_angular_accel_deg_s2: Option<Spanned<f64>>,
     pub realtime: Option<Realtime>,
+    pub filter: Option<Filter>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Filter {
+    pub marker_gate: Option<Spanned<f64>>,
+    pub pose_gate: Option<Spanned<f64>>,
+    pub optical_timeout_ms: Option<Spanned<f64>>,
+    pub initial_velocity_sigma_mm_s: Option<Spanned<f64>>,
+    pub initial_angular_velocity_sigma_rad_s: Option<Spanned<f64>>,
+    pub reset_position_sigma_mm: Option<Spanned<f64>>,
+    pub reset_after_rejected_frames: Option<Spanned<i64>>,
+    pub rigid_rms_tolerance: Option<Spanned<f64>>,
+    pub discrepancy_tau_s: Option<Spanned<f64>>,
+    pub distortion_gain: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -70,13 +88,22 @@ pub struct Realtime {
 #[serde(deny_unknown_fields)]
 pub struct Device {
     pub name: Spanned<String>,
-    pub kind: Spanned<String>,
-    pub driver: Spanned<String>,
+    pub kind: Spanned<DeviceKind>,
+    pub driver: Spanned<DriverName>,
     pub rate_hz: Option<Spanned<f64>>,
     pub latency_ms: Option<Spanned<f64>>,
     pub sim: Option<SimDevice>,
     pub ndi: Option<NdiDevice>,
     pub us: Option<UsDevice>,
+}
+
+/// Which driver process reads a device.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DriverName {
+    Sim,
+    Ndi,
+    Us,
 }
 
 #[derive(Debug, Deserialize)]
@@ -85,7 +112,7 @@ pub struct UsDevice {
     pub source: Spanned<String>,
     pub width: Option<Spanned<i64>>,
     pub height: Option<Spanned<i64>>,
-    pub format: Option<Spanned<String>>,
+    pub format: Option<PixelFormat>,
     #[serde(rename = "loop")]
     pub looped: Option<bool>,
     pub spacing_mm: Option<Spanned<Vec<f64>>>,
@@ -97,7 +124,7 @@ pub struct UsDevice {
 pub struct NdiDevice {
     pub port: Spanned<String>,
     pub baud: Option<Spanned<i64>>,
-    pub reply: Option<Spanned<String>>,
+    pub reply: Option<NdiReply>,
     pub marker_positions: Option<bool>,
     pub reply_timeout_ms: Option<Spanned<f64>>,
     pub realtime: Option<Realtime>,
@@ -109,7 +136,7 @@ pub struct SimDevice {
     pub noise_mm: Option<Spanned<Vec<f64>>>,
     pub noise_deg: Option<Spanned<f64>>,
     pub clock_drift_ppm: Option<Spanned<f64>>,
-    pub model: Option<Spanned<String>>,
+    pub model: Option<Spanned<NdiModel>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -171,7 +198,7 @@ pub struct Distortion {
 #[serde(deny_unknown_fields)]
 pub struct SceneTool {
     pub tool: Spanned<String>,
-    pub trajectory: Spanned<String>,
+    pub trajectory: TrajectoryKind,
     pub period_s: Option<Spanned<f64>>,
     pub amplitude_mm: Option<Spanned<f64>>,
     pub center_mm: Option<Spanned<Vec<f64>>>,

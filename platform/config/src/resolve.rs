@@ -10,19 +10,9 @@ use posebus_shm_schema::{MAX_EM_SENSORS, MAX_MARKERS_PER_TOOL, MAX_TOOLS, NAME_L
 use toml::Spanned;
 
 use crate::calibration_file::CalibrationFile;
+use crate::defaults;
 use crate::raw;
 use crate::*;
-
-const DEFAULT_RATE_HZ: f64 = 1000.0;
-const DEFAULT_VALID_FOR_MS: f64 = 50.0;
-const DEFAULT_STATS_RATE_HZ: f64 = 10.0;
-const DEFAULT_MARKER_SIGMA_MM: f64 = 0.25;
-const DEFAULT_PROCESS_ACCEL_MM_S2: f64 = 300.0;
-const DEFAULT_PROCESS_ANGULAR_ACCEL_DEG_S2: f64 = 30.0;
-const DEFAULT_EM_SIGMA_MM: f64 = 0.5;
-const DEFAULT_EM_SIGMA_DEG: f64 = 0.3;
-const DEFAULT_CALIBRATION_SIGMA_MM: f64 = 0.3;
-const DEFAULT_CALIBRATION_SIGMA_DEG: f64 = 0.2;
 
 /// The accepted range of a number: `(min, max]`, or `[min, max]` when `min_inclusive`;
 /// `rule` says it in words for the error message.
@@ -263,13 +253,13 @@ pub(crate) fn resolve(
             tool,
             rate_hz: c.optional(
                 &raw_loop.rate_hz,
-                1000.0,
+                defaults::ROBOT_LOOP_RATE_HZ,
                 &format!("{key}.rate_hz"),
                 Bounds::above(0.0, 20_000.0, "positive and at most 20000 Hz"),
             )?,
             phase_ns: (c.optional(
                 &raw_loop.phase_us,
-                250.0,
+                defaults::ROBOT_LOOP_PHASE_US,
                 &format!("{key}.phase_us"),
                 Bounds::within(0.0, 1e6, "between 0 and 1e6 us"),
             )? * 1e3)
@@ -283,9 +273,9 @@ pub(crate) fn resolve(
             bind: raw
                 .bind
                 .as_ref()
-                .map_or_else(|| "127.0.0.1".to_string(), |b| b.get_ref().clone()),
+                .map_or_else(|| defaults::IGTL_BIND.to_string(), |b| b.get_ref().clone()),
             port: match &raw.port {
-                None => 18944,
+                None => defaults::IGTL_PORT,
                 Some(p) => u16::try_from(*p.get_ref())
                     .ok()
                     .filter(|p| *p > 0)
@@ -293,7 +283,7 @@ pub(crate) fn resolve(
             },
             rate_hz: c.optional(
                 &raw.rate_hz,
-                60.0,
+                defaults::IGTL_RATE_HZ,
                 "igtl.rate_hz",
                 Bounds::above(0.0, 1000.0, "positive and at most 1000 Hz"),
             )?,
@@ -384,47 +374,34 @@ fn resolve_engine(c: &Checker, engine: Option<&raw::Engine>) -> Result<Engine, C
     let e = engine.unwrap_or(&empty);
     let rate = c.optional(
         &e.rate_hz,
-        DEFAULT_RATE_HZ,
+        defaults::ENGINE_RATE_HZ,
         "engine.rate_hz",
         Bounds::above(0.0, 20_000.0, "positive and at most 20000 Hz"),
     )?;
     let valid_for_ms = c.optional(
         &e.valid_for_ms,
-        DEFAULT_VALID_FOR_MS,
+        defaults::VALID_FOR_MS,
         "engine.valid_for_ms",
         Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
     )?;
     let stats_rate = c.optional(
         &e.stats_rate_hz,
-        DEFAULT_STATS_RATE_HZ,
+        defaults::STATS_RATE_HZ,
         "engine.stats_rate_hz",
         Bounds::above(0.0, 1000.0, "positive and at most 1000 Hz"),
     )?;
-    let estimator = match e
-        .estimator
-        .as_ref()
-        .map(|s| (s.get_ref().as_str(), s.span()))
-    {
-        None | Some(("ukf", _)) => EstimatorKind::Ukf,
-        Some(("closed-form", _)) => EstimatorKind::ClosedForm,
-        Some((other, span)) => {
-            return Err(c.at(
-                span,
-                format!("engine.estimator {other:?} is unknown (known: \"ukf\", \"closed-form\")"),
-            ));
-        }
-    };
+    let estimator = e.estimator.unwrap_or(EstimatorKind::Ukf);
     let process = ProcessNoiseConfig {
         accel_mm_s2: c.optional(
             &e.process_accel_mm_s2,
-            DEFAULT_PROCESS_ACCEL_MM_S2,
+            defaults::PROCESS_ACCEL_MM_S2,
             "engine.process_accel_mm_s2",
             Bounds::above(0.0, 1e7, "positive and at most 1e7"),
         )?,
         angular_accel_rad_s2: c
             .optional(
                 &e.process_angular_accel_deg_s2,
-                DEFAULT_PROCESS_ANGULAR_ACCEL_DEG_S2,
+                defaults::PROCESS_ANGULAR_ACCEL_DEG_S2,
                 "engine.process_angular_accel_deg_s2",
                 Bounds::above(0.0, 1e7, "positive and at most 1e7"),
             )?
@@ -437,6 +414,81 @@ fn resolve_engine(c: &Checker, engine: Option<&raw::Engine>) -> Result<Engine, C
         process,
         stats_period_ns: (1e9 / stats_rate).round() as u64,
         realtime: c.realtime(&e.realtime, "engine.realtime")?,
+        filter: resolve_filter(c, e.filter.as_ref())?,
+    })
+}
+
+fn resolve_filter(c: &Checker, filter: Option<&raw::Filter>) -> Result<FilterTuning, ConfigError> {
+    use defaults::filter as d;
+    let empty = raw::Filter::default();
+    let f = filter.unwrap_or(&empty);
+    let positive = |value: &Option<Spanned<f64>>, default: f64, key: &str, max: f64| {
+        c.optional(
+            value,
+            default,
+            &format!("engine.filter.{key}"),
+            Bounds::above(0.0, max, "positive and not absurdly large"),
+        )
+    };
+    let optical_timeout_ms = positive(
+        &f.optical_timeout_ms,
+        d::OPTICAL_TIMEOUT_NS as f64 / 1e6,
+        "optical_timeout_ms",
+        60_000.0,
+    )?;
+    let reset_after_rejected_frames = match &f.reset_after_rejected_frames {
+        None => d::RESET_AFTER_REJECTED_FRAMES,
+        Some(n) => u32::try_from(*n.get_ref())
+            .ok()
+            .filter(|n| (1..=1000).contains(n))
+            .ok_or_else(|| {
+                c.at(
+                    n.span(),
+                    "engine.filter.reset_after_rejected_frames must be 1 to 1000",
+                )
+            })?,
+    };
+    Ok(FilterTuning {
+        marker_gate: positive(&f.marker_gate, d::MARKER_GATE, "marker_gate", 1e6)?,
+        pose_gate: positive(&f.pose_gate, d::POSE_GATE, "pose_gate", 1e6)?,
+        optical_timeout_ns: (optical_timeout_ms * 1e6).round() as u64,
+        initial_velocity_sigma_mm_s: positive(
+            &f.initial_velocity_sigma_mm_s,
+            d::INITIAL_VELOCITY_SIGMA_MM_S,
+            "initial_velocity_sigma_mm_s",
+            1e6,
+        )?,
+        initial_angular_velocity_sigma_rad_s: positive(
+            &f.initial_angular_velocity_sigma_rad_s,
+            d::INITIAL_ANGULAR_VELOCITY_SIGMA_RAD_S,
+            "initial_angular_velocity_sigma_rad_s",
+            1e3,
+        )?,
+        reset_position_sigma_mm: positive(
+            &f.reset_position_sigma_mm,
+            d::RESET_POSITION_SIGMA_MM,
+            "reset_position_sigma_mm",
+            1e6,
+        )?,
+        reset_after_rejected_frames,
+        rigid_rms_tolerance: positive(
+            &f.rigid_rms_tolerance,
+            d::RIGID_RMS_TOLERANCE,
+            "rigid_rms_tolerance",
+            1e3,
+        )?,
+        discrepancy_tau_s: positive(
+            &f.discrepancy_tau_s,
+            d::DISCREPANCY_TAU_S,
+            "discrepancy_tau_s",
+            3600.0,
+        )?,
+        distortion_gain: c.optional(
+            &f.distortion_gain,
+            d::DISTORTION_GAIN,
+            "engine.filter.distortion_gain",
+            Bounds::within(0.0, 100.0, "between 0 and 100"),
+        )?,
     })
 }
 
@@ -447,21 +499,11 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
         let key = format!("devices[{i}]");
         unique(c, &mut names, &d.name, "device")?;
         let name = c.name(&d.name, &format!("{key}.name"))?;
-        let kind = match d.kind.get_ref().as_str() {
-            "optical" => DeviceKind::Optical,
-            "em" => DeviceKind::Em,
-            "ultrasound" => DeviceKind::Ultrasound,
-            other => {
-                return Err(c.at(
-                    d.kind.span(),
-                    format!("{key}.kind {other:?} is unknown (known: \"optical\", \"em\", \"ultrasound\")"),
-                ));
-            }
-        };
+        let kind = *d.kind.get_ref();
         let default_rate = match kind {
-            DeviceKind::Optical => 60.0,
-            DeviceKind::Em => 40.0,
-            DeviceKind::Ultrasound => 25.0,
+            DeviceKind::Optical => defaults::OPTICAL_RATE_HZ,
+            DeviceKind::Em => defaults::EM_RATE_HZ,
+            DeviceKind::Ultrasound => defaults::VIDEO_RATE_HZ,
         };
         let rate_hz = c.optional(
             &d.rate_hz,
@@ -471,36 +513,25 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
         )?;
         let latency_ms = c.optional(
             &d.latency_ms,
-            0.0,
+            defaults::DEVICE_LATENCY_MS,
             &format!("{key}.latency_ms"),
             Bounds::within(0.0, 10_000.0, "between 0 and 10000 ms"),
         )?;
         let emulate = match d.sim.as_ref().and_then(|s| s.model.as_ref()) {
-            Some(model) => {
-                let parsed = NdiModel::parse(model.get_ref()).ok_or_else(|| {
-                    c.at(
-                        model.span(),
-                        format!(
-                            "{key}.sim.model {:?} is unknown (known: \"polaris\", \"vega\", \"aurora\")",
-                            model.get_ref()
-                        ),
-                    )
-                })?;
-                if parsed.kind() != kind {
-                    return Err(c.at(
-                        model.span(),
-                        format!(
-                            "{key}.sim.model {:?} does not measure what kind says",
-                            model.get_ref()
-                        ),
-                    ));
-                }
-                Some(parsed)
+            Some(model) if model.get_ref().kind() != kind => {
+                return Err(c.at(
+                    model.span(),
+                    format!(
+                        "{key}.sim.model {:?} does not measure what kind says",
+                        model.get_ref().as_str()
+                    ),
+                ));
             }
+            Some(model) => Some(*model.get_ref()),
             None => None,
         };
         let is_video = kind == DeviceKind::Ultrasound;
-        if is_video != (d.driver.get_ref() == "us") {
+        if is_video != (*d.driver.get_ref() == raw::DriverName::Us) {
             return Err(c.at(
                 d.driver.span(),
                 format!("{key}: kind = \"ultrasound\" goes with driver = \"us\", and only it"),
@@ -515,8 +546,8 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                 format!("{key}.sim: the simulator does not play video devices (use a file source)"),
             ));
         }
-        let driver = match d.driver.get_ref().as_str() {
-            "us" => {
+        let driver = match d.driver.get_ref() {
+            raw::DriverName::Us => {
                 let Some(us) = &d.us else {
                     return Err(c.at(
                         d.driver.span(),
@@ -527,7 +558,7 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                 };
                 Driver::Us(resolve_us(c, us, &key)?)
             }
-            "sim" => {
+            raw::DriverName::Sim => {
                 if let Some(ndi) = &d.ndi {
                     return Err(c.at(
                         ndi.port.span(),
@@ -542,7 +573,7 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                 }
                 Driver::Sim
             }
-            "ndi" => {
+            raw::DriverName::Ndi => {
                 let Some(ndi) = &d.ndi else {
                     return Err(c.at(
                         d.driver.span(),
@@ -552,12 +583,6 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                     ));
                 };
                 Driver::Ndi(resolve_ndi(c, ndi, &key)?)
-            }
-            other => {
-                return Err(c.at(
-                    d.driver.span(),
-                    format!("{key}.driver {other:?} is unknown (known: \"sim\", \"ndi\", \"us\")"),
-                ));
             }
         };
         let sim = match (&d.sim, &driver) {
@@ -592,19 +617,19 @@ fn resolve_sim_model(
             v
         }
         None => match kind {
-            DeviceKind::Optical => [0.25, 0.25, 0.25],
-            DeviceKind::Em | DeviceKind::Ultrasound => [0.5, 0.5, 0.5],
+            DeviceKind::Optical => defaults::SIM_OPTICAL_NOISE_MM,
+            DeviceKind::Em | DeviceKind::Ultrasound => defaults::SIM_EM_NOISE_MM,
         },
     };
     let noise_deg = c.optional(
         &sim.and_then(|s| s.noise_deg.clone()),
-        0.3,
+        defaults::SIM_NOISE_DEG,
         &format!("{key}.sim.noise_deg"),
         Bounds::within(0.0, 90.0, "between 0 and 90 degrees"),
     )?;
     let clock_drift_ppm = c.optional(
         &sim.and_then(|s| s.clock_drift_ppm.clone()),
-        0.0,
+        defaults::SIM_CLOCK_DRIFT_PPM,
         &format!("{key}.sim.clock_drift_ppm"),
         Bounds::within(-10_000.0, 10_000.0, "between -10000 and 10000 ppm"),
     )?;
@@ -661,18 +686,9 @@ fn resolve_us(c: &Checker, us: &raw::UsDevice, key: &str) -> Result<UsDevice, Co
             )),
         },
     };
-    let width = side(&us.width, 720, "width")?;
-    let height = side(&us.height, 576, "height")?;
-    let format = match us.format.as_ref().map(|f| f.get_ref().as_str()) {
-        None | Some("gray") => PixelFormat::Gray8,
-        Some("bgr") => PixelFormat::Bgr8,
-        Some(other) => {
-            return Err(c.at(
-                us.format.as_ref().map(|f| f.span()).unwrap_or_default(),
-                format!("{key}.us.format {other:?} is unknown (known: \"gray\", \"bgr\")"),
-            ));
-        }
-    };
+    let width = side(&us.width, defaults::VIDEO_WIDTH, "width")?;
+    let height = side(&us.height, defaults::VIDEO_HEIGHT, "height")?;
+    let format = us.format.unwrap_or(PixelFormat::Gray8);
     let spacing_mm = match &us.spacing_mm {
         None => [0.0; 2],
         Some(v) => match v.get_ref().as_slice() {
@@ -688,7 +704,7 @@ fn resolve_us(c: &Checker, us: &raw::UsDevice, key: &str) -> Result<UsDevice, Co
     let realtime = match &us.realtime {
         Some(_) => c.realtime(&us.realtime, &format!("{key}.us.realtime"))?,
         None => RealtimeRequest {
-            fifo_priority: Some(50),
+            fifo_priority: Some(defaults::VIDEO_FIFO_PRIORITY),
             ..RealtimeRequest::default()
         },
     };
@@ -716,7 +732,7 @@ fn resolve_ndi(c: &Checker, ndi: &raw::NdiDevice, key: &str) -> Result<NdiDevice
         port
     };
     let baud = match &ndi.baud {
-        None => 115_200,
+        None => defaults::NDI_BAUD,
         Some(b) => match u32::try_from(*b.get_ref()) {
             Ok(rate) if NDI_HOST_RATES.contains(&rate) => rate,
             Ok(14_400 | 1_228_739) => {
@@ -736,26 +752,17 @@ fn resolve_ndi(c: &Checker, ndi: &raw::NdiDevice, key: &str) -> Result<NdiDevice
             }
         },
     };
-    let reply = match ndi.reply.as_ref().map(|r| r.get_ref().as_str()) {
-        None | Some("bx") => NdiReply::Bx,
-        Some("tx") => NdiReply::Tx,
-        Some(other) => {
-            return Err(c.at(
-                ndi.reply.as_ref().map(|r| r.span()).unwrap_or_default(),
-                format!("{key}.ndi.reply {other:?} is unknown (known: \"bx\", \"tx\")"),
-            ));
-        }
-    };
+    let reply = ndi.reply.unwrap_or(NdiReply::Bx);
     let reply_timeout_ms = c.optional(
         &ndi.reply_timeout_ms,
-        500.0,
+        defaults::NDI_REPLY_TIMEOUT_MS,
         &format!("{key}.ndi.reply_timeout_ms"),
         Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
     )?;
     let realtime = match &ndi.realtime {
         Some(_) => c.realtime(&ndi.realtime, &format!("{key}.ndi.realtime"))?,
         None => RealtimeRequest {
-            fifo_priority: Some(60),
+            fifo_priority: Some(defaults::NDI_FIFO_PRIORITY),
             lock_memory: true,
             ..RealtimeRequest::default()
         },
@@ -764,7 +771,9 @@ fn resolve_ndi(c: &Checker, ndi: &raw::NdiDevice, key: &str) -> Result<NdiDevice
         port,
         baud,
         reply,
-        marker_positions: ndi.marker_positions.unwrap_or(true),
+        marker_positions: ndi
+            .marker_positions
+            .unwrap_or(defaults::NDI_MARKER_POSITIONS),
         reply_timeout_ns: (reply_timeout_ms * 1e6).round() as u64,
         realtime,
     })
@@ -808,7 +817,7 @@ fn resolve_tools(
         let markers_mm = resolve_markers(c, &t.markers_mm, &key)?;
         let marker_sigma_mm = c.optional(
             &t.marker_sigma_mm,
-            DEFAULT_MARKER_SIGMA_MM,
+            defaults::MARKER_SIGMA_MM,
             &format!("{key}.marker_sigma_mm"),
             Bounds::above(0.0, 100.0, "positive and at most 100 mm"),
         )?;
@@ -978,13 +987,16 @@ fn resolve_calibration(
                 )));
             }
         };
-    let (default_mm, default_deg) =
-        residual.unwrap_or((DEFAULT_CALIBRATION_SIGMA_MM, DEFAULT_CALIBRATION_SIGMA_DEG));
+    let (default_mm, default_deg) = residual.unwrap_or((
+        defaults::CALIBRATION_SIGMA_MM,
+        defaults::CALIBRATION_SIGMA_DEG,
+    ));
     Ok(EmCalibration {
         tool_from_coil,
         optical_from_em,
-        em_sigma_mm: sigma(&cal.em_sigma_mm, DEFAULT_EM_SIGMA_MM, "em_sigma_mm")?,
-        em_sigma_rad: sigma(&cal.em_sigma_deg, DEFAULT_EM_SIGMA_DEG, "em_sigma_deg")?.to_radians(),
+        em_sigma_mm: sigma(&cal.em_sigma_mm, defaults::EM_SIGMA_MM, "em_sigma_mm")?,
+        em_sigma_rad: sigma(&cal.em_sigma_deg, defaults::EM_SIGMA_DEG, "em_sigma_deg")?
+            .to_radians(),
         calibration_sigma_mm: sigma(
             &cal.calibration_sigma_mm,
             default_mm.max(1e-3),
@@ -1072,14 +1084,14 @@ fn norm(v: &[f64; 3]) -> f64 {
 fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scene, ConfigError> {
     let truth_rate_hz = c.optional(
         &scene.truth_rate_hz,
-        1000.0,
+        defaults::SCENE_TRUTH_RATE_HZ,
         "scene.truth_rate_hz",
         Bounds::above(0.0, 10_000.0, "positive and at most 10000 Hz"),
     )?;
     let optical_from_em = match &scene.optical_from_em {
         Some(p) => c.pose(p, "scene.optical_from_em")?,
         None => PoseConfig {
-            position_mm: [0.0, 0.0, -1200.0],
+            position_mm: defaults::SCENE_OPTICAL_FROM_EM_MM,
             orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
         },
     };
@@ -1115,44 +1127,29 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
                 format!("{key}.tool {tool:?} is not a tool of this deployment"),
             ));
         }
-        let Some(trajectory) = TrajectoryKind::ALL
-            .iter()
-            .find(|(_, n)| *n == s.trajectory.get_ref())
-            .map(|(k, _)| *k)
-        else {
-            let known: Vec<_> = TrajectoryKind::ALL.iter().map(|(_, n)| *n).collect();
-            return Err(c.at(
-                s.trajectory.span(),
-                format!(
-                    "{key}.trajectory {:?} is unknown (known: {})",
-                    s.trajectory.get_ref(),
-                    known.join(", ")
-                ),
-            ));
-        };
         scene_tools.push(SceneTool {
             tool,
-            trajectory,
+            trajectory: s.trajectory,
             period_s: c.optional(
                 &s.period_s,
-                8.0,
+                defaults::SCENE_PERIOD_S,
                 &format!("{key}.period_s"),
                 Bounds::above(0.0, 3600.0, "positive and at most 3600 s"),
             )?,
             amplitude_mm: c.optional(
                 &s.amplitude_mm,
-                100.0,
+                defaults::SCENE_AMPLITUDE_MM,
                 &format!("{key}.amplitude_mm"),
                 Bounds::within(0.0, 2000.0, "between 0 and 2000 mm"),
             )?,
             center_mm: match &s.center_mm {
                 Some(v) => c.vector3(v, &format!("{key}.center_mm"))?,
-                None => [0.0, 0.0, -1500.0],
+                None => defaults::SCENE_CENTER_MM,
             },
             rotation_amplitude_rad: c
                 .optional(
                     &s.rotation_amplitude_deg,
-                    15.0,
+                    defaults::SCENE_ROTATION_AMPLITUDE_DEG,
                     &format!("{key}.rotation_amplitude_deg"),
                     Bounds::within(0.0, 90.0, "between 0 and 90 degrees"),
                 )?
@@ -1160,13 +1157,13 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
             tool_from_coil: match &s.tool_from_coil {
                 Some(p) => c.pose(p, &format!("{key}.tool_from_coil"))?,
                 None => PoseConfig {
-                    position_mm: [0.0, 20.0, -10.0],
+                    position_mm: defaults::SCENE_TOOL_FROM_COIL_MM,
                     orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
                 },
             },
             tip_mm: match &s.tip_mm {
                 Some(v) => c.vector3(v, &format!("{key}.tip_mm"))?,
-                None => [0.0, -100.0, 0.0],
+                None => defaults::SCENE_TIP_MM,
             },
         });
     }
@@ -1228,7 +1225,7 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
         });
     }
     Ok(Scene {
-        seed: scene.seed.unwrap_or(1),
+        seed: scene.seed.unwrap_or(defaults::SCENE_SEED),
         truth_rate_hz,
         optical_from_em,
         distortion,

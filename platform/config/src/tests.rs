@@ -296,7 +296,7 @@ fn bad_ndi_settings_are_refused_with_what_to_use_instead() {
         ),
         (
             ndi_device("port = \"/dev/ttyS0\"\nreply = \"gx\"", ""),
-            "reply \"gx\" is unknown",
+            "unknown variant `gx`, expected `bx` or `tx`",
         ),
         (ndi_device("port = \"\"", ""), "must not be empty"),
         (
@@ -308,7 +308,7 @@ fn bad_ndi_settings_are_refused_with_what_to_use_instead() {
                 "port = \"/dev/ttyS0\"",
                 "[devices.sim]\nmodel = \"spectra\"",
             ),
-            "is unknown",
+            "unknown variant `spectra`, expected one of `polaris`, `vega`, `aurora`",
         ),
         (
             ndi_device("port = \"/dev/ttyS0\"\nbauds = 9600", ""),
@@ -397,7 +397,7 @@ fn bad_video_settings_are_refused_with_what_to_use_instead() {
         ),
         (
             video_device("source = \"synthetic\"\nformat = \"rgb16\""),
-            "is unknown",
+            "unknown variant `rgb16`, expected `gray` or `bgr`",
         ),
         (
             video_device("source = \"synthetic\"\nspacing_mm = [0.1]"),
@@ -554,6 +554,78 @@ fn a_monitor_reports_beside_the_file_or_in_the_temporary_folder() {
         ("every = 3", "unknown field `every`"),
     ] {
         let err = resolve(&format!("{}\n[monitor]\n{extra}\n", minimal()))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+    }
+}
+
+#[test]
+fn unknown_names_are_refused_at_their_line_and_column_with_the_known_ones() {
+    let cases = [
+        (
+            minimal().replace("kind = \"optical\"", "kind = \"laser\""),
+            "test.toml:4:8: unknown variant `laser`, expected one of `optical`, `em`, `ultrasound`",
+        ),
+        (
+            minimal().replace("driver = \"sim\"", "driver = \"serial\""),
+            "test.toml:5:10: unknown variant `serial`, expected one of `sim`, `ndi`, `us`",
+        ),
+        (
+            format!("[engine]\nestimator = \"kalman\"\n{}", minimal()),
+            "test.toml:2:13: unknown variant `kalman`, expected `ukf` or `closed-form`",
+        ),
+        (
+            format!(
+                "{}[[scene.tools]]\ntool = \"pointer\"\ntrajectory = \"zigzag\"\n",
+                minimal()
+            ),
+            "unknown variant `zigzag`, expected one of `arcs`,",
+        ),
+    ];
+    for (text, expected) in cases {
+        let err = resolve(&text).unwrap_err().to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+    }
+}
+
+#[test]
+fn the_filter_tuning_defaults_to_the_math_defaults_and_the_default_file_states_them() {
+    use posebus_math::tool_filter::defaults as math;
+    let tuning = resolve(&minimal()).unwrap().engine.filter;
+    let expected = FilterTuning {
+        marker_gate: math::MARKER_GATE,
+        pose_gate: math::POSE_GATE,
+        optical_timeout_ns: math::OPTICAL_TIMEOUT_NS,
+        initial_velocity_sigma_mm_s: math::INITIAL_VELOCITY_SIGMA_MM_S,
+        initial_angular_velocity_sigma_rad_s: math::INITIAL_ANGULAR_VELOCITY_SIGMA_RAD_S,
+        reset_position_sigma_mm: math::RESET_POSITION_SIGMA_MM,
+        reset_after_rejected_frames: math::RESET_AFTER_REJECTED_FRAMES,
+        rigid_rms_tolerance: math::RIGID_RMS_TOLERANCE,
+        discrepancy_tau_s: math::DISCREPANCY_TAU_S,
+        distortion_gain: math::DISTORTION_GAIN,
+    };
+    assert_eq!(tuning, expected);
+    // The default deployment writes every key out, with the very same values.
+    assert_eq!(Deployment::embedded_default().engine.filter, expected);
+    let tuned = resolve(&format!(
+        "[engine.filter]\noptical_timeout_ms = 100\ndistortion_gain = 0\n{}",
+        minimal()
+    ))
+    .unwrap()
+    .engine
+    .filter;
+    assert_eq!(
+        (tuned.optical_timeout_ns, tuned.distortion_gain),
+        (100_000_000, 0.0)
+    );
+    for (line, expected) in [
+        ("marker_gate = -1", "test.toml:2:15: engine.filter.marker_gate must be positive"),
+        ("reset_after_rejected_frames = 0", "must be 1 to 1000"),
+        ("distortion_gain = 200", "between 0 and 100"),
+        ("optical_timeout = 100", "unknown field `optical_timeout`"),
+    ] {
+        let err = resolve(&format!("[engine.filter]\n{line}\n{}", minimal()))
             .unwrap_err()
             .to_string();
         assert!(err.contains(expected), "{expected:?} not in {err}");

@@ -18,8 +18,8 @@ use std::collections::BTreeMap;
 
 use nalgebra::Isometry3;
 use posebus_config::TrajectoryKind;
-use posebus_math::estimator::{EmObservation, OpticalObservation, PoseEstimator};
-use posebus_math::tool_filter::{EmAiding, FilterSettings, ToolFilter};
+use posebus_math::estimator::{EmObservation, MeasurementStamp, OpticalObservation, PoseEstimator};
+use posebus_math::tool_filter::{EmAiding, FilterSettings, ToolFilter, defaults};
 use posebus_math::ukf::ProcessNoise;
 
 use crate::dataset::{Recording, Sample, Setup, class_key};
@@ -203,8 +203,8 @@ pub fn filter_settings(
         sigma_rad: setup.em_sigma_deg.to_radians(),
         calibration_sigma_mm: setup.calibration_error_mm,
         calibration_sigma_rad: setup.calibration_error_deg.to_radians(),
-        discrepancy_tau_s: 1.0,
-        distortion_gain: 0.5,
+        discrepancy_tau_s: defaults::DISCREPANCY_TAU_S,
+        distortion_gain: defaults::DISTORTION_GAIN,
     });
     let mut settings = FilterSettings::new(setup.marker_sigma_mm(), aiding);
     settings.process = ProcessNoise {
@@ -216,13 +216,13 @@ pub fn filter_settings(
 
 fn feed(filter: &mut ToolFilter, sample: &Sample, visible: u32) {
     filter.optical(&OpticalObservation {
-        t_meas_ns: sample.t_ns,
+        stamp: MeasurementStamp::at(sample.t_ns),
         markers_mm: sample.markers_mm,
         visible,
         device_pose: None,
     });
     filter.em(&EmObservation {
-        t_meas_ns: sample.t_ns,
+        stamp: MeasurementStamp::at(sample.t_ns),
         tracker_from_sensor: sample.coil,
         error_rms_mm: sample.em_error_rms_mm,
     });

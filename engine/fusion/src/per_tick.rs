@@ -1,0 +1,272 @@
+//! The per-tick fusion of one deployment, without any I/O ([`FusionCore`]): frames in,
+//! measurements queued in measurement-time order, each tool's estimator fed with those taken
+//! up to the tick, one pose per tool out. The live process and the offline run drive it.
+
+use anyhow::Context as _;
+use nalgebra::Vector3;
+use posebus_config::{Deployment, DeviceKind};
+use posebus_math::estimator::PoseEstimator;
+use posebus_shm_schema::{EmFrame, FusedPose, MAX_INPUTS, Name, OpticalFrame, ToolStats, status};
+
+use crate::QUEUE_CAPACITY;
+use crate::convert::{
+    em_measurement, fill_estimate, optical_measurement, source_bit, truncated_name,
+};
+use crate::events::{Event, EventSink};
+use crate::queue::{Measurement, MeasurementQueue, Payload};
+use crate::settings::estimator_for;
+
+/// What the core keeps of an input.
+pub(crate) struct InputBook {
+    pub(crate) service: Name,
+    pub(crate) service_full: String,
+    pub(crate) kind: DeviceKind,
+    pub(crate) out_of_order: u64,
+    pub(crate) last_t_meas_ns: u64,
+}
+
+pub(crate) struct Track {
+    pub(crate) name: Name,
+    pub(crate) optical_input: usize,
+    pub(crate) em: Option<(usize, Name)>,
+    markers_total: u32,
+    pub(crate) estimator: Box<dyn PoseEstimator>,
+    out: FusedPose,
+    /// Newest measurement time fed per stream (optical, EM): older arrivals are out of order.
+    fed_until_ns: [u64; 2],
+    valid: bool,
+}
+
+/// Where the poses of a tick go: shared memory in the live process, a file offline.
+pub trait PoseSink {
+    /// Hands over the pose of tool `tool` (its index in the deployment). The sink may set
+    /// the fields a publisher owns (`seq`, `t_publish_ns`). Called from the tick: must not
+    /// allocate in the live process.
+    fn pose(&mut self, tool: usize, pose: &mut FusedPose);
+}
+
+/// The per-tick fusion of one deployment, without any I/O: frames in, poses out. The live
+/// process ([`Fusion`]) and the offline run ([`OfflineFusion`]) both drive this code.
+pub struct FusionCore {
+    pub(crate) inputs: Vec<InputBook>,
+    pub(crate) tracks: Vec<Track>,
+    // Boxed: it is large (a quarter second of every input), and the core moves.
+    queue: Box<MeasurementQueue<QUEUE_CAPACITY>>,
+    valid_for_ns: u64,
+    pub(crate) period_ns: u64,
+    pub(crate) events: EventSink,
+}
+
+impl FusionCore {
+    /// Resolves the deployment's inputs (the devices its tools use, in tool order) and
+    /// builds one estimator per tool; preallocates everything a tick uses.
+    ///
+    /// # Errors
+    /// If a tool refers to an unknown device or to a device without poses, a name is too
+    /// long, or the deployment needs more inputs than the statistics can hold.
+    pub fn new(deployment: &Deployment, events: EventSink) -> anyhow::Result<Self> {
+        let mut inputs: Vec<InputBook> = Vec::new();
+        let mut input_devices: Vec<&str> = Vec::new();
+        let mut input_of = |device: &str| -> anyhow::Result<usize> {
+            if let Some(i) = input_devices.iter().position(|d| *d == device) {
+                return Ok(i);
+            }
+            let spec = deployment
+                .device(device)
+                .context("tool refers to an unknown device")?;
+            anyhow::ensure!(
+                inputs.len() < MAX_INPUTS,
+                "at most {MAX_INPUTS} input devices are supported"
+            );
+            // The configuration ties tools to optical and EM devices only.
+            anyhow::ensure!(
+                matches!(spec.kind, DeviceKind::Optical | DeviceKind::Em),
+                "device {device} has no poses"
+            );
+            let service = spec.service();
+            inputs.push(InputBook {
+                service: truncated_name(&service),
+                service_full: service,
+                kind: spec.kind,
+                out_of_order: 0,
+                last_t_meas_ns: 0,
+            });
+            input_devices.push(&spec.name);
+            Ok(inputs.len() - 1)
+        };
+        let mut tracks = Vec::new();
+        for tool in &deployment.tools {
+            let optical_input = input_of(&tool.optical_device)?;
+            let em = match &tool.em {
+                Some(em) => Some((input_of(&em.device)?, Name::new(&em.sensor)?)),
+                None => None,
+            };
+            let geometry: Vec<Vector3<f64>> =
+                tool.markers_mm.iter().map(|m| Vector3::from(*m)).collect();
+            let estimator = estimator_for(tool, &geometry, &deployment.engine);
+            let name = Name::new(&tool.name)?;
+            let mut out = FusedPose::EMPTY;
+            out.tool = name;
+            out.valid_for_ns = deployment.engine.valid_for_ns;
+            out.markers_total = geometry.len() as u32;
+            tracks.push(Track {
+                name,
+                optical_input,
+                em,
+                markers_total: geometry.len() as u32,
+                estimator,
+                out,
+                fed_until_ns: [0; 2],
+                valid: false,
+            });
+        }
+        Ok(Self {
+            inputs,
+            tracks,
+            queue: Box::new(MeasurementQueue::new()),
+            valid_for_ns: deployment.engine.valid_for_ns,
+            period_ns: deployment.engine.period_ns,
+            events,
+        })
+    }
+
+    /// The inputs' service names and device kinds, in index order.
+    pub fn inputs(&self) -> impl Iterator<Item = (&str, DeviceKind)> {
+        self.inputs
+            .iter()
+            .map(|i| (i.service_full.as_str(), i.kind))
+    }
+
+    /// The tool names, in index order.
+    pub fn tool_names(&self) -> Vec<String> {
+        self.tracks
+            .iter()
+            .map(|t| t.name.as_str().unwrap_or("?").to_string())
+            .collect()
+    }
+
+    /// Queues the measurements of the deployment's tools in an optical frame of input
+    /// `input`. Allocation-free.
+    pub fn ingest_optical(&mut self, input: usize, frame: &OpticalFrame) {
+        let (tracks, queue, events) = (&self.tracks, &mut self.queue, &self.events);
+        let found = frame
+            .tools()
+            .iter()
+            .filter_map(|tool| optical_measurement(tracks, input, frame, tool));
+        enqueue(queue, events, input, found);
+        self.note_frame(input, frame.stamp.t_meas_ns);
+    }
+
+    /// Queues the measurements of the deployment's coils in an EM frame of input `input`.
+    /// Allocation-free.
+    pub fn ingest_em(&mut self, input: usize, frame: &EmFrame) {
+        let (tracks, queue, events) = (&self.tracks, &mut self.queue, &self.events);
+        let found = frame
+            .sensors()
+            .iter()
+            .filter_map(|sensor| em_measurement(tracks, input, frame, sensor));
+        enqueue(queue, events, input, found);
+        self.note_frame(input, frame.stamp.t_meas_ns);
+    }
+
+    fn note_frame(&mut self, input: usize, t_meas_ns: u64) {
+        let book = &mut self.inputs[input];
+        book.last_t_meas_ns = book.last_t_meas_ns.max(t_meas_ns);
+    }
+
+    /// Counts a frame of `input` that was dropped for being out of order.
+    pub fn count_out_of_order(&mut self, input: usize) {
+        self.inputs[input].out_of_order += 1;
+    }
+
+    /// The tick at time `t_ns`: feeds every queued measurement taken up to `t_ns`, in
+    /// measurement-time order, then hands one pose per tool to `sink`. Allocation-free.
+    pub fn step(&mut self, t_ns: u64, sink: &mut impl PoseSink) {
+        while let Some(m) = self.queue.pop_until(t_ns) {
+            self.feed(&m);
+        }
+        for index in 0..self.tracks.len() {
+            self.fill_pose(index, t_ns);
+            sink.pose(index, &mut self.tracks[index].out);
+        }
+    }
+
+    fn feed(&mut self, m: &Measurement) {
+        let track = &mut self.tracks[m.tool];
+        let stream = matches!(m.payload, Payload::Em(_)) as usize;
+        let t_meas_ns = m.stamp().t_meas_ns;
+        if t_meas_ns < track.fed_until_ns[stream] {
+            self.inputs[m.input].out_of_order += 1;
+            return;
+        }
+        track.fed_until_ns[stream] = t_meas_ns;
+        match &m.payload {
+            Payload::Optical(o) => track.estimator.optical(o),
+            Payload::Em(e) => track.estimator.em(e),
+        }
+    }
+
+    fn fill_pose(&mut self, index: usize, t: u64) {
+        let valid_for = self.valid_for_ns;
+        let track = &mut self.tracks[index];
+        let estimate = track.estimator.estimate(t);
+        let out = &mut track.out;
+        out.t_tick_ns = t;
+        match estimate {
+            None => {
+                out.status = status::NOT_INITIALIZED;
+                out.valid = 0;
+            }
+            Some(e) => {
+                fill_estimate(out, &e);
+                out.measurement_age_ns = t.saturating_sub(e.measurement.t_meas_ns);
+                let fresh = out.measurement_age_ns <= valid_for;
+                out.valid = fresh as u32;
+                let flag = |on: bool, bit: u32| if on { bit } else { 0 };
+                out.status = source_bit(e.source)
+                    | flag(!fresh, status::STALE)
+                    | flag(e.outlier_rejected, status::OUTLIER_REJECTED)
+                    | flag(e.reset, status::FILTER_RESET);
+            }
+        }
+        out.markers_total = track.markers_total;
+        let valid = out.valid == 1;
+        if valid != track.valid {
+            track.valid = valid;
+            self.events.emit(if valid {
+                Event::ToolValid { tool: index }
+            } else {
+                Event::ToolInvalid { tool: index }
+            });
+        }
+    }
+
+    pub(crate) fn tool_stats(&self, slots: &mut [ToolStats]) {
+        for (slot, track) in slots.iter_mut().zip(&self.tracks) {
+            let c = track.estimator.counters();
+            *slot = ToolStats {
+                fused: c.fused,
+                markers_rejected: c.markers_rejected,
+                em_rejected: c.em_rejected,
+                too_old: c.too_old,
+                replays: c.replays,
+                resets: c.resets,
+                tool: track.name,
+            };
+        }
+    }
+}
+
+/// Queues the measurements of one frame; a full queue drops them and reports it.
+fn enqueue(
+    queue: &mut MeasurementQueue<QUEUE_CAPACITY>,
+    events: &EventSink,
+    input: usize,
+    found: impl Iterator<Item = Measurement>,
+) {
+    for m in found {
+        if queue.insert(m).is_err() {
+            events.emit(Event::QueueFull { input });
+        }
+    }
+}

@@ -1,0 +1,67 @@
+//! The deployment's settings turned into each tool's estimator.
+
+use nalgebra::Vector3;
+use posebus_config::EstimatorKind;
+use posebus_math::closed_form::ClosedForm;
+use posebus_math::estimator::PoseEstimator;
+use posebus_math::geometry::isometry_from_parts;
+use posebus_math::tool_filter::{EmAiding, FilterSettings, ToolFilter};
+use posebus_math::ukf::ProcessNoise;
+
+/// The estimator the deployment asks for: the UKF (SF when the tool's coil is calibrated,
+/// NSF otherwise) or the closed-form fit.
+pub fn estimator_for(
+    tool: &posebus_config::Tool,
+    geometry: &[Vector3<f64>],
+    engine: &posebus_config::Engine,
+) -> Box<dyn PoseEstimator> {
+    match engine.estimator {
+        EstimatorKind::ClosedForm => Box::new(ClosedForm::new(geometry, tool.marker_sigma_mm)),
+        EstimatorKind::Ukf => Box::new(ToolFilter::new(geometry, filter_settings(tool, engine))),
+    }
+}
+
+/// The filter settings of a tool: its marker noise and EM calibration, the engine's process
+/// noise and filter tuning.
+pub fn filter_settings(
+    tool: &posebus_config::Tool,
+    engine: &posebus_config::Engine,
+) -> FilterSettings {
+    let tuning = &engine.filter;
+    let em = tool
+        .em
+        .as_ref()
+        .and_then(|em| em.calibration)
+        .map(|cal| EmAiding {
+            tool_from_coil: isometry_from_parts(
+                &cal.tool_from_coil.position_mm,
+                &cal.tool_from_coil.orientation_wxyz,
+            ),
+            optical_from_em: isometry_from_parts(
+                &cal.optical_from_em.position_mm,
+                &cal.optical_from_em.orientation_wxyz,
+            ),
+            sigma_mm: cal.em_sigma_mm,
+            sigma_rad: cal.em_sigma_rad,
+            calibration_sigma_mm: cal.calibration_sigma_mm,
+            calibration_sigma_rad: cal.calibration_sigma_rad,
+            discrepancy_tau_s: tuning.discrepancy_tau_s,
+            distortion_gain: tuning.distortion_gain,
+        });
+    FilterSettings {
+        marker_sigma_mm: tool.marker_sigma_mm,
+        process: ProcessNoise {
+            accel_mm_s2: engine.process.accel_mm_s2,
+            angular_accel_rad_s2: engine.process.angular_accel_rad_s2,
+        },
+        marker_gate: tuning.marker_gate,
+        pose_gate: tuning.pose_gate,
+        em,
+        initial_velocity_sigma_mm_s: tuning.initial_velocity_sigma_mm_s,
+        initial_angular_velocity_sigma_rad_s: tuning.initial_angular_velocity_sigma_rad_s,
+        reset_position_sigma_mm: tuning.reset_position_sigma_mm,
+        reset_after_rejected_frames: tuning.reset_after_rejected_frames,
+        rigid_rms_tolerance: tuning.rigid_rms_tolerance,
+        optical_timeout_ns: tuning.optical_timeout_ns,
+    }
+}

@@ -1,0 +1,104 @@
+//! Every default of the deployment file, in one place: the value a key takes when the file
+//! does not give it. The filter's tuning defaults belong to the math
+//! ([`posebus_math::tool_filter::defaults`], re-exported here as [`filter`]); the default
+//! deployment file (`default.toml`) documents them all.
+
+pub use posebus_math::tool_filter::defaults as filter;
+
+/// `engine.rate_hz`: the fusion loop's rate, Hz.
+pub const ENGINE_RATE_HZ: f64 = 1000.0;
+/// `engine.valid_for_ms`: K, how long after its newest measurement a pose stays valid, ms.
+pub const VALID_FOR_MS: f64 = 50.0;
+/// `engine.stats_rate_hz`: the statistics channel's rate, Hz.
+pub const STATS_RATE_HZ: f64 = 10.0;
+/// `engine.process_accel_mm_s2`: linear process noise, mm/s^2 per sqrt(Hz).
+pub const PROCESS_ACCEL_MM_S2: f64 = 300.0;
+/// `engine.process_angular_accel_deg_s2`: angular process noise, degrees/s^2 per sqrt(Hz).
+pub const PROCESS_ANGULAR_ACCEL_DEG_S2: f64 = 30.0;
+
+/// `devices[].rate_hz` of an optical tracker, Hz.
+pub const OPTICAL_RATE_HZ: f64 = 60.0;
+/// `devices[].rate_hz` of an EM tracker, Hz.
+pub const EM_RATE_HZ: f64 = 40.0;
+/// `devices[].rate_hz` of a video device, Hz.
+pub const VIDEO_RATE_HZ: f64 = 25.0;
+/// `devices[].latency_ms`: frame to reply, ms.
+pub const DEVICE_LATENCY_MS: f64 = 0.0;
+
+/// `devices[].sim.noise_mm` of a simulated optical tracker (per marker and axis), mm.
+pub const SIM_OPTICAL_NOISE_MM: [f64; 3] = [0.25; 3];
+/// `devices[].sim.noise_mm` of a simulated EM tracker (coil position, per axis), mm.
+pub const SIM_EM_NOISE_MM: [f64; 3] = [0.5; 3];
+/// `devices[].sim.noise_deg`: a simulated EM tracker's orientation noise, degrees.
+pub const SIM_NOISE_DEG: f64 = 0.3;
+/// `devices[].sim.clock_drift_ppm`: how much faster a simulated device's clock runs, ppm.
+pub const SIM_CLOCK_DRIFT_PPM: f64 = 0.0;
+
+/// `devices[].us.width`, pixels (PAL).
+pub const VIDEO_WIDTH: u32 = 720;
+/// `devices[].us.height`, pixels (PAL).
+pub const VIDEO_HEIGHT: u32 = 576;
+/// `devices[].us.realtime.fifo_priority` when the table is absent.
+pub const VIDEO_FIFO_PRIORITY: i32 = 50;
+
+/// `devices[].ndi.baud`: the line rate negotiated with `COMM`, bit/s.
+pub const NDI_BAUD: u32 = 115_200;
+/// `devices[].ndi.reply_timeout_ms`: how long a reply may keep the driver waiting beyond its
+/// wire time, ms.
+pub const NDI_REPLY_TIMEOUT_MS: f64 = 500.0;
+/// `devices[].ndi.marker_positions`: BX asks for every marker's position.
+pub const NDI_MARKER_POSITIONS: bool = true;
+/// `devices[].ndi.realtime.fifo_priority` when the table is absent.
+pub const NDI_FIFO_PRIORITY: i32 = 60;
+
+/// `tools[].marker_sigma_mm`: marker noise per axis, mm.
+pub const MARKER_SIGMA_MM: f64 = 0.25;
+/// `tools[].em_calibration.em_sigma_mm`: EM position noise per axis, mm.
+pub const EM_SIGMA_MM: f64 = 0.5;
+/// `tools[].em_calibration.em_sigma_deg`: EM rotation noise per axis, degrees.
+pub const EM_SIGMA_DEG: f64 = 0.3;
+/// `tools[].em_calibration.calibration_sigma_mm` of an inline calibration (a calibration
+/// file's residual sets it otherwise), mm.
+pub const CALIBRATION_SIGMA_MM: f64 = 0.3;
+/// `tools[].em_calibration.calibration_sigma_deg` of an inline calibration, degrees.
+pub const CALIBRATION_SIGMA_DEG: f64 = 0.2;
+
+/// `robot_loops[].rate_hz`, Hz.
+pub const ROBOT_LOOP_RATE_HZ: f64 = 1000.0;
+/// `robot_loops[].phase_us`: how long after the engine's tick the robot loop reads, us.
+pub const ROBOT_LOOP_PHASE_US: f64 = 250.0;
+
+/// `igtl.bind`: the OpenIGTLink server's address (loopback only).
+pub const IGTL_BIND: &str = "127.0.0.1";
+/// `igtl.port`: OpenIGTLink's registered port.
+pub const IGTL_PORT: u16 = 18944;
+/// `igtl.rate_hz`, Hz.
+pub const IGTL_RATE_HZ: f64 = 60.0;
+
+/// `display.rate_hz`, Hz.
+pub const DISPLAY_RATE_HZ: f64 = 60.0;
+/// `display.volume_min_mm`: the corner of the drawn volume nearest the camera, tracker frame.
+pub const DISPLAY_VOLUME_MIN_MM: [f64; 3] = [-500.0, -500.0, -2400.0];
+/// `display.volume_max_mm`.
+pub const DISPLAY_VOLUME_MAX_MM: [f64; 3] = [500.0, 500.0, -950.0];
+/// `display.trail_s`: how much of the tip's path is drawn, s.
+pub const DISPLAY_TRAIL_S: f64 = 1.5;
+
+/// `scene.seed`.
+pub const SCENE_SEED: u64 = 1;
+/// `scene.truth_rate_hz`, Hz.
+pub const SCENE_TRUTH_RATE_HZ: f64 = 1000.0;
+/// `scene.optical_from_em.position_mm`: the field generator 1.2 m in front of the camera.
+pub const SCENE_OPTICAL_FROM_EM_MM: [f64; 3] = [0.0, 0.0, -1200.0];
+/// `scene.tools[].period_s`, s.
+pub const SCENE_PERIOD_S: f64 = 8.0;
+/// `scene.tools[].amplitude_mm`, mm.
+pub const SCENE_AMPLITUDE_MM: f64 = 100.0;
+/// `scene.tools[].center_mm`, tracker frame.
+pub const SCENE_CENTER_MM: [f64; 3] = [0.0, 0.0, -1500.0];
+/// `scene.tools[].rotation_amplitude_deg`, degrees.
+pub const SCENE_ROTATION_AMPLITUDE_DEG: f64 = 15.0;
+/// `scene.tools[].tool_from_coil.position_mm`: where the simulated coil sits on the tool.
+pub const SCENE_TOOL_FROM_COIL_MM: [f64; 3] = [0.0, 20.0, -10.0];
+/// `scene.tools[].tip_mm`, tool frame.
+pub const SCENE_TIP_MM: [f64; 3] = [0.0, -100.0, 0.0];

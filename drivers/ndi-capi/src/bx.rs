@@ -154,6 +154,18 @@ pub struct BxReply {
     pub system_status: u16,
 }
 
+impl BxReply {
+    /// An empty reply with room for the most handles and strays a reply can hold, so that
+    /// [`decode_into`] never allocates.
+    pub fn with_capacity() -> Self {
+        Self {
+            handles: Vec::with_capacity(MAX_HANDLES),
+            strays: Vec::with_capacity(MAX_STRAYS),
+            system_status: 0,
+        }
+    }
+}
+
 /// Checks a BX header and returns the whole reply's length (header + body + body CRC), so a
 /// reader knows how many more bytes to wait for.
 ///
@@ -187,6 +199,21 @@ pub fn reply_len(header: &[u8; HEADER_LEN]) -> Result<usize, ReplyError> {
 /// [`MAX_STRAYS`], and [`ReplyError::Malformed`] for an unknown handle status or a body that
 /// ends inside a field or continues after the system status.
 pub fn decode(bytes: &[u8], options: u16) -> Result<BxReply, ReplyError> {
+    let mut reply = BxReply::default();
+    decode_into(bytes, options, &mut reply)?;
+    Ok(reply)
+}
+
+/// [`decode`] into `reply`, reusing its lists: allocation-free when they have room (a reply
+/// from [`BxReply::with_capacity`] always does). On an error `reply` holds what was decoded
+/// before it (do not use it).
+///
+/// # Errors
+/// As [`decode`].
+pub fn decode_into(bytes: &[u8], options: u16, reply: &mut BxReply) -> Result<(), ReplyError> {
+    reply.handles.clear();
+    reply.strays.clear();
+    reply.system_status = 0;
     let header: &[u8; HEADER_LEN] = bytes
         .first_chunk()
         .ok_or(ReplyError::TooShort(bytes.len()))?;
@@ -213,11 +240,9 @@ pub fn decode(bytes: &[u8], options: u16) -> Result<BxReply, ReplyError> {
     if count > MAX_HANDLES {
         return Err(ReplyError::TooMany("port handles"));
     }
-    let mut handles = Vec::with_capacity(count);
     for _ in 0..count {
-        handles.push(decode_handle(&mut r, options)?);
+        reply.handles.push(decode_handle(&mut r, options)?);
     }
-    let mut strays = Vec::new();
     if options & options::PASSIVE_STRAY != 0 {
         let count = usize::from(r.u8()?);
         if count > MAX_STRAYS {
@@ -225,18 +250,14 @@ pub fn decode(bytes: &[u8], options: u16) -> Result<BxReply, ReplyError> {
         }
         let out_of_volume = r.bits(count)?;
         for i in 0..count {
-            strays.push((r.point()?, out_of_volume >> i & 1 != 0));
+            reply.strays.push((r.point()?, out_of_volume >> i & 1 != 0));
         }
     }
-    let system_status = r.u16()?;
+    reply.system_status = r.u16()?;
     if !r.0.is_empty() {
         return Err(ReplyError::Malformed("bytes after the system status"));
     }
-    Ok(BxReply {
-        handles,
-        strays,
-        system_status,
-    })
+    Ok(())
 }
 
 /// Decodes one handle's part of the body.

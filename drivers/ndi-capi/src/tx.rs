@@ -53,6 +53,37 @@ pub struct TxReply {
     pub system_status: u16,
 }
 
+impl TxReply {
+    /// An empty reply with room for the most handles a reply can hold, so that
+    /// [`decode_into`] never allocates.
+    pub fn with_capacity() -> Self {
+        Self {
+            handles: Vec::with_capacity(MAX_HANDLES),
+            system_status: 0,
+        }
+    }
+}
+
+impl TxHandle {
+    /// The handle as a BX reply reports it (status, transform, port status and frame number;
+    /// an unoccupied port as missing): one view of a handle for code that reads both replies.
+    pub fn as_bx(&self) -> crate::bx::BxHandle {
+        use crate::HandleStatus;
+        let status = match self.status {
+            TxStatus::Valid(_) => HandleStatus::Valid,
+            TxStatus::Disabled => HandleStatus::Disabled,
+            TxStatus::Missing | TxStatus::Unoccupied => HandleStatus::Missing,
+        };
+        let mut h = crate::bx::BxHandle::new(self.handle, status);
+        h.port_status = self.port_status;
+        h.frame_number = self.frame_number;
+        if let TxStatus::Valid(transform) = self.status {
+            h.transform = Some(transform);
+        }
+        h
+    }
+}
+
 /// Decodes a TX body (after [`crate::reply::decode_text`]). Strict: every field has its exact
 /// length, signs are `+` or `-`, digits are digits, and the body ends right after the system
 /// status. Hex digits may be either case.
@@ -61,12 +92,25 @@ pub struct TxReply {
 /// [`ReplyError::TooMany`] for more than [`MAX_HANDLES`] handles, [`ReplyError::Malformed`]
 /// for anything else that does not fit the format; never panics.
 pub fn decode(body: &[u8]) -> Result<TxReply, ReplyError> {
+    let mut reply = TxReply::default();
+    decode_into(body, &mut reply)?;
+    Ok(reply)
+}
+
+/// [`decode`] into `reply`, reusing its list: allocation-free when it has room (a reply from
+/// [`TxReply::with_capacity`] always does). On an error `reply` holds what was decoded before
+/// it (do not use it).
+///
+/// # Errors
+/// As [`decode`].
+pub fn decode_into(body: &[u8], reply: &mut TxReply) -> Result<(), ReplyError> {
+    reply.handles.clear();
+    reply.system_status = 0;
     let mut r = Reader(body);
     let count = usize::from(r.hex_u8()?);
     if count > MAX_HANDLES {
         return Err(ReplyError::TooMany("port handles"));
     }
-    let mut handles = Vec::with_capacity(count);
     for _ in 0..count {
         let handle = r.hex_u8()?;
         let status = if r.eat(UNOCCUPIED) {
@@ -85,23 +129,20 @@ pub fn decode(body: &[u8]) -> Result<TxReply, ReplyError> {
         if !r.eat(b"\n") {
             return Err(ReplyError::Malformed("TX handle not ended by a newline"));
         }
-        handles.push(TxHandle {
+        reply.handles.push(TxHandle {
             handle,
             status,
             port_status,
             frame_number,
         });
     }
-    let system_status = hex::parse_u16(r.take(4)?).ok_or(ReplyError::Malformed(
+    reply.system_status = hex::parse_u16(r.take(4)?).ok_or(ReplyError::Malformed(
         "TX system status is not 4 hex digits",
     ))?;
     if !r.0.is_empty() {
         return Err(ReplyError::Malformed("bytes after the TX system status"));
     }
-    Ok(TxReply {
-        handles,
-        system_status,
-    })
+    Ok(())
 }
 
 /// The TX body a device sends for `reply` (values are rounded to the format's resolution and

@@ -16,7 +16,7 @@ use posebus_config::{Deployment, Device, DeviceKind, Driver, NdiDevice};
 use posebus_ndi_capi::bx::{BxHandle, MARKER_MISSING};
 use posebus_ndi_capi::rom::ToolDefinition;
 use posebus_ndi_capi::tx::TxStatus;
-use posebus_ndi_capi::{Baud, HandleStatus, Transform, port_status};
+use posebus_ndi_capi::{Baud, HandleStatus, MAX_TOOL_MARKERS, Transform, port_status};
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_shm_schema::{
@@ -202,7 +202,7 @@ impl NdiDriver {
                 state,
                 &format!("opening {}", self.session_config.port.display()),
             );
-            let mut session = match Session::connect(&self.session_config) {
+            let mut session = match self.connect() {
                 Ok(session) => session,
                 Err(e) => {
                     warn!("{}: {e}", self.device.name);
@@ -252,6 +252,42 @@ impl NdiDriver {
         self.finish_summary()
     }
 
+    /// What the run did so far.
+    pub fn summary(&self) -> &Summary {
+        &self.summary
+    }
+
+    /// Opens the device's port and brings the device to tracking (one attempt).
+    ///
+    /// # Errors
+    /// As [`Session::connect`].
+    pub fn connect(&self) -> Result<Session, SessionError> {
+        Session::connect(&self.session_config)
+    }
+
+    /// One poll: asks the device for its newest frame and publishes it if it is new; returns
+    /// when to send the next poll. Allocation-free after the session's first replies (a
+    /// counting-allocator test in posebus-tests checks it).
+    ///
+    /// # Errors
+    /// As [`Session::poll`]: a corrupt or refused reply ([`SessionError::is_recoverable`]),
+    /// a timeout, a lost line.
+    pub fn poll_once(&mut self, session: &mut Session) -> Result<u64, SessionError> {
+        let byte_time_ns = session.link().byte_time_ns();
+        let asked = clock::now_ns();
+        let result = session.poll();
+        let took = clock::now_ns() - asked;
+        // When the command's last byte reached the device.
+        let reached_ns = asked + (COMMAND_BYTES * byte_time_ns) as u64;
+        if took as f64 > 2.0 * self.period_ns {
+            self.summary.stalled_polls += 1;
+            debug!(took_ms = took / 1_000_000, "stalled poll");
+        }
+        let polled = result?;
+        self.summary.polls += 1;
+        Ok(self.handle(session, &polled, byte_time_ns, reached_ns, took))
+    }
+
     /// Polls until stopped (`None`) or until the session must be restarted (`Some(why)`).
     fn stream(
         &mut self,
@@ -262,7 +298,6 @@ impl NdiDriver {
         let started = clock::now_ns();
         let mut failed_polls = 0;
         let mut bad_replies = 0;
-        let byte_time_ns = session.link().byte_time_ns();
         let mut next_poll_ns = 0;
         let result = loop {
             let now = clock::now_ns();
@@ -273,21 +308,11 @@ impl NdiDriver {
             if next_poll_ns > now {
                 std::thread::sleep(Duration::from_nanos(next_poll_ns - now));
             }
-            let asked = clock::now_ns();
-            let result = session.poll();
-            let took = clock::now_ns() - asked;
-            // When the command's last byte reached the device.
-            let reached_ns = asked + (COMMAND_BYTES * byte_time_ns) as u64;
-            if took as f64 > 2.0 * self.period_ns {
-                self.summary.stalled_polls += 1;
-                debug!(took_ms = took / 1_000_000, "stalled poll");
-            }
-            match result {
-                Ok(polled) => {
+            match self.poll_once(session) {
+                Ok(next) => {
                     failed_polls = 0;
                     bad_replies = 0;
-                    self.summary.polls += 1;
-                    next_poll_ns = self.handle(session, &polled, byte_time_ns, reached_ns, took);
+                    next_poll_ns = next;
                 }
                 Err(e) if e.is_recoverable() => {
                     self.summary.rejected_replies += 1;
@@ -313,7 +338,6 @@ impl NdiDriver {
         result
     }
 
-    /// Publishes a new frame; returns when to poll next.
     /// Publishes a new frame; returns when to send the next poll.
     fn handle(
         &mut self,
@@ -323,7 +347,7 @@ impl NdiDriver {
         reached_ns: u64,
         took_ns: u64,
     ) -> u64 {
-        let Some(raw_frame) = frame_number(&polled.tracking) else {
+        let Some(raw_frame) = frame_number(session.tracking()) else {
             // Nothing enabled reports a frame number: poll again a frame later.
             return polled.t_last_byte_ns + self.period_ns as u64;
         };
@@ -379,7 +403,7 @@ impl NdiDriver {
             t_publish_ns: 0,
             device_frame: filtered.frame,
         };
-        let published = self.publish(session, &polled.tracking, stamp);
+        let published = self.publish(session, stamp);
         let done = clock::now_ns();
         if published {
             self.summary.frames_published += 1;
@@ -393,7 +417,8 @@ impl NdiDriver {
         next_poll(&self.pacing, filtered.frame + 1)
     }
 
-    fn publish(&mut self, session: &Session, tracking: &Tracking, stamp: Stamp) -> bool {
+    /// Fills the frame of the session's newest reply and publishes it. Allocation-free.
+    fn publish(&mut self, session: &Session, stamp: Stamp) -> bool {
         let device_name = self.device_name;
         let names = &self.names;
         let tools = &self.session_config.tools;
@@ -404,93 +429,45 @@ impl NdiDriver {
                 .find(|a| a.handle == handle)
                 .and_then(|a| a.tool)
         };
+        let tracking = session.tracking();
         let mut rejected = 0;
         let result = match &mut self.output {
             Output::Optical(publisher, frame) => {
                 **frame = OpticalFrame::EMPTY;
                 frame.stamp = stamp;
                 frame.device = device_name;
-                let mut add = |tool: OpticalTool| {
+                frame.system_status = u32::from(tracking.system_status());
+                tracking.for_each_handle(|h| {
+                    let Some(t) = tool_of(h.handle) else {
+                        return;
+                    };
+                    let tool = optical_tool(names[t], tools[t].marker_count, h);
                     if tool.validate().is_err() {
                         rejected += 1;
                     } else if (frame.tool_count as usize) < frame.tools.len() {
                         frame.tools[frame.tool_count as usize] = tool;
                         frame.tool_count += 1;
                     }
-                };
-                match tracking {
-                    Tracking::Bx(reply) => {
-                        frame.system_status = u32::from(reply.system_status);
-                        for h in &reply.handles {
-                            if let Some(t) = tool_of(h.handle) {
-                                add(optical_tool(names[t], tools[t].marker_count, h));
-                            }
-                        }
-                    }
-                    Tracking::Tx(reply) => {
-                        frame.system_status = u32::from(reply.system_status);
-                        for h in &reply.handles {
-                            if let Some(t) = tool_of(h.handle) {
-                                let mut bx_like = BxHandle::new(h.handle, HandleStatus::Missing);
-                                bx_like.port_status = h.port_status;
-                                match h.status {
-                                    TxStatus::Valid(transform) => {
-                                        bx_like.status = HandleStatus::Valid;
-                                        bx_like.transform = Some(transform);
-                                    }
-                                    TxStatus::Disabled => bx_like.status = HandleStatus::Disabled,
-                                    TxStatus::Missing | TxStatus::Unoccupied => {}
-                                }
-                                add(optical_tool(names[t], tools[t].marker_count, &bx_like));
-                            }
-                        }
-                    }
-                }
+                });
                 publisher.publish(frame)
             }
             Output::Em(publisher, frame) => {
                 **frame = EmFrame::EMPTY;
                 frame.stamp = stamp;
                 frame.device = device_name;
-                let mut add = |sensor: EmSensor| {
+                frame.system_status = u32::from(tracking.system_status());
+                tracking.for_each_handle(|h| {
+                    let Some(t) = tool_of(h.handle) else {
+                        return;
+                    };
+                    let sensor = em_sensor(names[t], h);
                     if sensor.validate().is_err() {
                         rejected += 1;
                     } else if (frame.sensor_count as usize) < frame.sensors.len() {
                         frame.sensors[frame.sensor_count as usize] = sensor;
                         frame.sensor_count += 1;
                     }
-                };
-                let entries: Vec<(u8, HandleStatus, Option<Transform>, u32)> = match tracking {
-                    Tracking::Bx(reply) => {
-                        frame.system_status = u32::from(reply.system_status);
-                        reply
-                            .handles
-                            .iter()
-                            .map(|h| (h.handle, h.status, h.transform, h.port_status))
-                            .collect()
-                    }
-                    Tracking::Tx(reply) => {
-                        frame.system_status = u32::from(reply.system_status);
-                        reply
-                            .handles
-                            .iter()
-                            .map(|h| match h.status {
-                                TxStatus::Valid(t) => {
-                                    (h.handle, HandleStatus::Valid, Some(t), h.port_status)
-                                }
-                                TxStatus::Disabled => {
-                                    (h.handle, HandleStatus::Disabled, None, h.port_status)
-                                }
-                                _ => (h.handle, HandleStatus::Missing, None, h.port_status),
-                            })
-                            .collect()
-                    }
-                };
-                for (handle, status, transform, port) in entries {
-                    if let Some(t) = tool_of(handle) {
-                        add(em_sensor(names[t], handle, status, transform, port));
-                    }
-                }
+                });
                 publisher.publish(frame)
             }
         };
@@ -591,21 +568,20 @@ fn session_config(
     })
 }
 
-/// The device frame number of a reply: the newest any enabled handle reports.
-fn frame_number(tracking: &Tracking) -> Option<u32> {
+/// The device frame number of a reply: the one the first enabled handle reports (a TX
+/// handle with a port but no tool reports none).
+fn frame_number(tracking: Tracking<'_>) -> Option<u32> {
     match tracking {
         Tracking::Bx(reply) => reply
             .handles
             .iter()
-            .filter(|h| h.status != HandleStatus::Disabled)
-            .map(|h| h.frame_number)
-            .next(),
+            .find(|h| h.status != HandleStatus::Disabled)
+            .map(|h| h.frame_number),
         Tracking::Tx(reply) => reply
             .handles
             .iter()
-            .filter(|h| matches!(h.status, TxStatus::Valid(_) | TxStatus::Missing))
-            .map(|h| h.frame_number)
-            .next(),
+            .find(|h| matches!(h.status, TxStatus::Valid(_) | TxStatus::Missing))
+            .map(|h| h.frame_number),
     }
 }
 
@@ -662,18 +638,31 @@ fn optical_tool(name: Name, marker_count: usize, h: &BxHandle) -> OpticalTool {
         return tool;
     };
     let listed = usize::from(markers.count);
-    let seen: Vec<usize> = match &h.marker_info {
-        Some(info) => (0..marker_count.min(info.status.len()))
-            .filter(|&i| info.status[i] != MARKER_MISSING)
-            .collect(),
-        None if listed == marker_count => (0..marker_count).collect(),
-        None => Vec::new(),
-    };
-    if seen.len() != listed {
+    // The geometry's markers the listed positions belong to, in list order.
+    let mut seen = [0usize; MAX_TOOL_MARKERS];
+    let mut seen_count = 0;
+    match &h.marker_info {
+        Some(info) => {
+            for i in (0..marker_count.min(info.status.len()))
+                .filter(|&i| info.status[i] != MARKER_MISSING)
+            {
+                seen[seen_count] = i;
+                seen_count += 1;
+            }
+        }
+        None if listed == marker_count && marker_count <= MAX_TOOL_MARKERS => {
+            for (i, slot) in seen.iter_mut().enumerate().take(marker_count) {
+                *slot = i;
+            }
+            seen_count = marker_count;
+        }
+        None => {}
+    }
+    if seen_count != listed {
         // The lists disagree: the positions cannot be attributed to markers.
         return tool;
     }
-    for (k, &i) in seen.iter().enumerate() {
+    for (k, &i) in seen[..seen_count].iter().enumerate() {
         if i >= MAX_MARKERS_PER_TOOL {
             continue;
         }
@@ -690,16 +679,12 @@ fn optical_tool(name: Name, marker_count: usize, h: &BxHandle) -> OpticalTool {
     tool
 }
 
-fn em_sensor(
-    name: Name,
-    handle: u8,
-    status: HandleStatus,
-    transform: Option<Transform>,
-    port: u32,
-) -> EmSensor {
+/// One coil's slot of an EM frame.
+fn em_sensor(name: Name, h: &BxHandle) -> EmSensor {
+    let (status, transform, port) = (h.status, h.transform, h.port_status);
     let mut sensor = EmSensor::EMPTY;
     sensor.name = name;
-    sensor.port_handle = u32::from(handle);
+    sensor.port_handle = u32::from(h.handle);
     sensor.port_status = port;
     let mut flags = 0;
     if port & port_status::OUT_OF_VOLUME != 0 {

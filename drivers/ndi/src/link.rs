@@ -43,11 +43,11 @@ pub enum LinkError {
     Settings(serialport::Error),
 }
 
-/// The bytes of one reply and when they arrived.
-#[derive(Debug, Clone)]
-pub struct RawReply {
+/// The bytes of one reply and when they arrived, borrowed from the link until the next read.
+#[derive(Debug, Clone, Copy)]
+pub struct RawReply<'a> {
     /// The reply: a text reply up to and including `\r`, or a whole BX reply.
-    pub bytes: Vec<u8>,
+    pub bytes: &'a [u8],
     /// Whether it is a binary (BX) reply.
     pub binary: bool,
     /// Host time the last byte was read, ns.
@@ -59,7 +59,10 @@ pub struct Link {
     port: TTYPort,
     path: PathBuf,
     baud: u32,
+    /// Bytes received and not yet taken as a reply.
     pending: Vec<u8>,
+    /// The reply [`read_reply`](Self::read_reply) returned last.
+    reply: Vec<u8>,
     /// Bytes of the last command sent whose wire time the next reply's deadline has not
     /// yet allowed for.
     unanswered_command_bytes: usize,
@@ -86,14 +89,10 @@ impl Link {
             port,
             path: path.to_path_buf(),
             baud,
-            pending: Vec::with_capacity(2048),
+            pending: Vec::with_capacity(2 * MAX_TEXT_REPLY),
+            reply: Vec::with_capacity(MAX_TEXT_REPLY),
             unanswered_command_bytes: 0,
         })
-    }
-
-    /// The port's path.
-    pub fn path(&self) -> &Path {
-        &self.path
     }
 
     /// The line rate, bits per second.
@@ -182,15 +181,21 @@ impl Link {
     /// [`LinkError::Timeout`] when the reply is not whole by then;
     /// [`LinkError::Lost`]. A BX header with a bad CRC is returned as a reply of its 6 bytes
     /// (the caller's decoder rejects it).
-    pub fn read_reply(&mut self, timeout_ns: u64) -> Result<RawReply, LinkError> {
+    /// Allocation-free once the link's buffers have grown to the longest reply (they start at
+    /// the longest text reply).
+    pub fn read_reply(&mut self, timeout_ns: u64) -> Result<RawReply<'_>, LinkError> {
         let command_ns = (self.unanswered_command_bytes as f64 * self.byte_time_ns()) as u64;
         self.unanswered_command_bytes = 0;
         let mut deadline = clock::now_ns() + command_ns + timeout_ns;
         let allowance_per_byte_ns = (2.0 * self.byte_time_ns()) as u64;
         let mut buffer = [0u8; 1024];
         loop {
-            if let Some(reply) = self.take_reply() {
-                return Ok(reply);
+            if let Some(binary) = self.take_reply() {
+                return Ok(RawReply {
+                    bytes: &self.reply,
+                    binary,
+                    t_last_byte_ns: clock::now_ns(),
+                });
             }
             let now = clock::now_ns();
             if now >= deadline {
@@ -205,8 +210,9 @@ impl Link {
         }
     }
 
-    /// A whole reply at the start of the pending bytes, if there is one.
-    fn take_reply(&mut self) -> Option<RawReply> {
+    /// Moves a whole reply at the start of the pending bytes into `reply`, if there is one;
+    /// whether it is binary.
+    fn take_reply(&mut self) -> Option<bool> {
         let binary = self.pending.starts_with(&[0xC4, 0xA5]);
         let end = if binary {
             let header: &[u8; bx::HEADER_LEN] =
@@ -224,12 +230,10 @@ impl Link {
                 None => return None,
             }
         };
-        let bytes: Vec<u8> = self.pending.drain(..end).collect();
-        Some(RawReply {
-            bytes,
-            binary,
-            t_last_byte_ns: clock::now_ns(),
-        })
+        self.reply.clear();
+        self.reply.extend_from_slice(&self.pending[..end]);
+        self.pending.drain(..end);
+        Some(binary)
     }
 
     /// Reads what is there, waiting at most `wait_ns`; 0 when nothing came.

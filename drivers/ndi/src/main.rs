@@ -1,11 +1,10 @@
 //! `posebus-ndi`: drives one NDI device of a deployment and publishes its frames.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context as _;
 use clap::Parser;
-use posebus_config::{Deployment, Driver};
+use posebus_config::{Deployment, DeploymentArgs, Driver};
 use posebus_ndi::driver::{NdiDriver, process_name};
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
@@ -14,15 +13,11 @@ use posebus_shm_schema::clock;
 #[derive(Parser)]
 #[command(version)]
 struct Args {
-    /// Deployment file (default: the embedded default deployment).
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    deployment: DeploymentArgs,
     /// The device to drive (default: the deployment's only NDI device).
     #[arg(long)]
     device: Option<String>,
-    /// Stop after this many seconds.
-    #[arg(long)]
-    duration: Option<f64>,
     /// Print a JSON summary of the run on stdout when stopping.
     #[arg(long)]
     summary: bool,
@@ -30,7 +25,7 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let deployment = match Deployment::load_for_main(args.config.as_deref()) {
+    let deployment = match args.deployment.load("posebus-ndi") {
         Ok(deployment) => deployment,
         Err(code) => return code,
     };
@@ -52,7 +47,7 @@ fn run(deployment: &Deployment, device: &str, args: &Args) -> anyhow::Result<()>
     let mut driver = NdiDriver::open(&node, deployment, device)?;
     // Kept alive for the run: it holds the process's real-time requests.
     let _realtime = driver.apply_realtime();
-    let until = args.duration.map(|s| clock::now_ns() + (s * 1e9) as u64);
+    let until = args.deployment.until_ns(clock::now_ns());
     let summary = driver.run(&shutdown, until);
     if args.summary {
         println!("{}", serde_json::to_string(&summary).context("summary")?);

@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use posebus_config::{DeviceKind, NdiReply};
-use posebus_ndi_capi::bx::{self, BxReply};
+use posebus_ndi_capi::bx::{self, BxHandle, BxReply};
 use posebus_ndi_capi::command::{CommSettings, Command, TrackingPriority, phsr_option};
 use posebus_ndi_capi::reply::{self, Family, ReplyError};
 use posebus_ndi_capi::rom::ToolDefinition;
@@ -116,20 +116,37 @@ pub struct Assigned {
     pub tool: Option<usize>,
 }
 
-/// A decoded tracking reply.
-#[derive(Debug, Clone)]
-pub enum Tracking {
+/// The newest tracking reply, decoded ([`Session::tracking`]).
+#[derive(Debug, Clone, Copy)]
+pub enum Tracking<'a> {
     /// From `BX`.
-    Bx(BxReply),
+    Bx(&'a BxReply),
     /// From `TX`.
-    Tx(TxReply),
+    Tx(&'a TxReply),
 }
 
-/// One poll's result.
-#[derive(Debug, Clone)]
+impl Tracking<'_> {
+    /// The system status of the reply.
+    pub fn system_status(&self) -> u16 {
+        match self {
+            Tracking::Bx(r) => r.system_status,
+            Tracking::Tx(r) => r.system_status,
+        }
+    }
+
+    /// Calls `each` with every handle of the reply, in reply order, as BX reports it (a TX
+    /// handle through [`posebus_ndi_capi::tx::TxHandle::as_bx`]). Allocation-free.
+    pub fn for_each_handle(&self, mut each: impl FnMut(&BxHandle)) {
+        match self {
+            Tracking::Bx(r) => r.handles.iter().for_each(each),
+            Tracking::Tx(r) => r.handles.iter().for_each(|h| each(&h.as_bx())),
+        }
+    }
+}
+
+/// One poll's result; the reply itself is [`Session::tracking`] until the next poll.
+#[derive(Debug, Clone, Copy)]
 pub struct Polled {
-    /// The reply.
-    pub tracking: Tracking,
     /// When its last byte arrived, ns.
     pub t_last_byte_ns: u64,
     /// Its length, bytes.
@@ -148,6 +165,10 @@ pub struct Session {
     pub handles: Vec<Assigned>,
     options: u16,
     scratch: Vec<u8>,
+    /// The newest tracking reply: BX or TX (whichever `last_tx` says), decoded in place.
+    bx: BxReply,
+    tx: TxReply,
+    last_tx: bool,
     /// Handles added after a port became occupied.
     pub redetections: u64,
 }
@@ -167,6 +188,9 @@ impl Session {
             handles: Vec::new(),
             options: 0,
             scratch: Vec::with_capacity(256),
+            bx: BxReply::with_capacity(),
+            tx: TxReply::with_capacity(),
+            last_tx: false,
             redetections: 0,
         };
         session.probe()?;
@@ -216,7 +240,7 @@ impl Session {
         loop {
             self.link.send(command, &mut self.scratch)?;
             let reply = self.link.read_reply(self.config.reply_timeout_ns)?;
-            match reply::decode_text(&reply.bytes) {
+            match reply::decode_text(reply.bytes) {
                 Ok(body) => return Ok(body.to_vec()),
                 Err(error @ (ReplyError::BadCrc { .. } | ReplyError::Malformed(_)))
                     if attempt < SETUP_RETRIES =>
@@ -258,7 +282,7 @@ impl Session {
         self.link.discard_input();
         if self.link.send_break(Duration::from_millis(250)) {
             match self.link.read_reply(RESET_TIMEOUT_NS) {
-                Ok(reply) if matches!(reply::decode_text(&reply.bytes), Err(ReplyError::Reset)) => {
+                Ok(reply) if matches!(reply::decode_text(reply.bytes), Err(ReplyError::Reset)) => {
                     if self.try_init(INIT_TIMEOUT_NS)? {
                         return Ok(());
                     }
@@ -273,20 +297,22 @@ impl Session {
     fn try_init(&mut self, timeout_ns: u64) -> Result<bool, SessionError> {
         self.link.send(&Command::Init, &mut self.scratch)?;
         match self.link.read_reply(timeout_ns) {
-            Ok(RawReply { bytes, .. }) => match reply::decode_text(&bytes) {
-                Ok(body) => Ok(reply::expect_okay(body).is_ok()),
-                // A reset device answers RESET first, then INIT works.
-                Err(ReplyError::Reset) => {
-                    self.link.send(&Command::Init, &mut self.scratch)?;
-                    let again = self.link.read_reply(timeout_ns)?;
-                    Ok(reply::decode_text(&again.bytes)
-                        .is_ok_and(|b| reply::expect_okay(b).is_ok()))
+            Ok(RawReply { bytes, .. }) => {
+                match reply::decode_text(bytes) {
+                    Ok(body) => Ok(reply::expect_okay(body).is_ok()),
+                    // A reset device answers RESET first, then INIT works.
+                    Err(ReplyError::Reset) => {
+                        self.link.send(&Command::Init, &mut self.scratch)?;
+                        let again = self.link.read_reply(timeout_ns)?;
+                        Ok(reply::decode_text(again.bytes)
+                            .is_ok_and(|b| reply::expect_okay(b).is_ok()))
+                    }
+                    Err(_) => {
+                        self.link.drain(10_000_000, 200_000_000)?;
+                        Ok(false)
+                    }
                 }
-                Err(_) => {
-                    self.link.drain(10_000_000, 200_000_000)?;
-                    Ok(false)
-                }
-            },
+            }
             Err(LinkError::Timeout { .. }) => {
                 self.link.drain(10_000_000, 200_000_000)?;
                 Ok(false)
@@ -417,6 +443,7 @@ impl Session {
     /// Recoverable [`SessionError::Reply`] for a corrupt or refused reply (the line is
     /// drained so the next reply starts clean); [`SessionError::Link`] when the line is lost
     /// or the device does not answer.
+    /// Allocation-free while no port becomes occupied (that re-initializes handles).
     pub fn poll(&mut self) -> Result<Polled, SessionError> {
         let (command, name) = match self.config.reply {
             NdiReply::Bx => (Command::Bx(self.options), "BX"),
@@ -426,33 +453,37 @@ impl Session {
             ),
         };
         self.link.send(&command, &mut self.scratch)?;
-        let raw = match self.link.read_reply(self.config.reply_timeout_ns) {
-            Ok(raw) => raw,
-            Err(LinkError::Timeout {
-                timeout_ms,
-                received,
-            }) if received > 0 => {
-                // A reply that stopped short: drop what came, the next poll starts clean.
-                self.link.drain(10_000_000, 200_000_000)?;
-                return Err(SessionError::Reply {
-                    command: name,
-                    error: ReplyError::TooShort(received),
-                })
-                .inspect_err(|_| warn!(timeout_ms, "truncated reply"));
-            }
-            Err(e) => return Err(e.into()),
-        };
-        let decoded = if raw.binary {
-            bx::decode(&raw.bytes, self.options).map(Tracking::Bx)
-        } else {
-            reply::decode_text(&raw.bytes).and_then(|body| match self.config.reply {
-                NdiReply::Tx => tx::decode(body).map(Tracking::Tx),
-                // A text answer to BX is an error reply (or garbage).
-                NdiReply::Bx => Err(ReplyError::Malformed("text reply to BX")),
-            })
-        };
-        let tracking = match decoded {
-            Ok(tracking) => tracking,
+        let (decoded, t_last_byte_ns, len) =
+            match self.link.read_reply(self.config.reply_timeout_ns) {
+                Ok(raw) => {
+                    self.last_tx = !raw.binary;
+                    let decoded = if raw.binary {
+                        bx::decode_into(raw.bytes, self.options, &mut self.bx)
+                    } else {
+                        reply::decode_text(raw.bytes).and_then(|body| match self.config.reply {
+                            NdiReply::Tx => tx::decode_into(body, &mut self.tx),
+                            // A text answer to BX is an error reply (or garbage).
+                            NdiReply::Bx => Err(ReplyError::Malformed("text reply to BX")),
+                        })
+                    };
+                    (decoded, raw.t_last_byte_ns, raw.bytes.len())
+                }
+                Err(LinkError::Timeout {
+                    timeout_ms,
+                    received,
+                }) if received > 0 => {
+                    // A reply that stopped short: drop what came, the next poll starts clean.
+                    self.link.drain(10_000_000, 200_000_000)?;
+                    warn!(timeout_ms, "truncated reply");
+                    return Err(SessionError::Reply {
+                        command: name,
+                        error: ReplyError::TooShort(received),
+                    });
+                }
+                Err(e) => return Err(e.into()),
+            };
+        match decoded {
+            Ok(()) => {}
             Err(ReplyError::Device(code)) if self.options & MARKER_OPTIONS != 0 => {
                 // Firmware that refuses the marker options: fall back to transforms only.
                 warn!(
@@ -472,20 +503,24 @@ impl Session {
                     error,
                 });
             }
-        };
-        let status = match &tracking {
-            Tracking::Bx(r) => r.system_status,
-            Tracking::Tx(r) => r.system_status,
-        };
-        if status & system_status::PORT_OCCUPIED != 0 {
+        }
+        if self.tracking().system_status() & system_status::PORT_OCCUPIED != 0 {
             self.redetect()?;
         }
         Ok(Polled {
-            tracking,
-            t_last_byte_ns: raw.t_last_byte_ns,
-            len: raw.bytes.len(),
+            t_last_byte_ns,
+            len,
             options: self.options,
         })
+    }
+
+    /// The newest tracking reply (valid after a successful [`poll`](Self::poll)).
+    pub fn tracking(&self) -> Tracking<'_> {
+        if self.last_tx {
+            Tracking::Tx(&self.tx)
+        } else {
+            Tracking::Bx(&self.bx)
+        }
     }
 
     /// Stops tracking (best effort: the session is ending).

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
-use posebus_config::{Deployment, Driver, NdiModel};
+use posebus_config::{Deployment, DeploymentArgs, Driver, NdiModel};
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_sim::direct::{DirectSim, PROCESS};
@@ -21,12 +21,8 @@ use tracing::error;
 #[derive(Parser)]
 #[command(version)]
 struct Args {
-    /// Deployment file (default: the embedded default deployment).
-    #[arg(long, global = true)]
-    config: Option<PathBuf>,
-    /// Stop after this many seconds.
-    #[arg(long, global = true)]
-    duration: Option<f64>,
+    #[command(flatten)]
+    deployment: DeploymentArgs,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -127,15 +123,18 @@ fn main() -> ExitCode {
     if let Some(Command::Watertank(tank)) = &args.command {
         return posebus_rt::exit::from_run(watertank(tank));
     }
-    let config = match &args.command {
-        Some(Command::Ndi(ndi)) => ndi.scene.as_ref().or(args.config.as_ref()),
-        Some(Command::Watertank(_)) | None => args.config.as_ref(),
-    };
-    let deployment = match Deployment::load_for_main(config.map(PathBuf::as_path)) {
+    let mut deployment_args = args.deployment.clone();
+    if let Some(Command::Ndi(NdiArgs {
+        scene: Some(scene), ..
+    })) = &args.command
+    {
+        deployment_args.config = Some(scene.clone());
+    }
+    let deployment = match deployment_args.load(PROCESS) {
         Ok(deployment) => deployment,
         Err(code) => return code,
     };
-    let until = args.duration.map(|s| clock::now_ns() + (s * 1e9) as u64);
+    let until = args.deployment.until_ns(clock::now_ns());
     posebus_rt::exit::from_run(match args.command {
         Some(Command::Ndi(ndi)) => emulate_one(&deployment, ndi, until),
         Some(Command::Watertank(_)) => unreachable!("handled above"),

@@ -5,10 +5,8 @@
 use posebus_config::{Deployment, DeviceKind};
 use posebus_rt::{RealtimeStatus, Tick};
 use posebus_shm_schema::clock;
-use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, InputStats, OpticalFrame, rt_flags, services,
-};
-use posebus_transport::{Node, Publisher, Subscriber};
+use posebus_shm_schema::{EngineStats, FusedPose, InputStats, rt_flags, services};
+use posebus_transport::{AnyReceived, AnySubscriber, Node, Publisher};
 
 use crate::events::{Event, EventSink};
 use crate::input_driven::InputClock;
@@ -17,31 +15,21 @@ use crate::per_tick::{FusionCore, PoseSink};
 /// Queue length of each input subscriber.
 const INPUT_BUFFER: usize = 64;
 
-enum Port {
-    Optical(Subscriber<OpticalFrame>),
-    Em(Subscriber<EmFrame>),
-}
-
 /// An input channel of the live process.
 struct LiveInput {
-    port: Port,
+    /// An optical or EM frame channel.
+    port: AnySubscriber,
     /// Whether a publisher was connected at the previous tick (`None` before the first).
     connected: Option<bool>,
 }
 
 impl LiveInput {
     fn publishers(&self) -> usize {
-        match &self.port {
-            Port::Optical(s) => s.publishers(),
-            Port::Em(s) => s.publishers(),
-        }
+        self.port.publishers()
     }
 
     fn counters(&self) -> posebus_transport::ReceiveCounters {
-        match &self.port {
-            Port::Optical(s) => *s.counters(),
-            Port::Em(s) => *s.counters(),
-        }
+        *self.port.counters()
     }
 }
 
@@ -96,14 +84,13 @@ impl Fusion {
         let mut inputs = Vec::new();
         for input in &core.inputs {
             let service = &input.service_full;
-            let port = match input.kind {
-                DeviceKind::Optical => {
-                    Port::Optical(Subscriber::open(node, service, INPUT_BUFFER)?)
-                }
-                DeviceKind::Em => Port::Em(Subscriber::open(node, service, INPUT_BUFFER)?),
-                // FusionCore::new accepts optical and EM devices only.
-                DeviceKind::Ultrasound => anyhow::bail!("{service}: a video input cannot be fused"),
-            };
+            // FusionCore::new accepts optical and EM devices only.
+            anyhow::ensure!(
+                input.kind != DeviceKind::Ultrasound,
+                "{service}: a video input cannot be fused"
+            );
+            let port =
+                AnySubscriber::open(node, service, input.kind.channel_kind(), Some(INPUT_BUFFER))?;
             inputs.push(LiveInput {
                 port,
                 connected: None,
@@ -260,24 +247,20 @@ impl Fusion {
         loop {
             let live = &mut self.inputs[input];
             // A receive error (a broken connection) is retried on the next tick.
-            let received = match &mut live.port {
-                Port::Optical(s) => s.receive().ok().flatten().map(|frame| {
-                    let t = frame.stamp.t_meas_ns;
-                    if self.in_order(input, t, input_driven) {
-                        self.core.ingest_optical(input, &frame);
-                    }
-                }),
-                Port::Em(s) => s.receive().ok().flatten().map(|frame| {
-                    let t = frame.stamp.t_meas_ns;
-                    if self.in_order(input, t, input_driven) {
-                        self.core.ingest_em(input, &frame);
-                    }
-                }),
-            };
-            if received.is_none() {
+            let Some(received) = live.port.receive().ok().flatten() else {
                 return count;
-            }
+            };
             count += 1;
+            let t_meas_ns = received.stamp().map_or(0, |s| s.t_meas_ns);
+            if !self.in_order(input, t_meas_ns, input_driven) {
+                continue;
+            }
+            match &received {
+                AnyReceived::Optical(frame) => self.core.ingest_optical(input, frame),
+                AnyReceived::Em(frame) => self.core.ingest_em(input, frame),
+                // The inputs are opened as optical or EM channels only.
+                _ => {}
+            }
         }
     }
 

@@ -2,11 +2,10 @@
 //! real-time setup, then the fixed-rate loop until SIGINT/SIGTERM (or, with
 //! `--deterministic`, the input-driven loop until its inputs end).
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
-use posebus_config::Deployment;
+use posebus_config::{Deployment, DeploymentArgs};
 use posebus_fusion::events::{self, EventLogger};
 use posebus_fusion::{Fusion, InputDrivenPoll};
 use posebus_rt::{DeadlineLoop, Shutdown, realtime};
@@ -21,12 +20,8 @@ use tracing::info;
 #[derive(Parser)]
 #[command(version)]
 struct Args {
-    /// Deployment file (default: the embedded default deployment).
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Stop after this many seconds.
-    #[arg(long)]
-    duration: Option<f64>,
+    #[command(flatten)]
+    deployment: DeploymentArgs,
     /// Input-driven mode for replays: ticks follow the measurement stamps instead of the
     /// clock, and the process ends once every input that delivered frames has gone. Fed by
     /// `posebus replay --speed max --lockstep`, it publishes the poses `posebus
@@ -38,7 +33,7 @@ struct Args {
 fn main() -> ExitCode {
     posebus_rt::logging::init("fusion");
     let args = Args::parse();
-    let deployment = match Deployment::load_for_main(args.config.as_deref()) {
+    let deployment = match args.deployment.load("posebus-fusion") {
         Ok(deployment) => deployment,
         Err(code) => return code,
     };
@@ -46,7 +41,6 @@ fn main() -> ExitCode {
 }
 
 fn run(deployment: &Deployment, args: &Args) -> anyhow::Result<()> {
-    let duration_s = args.duration;
     let shutdown = Shutdown::install()?;
     let node = posebus_transport::create_node("posebus-fusion")?;
     let mut health = HealthReporter::open(&node, "fusion")?;
@@ -71,7 +65,7 @@ fn run(deployment: &Deployment, args: &Args) -> anyhow::Result<()> {
     let mut ticks = DeadlineLoop::starting_now(deployment.engine.period_ns);
     let rt_status = rt.as_ref().map(|rt| rt.status).unwrap_or_default();
     fusion.set_realtime(&rt_status, ticks.next_deadline_ns());
-    let until = duration_s.map(|s| clock::now_ns() + (s * 1e9) as u64);
+    let until = args.deployment.until_ns(clock::now_ns());
     info!(
         period_ns = deployment.engine.period_ns,
         tools = fusion.tool_names().join(","),

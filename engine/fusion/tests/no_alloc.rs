@@ -7,62 +7,19 @@
 //! notifying allocate nothing. So the tick's allocations must be exactly one per published
 //! sample, each small and freed before the tick returns.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use posebus_config::{Deployment, DeviceKind};
 use posebus_fusion::Fusion;
 use posebus_fusion::events::EventSink;
 use posebus_rt::DeadlineLoop;
+use posebus_rt::alloc_count::{CountingAllocator, Counts, counted};
 use posebus_scene::Scene;
 use posebus_scene::frames::{em_sensor, optical_tool};
 use posebus_shm_schema::clock;
 use posebus_shm_schema::{EmFrame, FusedPose, Name, OpticalFrame, Stamp, status};
 use posebus_transport::{Publisher, Subscriber, create_node_with_prefix, remove_namespace_files};
 
-struct Counting;
-
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-static DEALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-static LARGEST: AtomicU64 = AtomicU64::new(0);
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-            LARGEST.fetch_max(layout.size() as u64, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        if COUNTING.with(Cell::get) {
-            DEALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn counted<R>(f: impl FnOnce() -> R) -> R {
-    COUNTING.with(|c| c.set(true));
-    let r = f();
-    COUNTING.with(|c| c.set(false));
-    r
-}
+static ALLOCATOR: CountingAllocator = CountingAllocator;
 
 fn fuse_and_count(prefix: &str) {
     let node = create_node_with_prefix("no-alloc", prefix).unwrap();
@@ -95,6 +52,7 @@ fn fuse_and_count(prefix: &str) {
     let mut valid_poses = 0;
     let mut published_inputs = 0;
     let mut published_before = 0;
+    let mut total = Counts::default();
     for step in 0..warm_up + measured {
         let now = t0 + step * 1_000_000;
         let t_s = (now - t0) as f64 * 1e-9;
@@ -136,7 +94,7 @@ fn fuse_and_count(prefix: &str) {
             published_before = fusion.samples_published();
         }
         if step >= warm_up {
-            counted(|| fusion.tick(&tick));
+            total.add(counted(|| fusion.tick(&tick)).1);
         } else {
             fusion.tick(&tick);
         }
@@ -149,18 +107,17 @@ fn fuse_and_count(prefix: &str) {
         }
     }
     let loans = fusion.samples_published() - published_before;
-    let allocations = ALLOCATIONS.load(Ordering::Relaxed);
+    let allocations = total.allocations;
     assert_eq!(
         allocations, loans,
         "allocations inside Fusion::tick beyond iceoryx2's one per loaned sample"
     );
     assert_eq!(
-        DEALLOCATIONS.load(Ordering::Relaxed),
-        allocations,
+        total.deallocations, allocations,
         "every allocation is freed within its tick"
     );
     assert!(
-        LARGEST.load(Ordering::Relaxed) <= 64,
+        total.largest_bytes <= 64,
         "iceoryx2's loan block is a small reference count"
     );
     // The ticks did real work: frames were fused into valid poses and published.

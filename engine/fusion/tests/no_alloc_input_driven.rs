@@ -5,59 +5,18 @@
 //! allocations are iceoryx2 0.10's one small reference count per loaned sample, freed when
 //! it is sent. (A test binary of its own: the counters are process-wide.)
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use posebus_config::{Deployment, DeviceKind};
 use posebus_fusion::events::EventSink;
 use posebus_fusion::{Fusion, InputDrivenPoll};
+use posebus_rt::alloc_count::{CountingAllocator, Counts, counted};
 use posebus_scene::Scene;
 use posebus_scene::frames::{em_sensor, optical_tool};
 use posebus_shm_schema::clock;
 use posebus_shm_schema::{EmFrame, FusedPose, Name, OpticalFrame, Stamp};
 use posebus_transport::{Publisher, Subscriber, create_node_with_prefix, remove_namespace_files};
 
-struct Counting;
-
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-static DEALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        if COUNTING.with(Cell::get) {
-            DEALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn counted<R>(f: impl FnOnce() -> R) -> R {
-    COUNTING.with(|c| c.set(true));
-    let r = f();
-    COUNTING.with(|c| c.set(false));
-    r
-}
+static ALLOCATOR: CountingAllocator = CountingAllocator;
 
 #[test]
 fn the_input_driven_poll_allocates_nothing_while_fusing_and_publishing() {
@@ -85,6 +44,7 @@ fn the_input_driven_poll_allocates_nothing_while_fusing_and_publishing() {
     let (warm_up, measured) = (1_000u64, 8_000u64);
     let mut poses = Vec::with_capacity(20_000);
     let mut published_before = 0;
+    let mut total = Counts::default();
     for step in 0..warm_up + measured {
         let t = t0 + step * 1_000_000;
         let t_s = step as f64 * 1e-3;
@@ -115,7 +75,7 @@ fn the_input_driven_poll_allocates_nothing_while_fusing_and_publishing() {
             published_before = fusion.samples_published();
         }
         if step >= warm_up {
-            counted(|| fusion.poll_input_driven());
+            total.add(counted(|| fusion.poll_input_driven()).1);
         } else {
             fusion.poll_input_driven();
         }
@@ -124,12 +84,12 @@ fn the_input_driven_poll_allocates_nothing_while_fusing_and_publishing() {
         }
     }
     let loans = fusion.samples_published() - published_before;
-    let allocations = ALLOCATIONS.load(Ordering::Relaxed);
+    let allocations = total.allocations;
     assert_eq!(
         allocations, loans,
         "allocations inside poll_input_driven beyond iceoryx2's one per loaned sample"
     );
-    assert_eq!(DEALLOCATIONS.load(Ordering::Relaxed), allocations);
+    assert_eq!(total.deallocations, allocations);
 
     // The inputs end: the last ticks run and the mode reports it is done.
     drop(optical_pub);

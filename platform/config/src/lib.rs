@@ -16,6 +16,7 @@
 //! ```
 #![deny(missing_docs)]
 
+mod args;
 pub mod calibration_file;
 pub mod defaults;
 mod raw;
@@ -23,6 +24,7 @@ mod resolve;
 
 use std::path::{Path, PathBuf};
 
+pub use args::{DeploymentArgs, load_for_process};
 pub use posebus_rt::RealtimeRequest;
 
 /// The embedded default deployment: a simulated optical and EM tracker, the fusion engine
@@ -142,6 +144,18 @@ pub enum DeviceKind {
     Em,
     /// An ultrasound scanner's video (or any video source): frames.
     Ultrasound,
+}
+
+impl DeviceKind {
+    /// The kind of the device's frame channel.
+    pub fn channel_kind(self) -> posebus_shm_schema::services::ChannelKind {
+        use posebus_shm_schema::services::ChannelKind;
+        match self {
+            Self::Optical => ChannelKind::Optical,
+            Self::Em => ChannelKind::Em,
+            Self::Ultrasound => ChannelKind::Ultrasound,
+        }
+    }
 }
 
 /// A tracking device.
@@ -705,18 +719,6 @@ impl Deployment {
                 candidates.join(", ")
             )),
         }
-    }
-
-    /// For a binary's `main`: [`load_or_default`](Self::load_or_default), or the error logged
-    /// and the exit code for bad configuration (2).
-    ///
-    /// # Errors
-    /// The exit code to return when the deployment cannot be used.
-    pub fn load_for_main(path: Option<&Path>) -> Result<Self, std::process::ExitCode> {
-        Self::load_or_default(path).map_err(|e| {
-            tracing::error!("{e}");
-            std::process::ExitCode::from(posebus_rt::exit::USAGE)
-        })
     }
 
     /// Checks a deployment given as TOML text; `origin` names it in errors.

@@ -620,7 +620,10 @@ fn the_filter_tuning_defaults_to_the_math_defaults_and_the_default_file_states_t
         (100_000_000, 0.0)
     );
     for (line, expected) in [
-        ("marker_gate = -1", "test.toml:2:15: engine.filter.marker_gate must be positive"),
+        (
+            "marker_gate = -1",
+            "test.toml:2:15: engine.filter.marker_gate must be positive",
+        ),
         ("reset_after_rejected_frames = 0", "must be 1 to 1000"),
         ("distortion_gain = 200", "between 0 and 100"),
         ("optical_timeout = 100", "unknown field `optical_timeout`"),

@@ -1,12 +1,14 @@
 //! Process infrastructure shared by every posebus process: fixed-rate loops on absolute
 //! deadlines of the host clock (the contract's time base, `posebus_shm_schema::clock`), the
 //! real-time setup (CPU pinning, `SCHED_FIFO`, `mlockall`), clean shutdown on SIGINT/SIGTERM,
-//! retried setup steps, exit codes and logging.
+//! retried setup steps, exit codes and logging, and the counting allocator that proves a hot
+//! path allocates nothing ([`alloc_count`]).
 //!
 //! Setup functions may allocate, log and fail; [`DeadlineLoop::wait`] and
 //! [`DeadlineLoop::tick_at`] are callable from a real-time loop (no allocation, no locks).
 #![deny(missing_docs)]
 
+pub mod alloc_count;
 mod deadline;
 pub mod exit;
 pub mod logging;

@@ -8,7 +8,6 @@
 use core::mem::MaybeUninit;
 use core::time::Duration;
 
-use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
@@ -18,8 +17,8 @@ use posebus_shm_schema::clock;
 use posebus_shm_schema::services::Topic;
 
 use crate::{
-    Node, PublishError, ReceiveCounters, TransportError, event_port_error, open_event,
-    service_error, service_name, subscriber_port_error, track_sequence, with_qos,
+    Node, PublishError, ReceiveCounters, SubscriberPorts, TransportError, event_port_error,
+    open_event, service_error, service_name, with_qos,
 };
 
 /// A received frame: borrowed from shared memory (`user_header()` is the header,
@@ -195,11 +194,7 @@ pub enum FramePublishError<E> {
 /// A subscriber of a frame channel: validates each frame (header and payload size),
 /// counts rejections, tracks sequence gaps and publisher restarts.
 pub struct FrameSubscriber<H: FrameHeader> {
-    service: PubSubFactory<ipc::Service, [u8], H>,
-    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], H>,
-    listener: Listener<ipc::Service>,
-    last: Option<(iceoryx2::identifiers::UniquePublisherId, u64)>,
-    counters: ReceiveCounters,
+    ports: SubscriberPorts<[u8], H>,
 }
 
 impl<H: FrameHeader> FrameSubscriber<H> {
@@ -209,24 +204,14 @@ impl<H: FrameHeader> FrameSubscriber<H> {
     /// [`TransportError`], e.g. when `buffer` exceeds what the channel allows.
     pub fn open(node: &Node, name: &str, buffer: usize) -> Result<Self, TransportError> {
         let service = open_frame_service::<H>(node, name)?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(buffer)
-            .create()
-            .map_err(|e| {
-                subscriber_port_error(name, buffer, H::QOS.subscriber_max_buffer_size, e)
-            })?;
-        let listener = open_event(node, name)?
-            .listener_builder()
-            .create()
-            .map_err(|e| event_port_error("listener", name, e))?;
-        Ok(Self {
+        let ports = SubscriberPorts::open(
+            node,
+            name,
             service,
-            subscriber,
-            listener,
-            last: None,
-            counters: ReceiveCounters::default(),
-        })
+            buffer,
+            H::QOS.subscriber_max_buffer_size,
+        )?;
+        Ok(Self { ports })
     }
 
     /// The next valid frame, if any. Invalid frames are counted and skipped.
@@ -234,16 +219,14 @@ impl<H: FrameHeader> FrameSubscriber<H> {
     /// # Errors
     /// iceoryx2's [`ReceiveError`](iceoryx2::port::ReceiveError).
     pub fn receive(&mut self) -> Result<Option<ReceivedFrame<H>>, iceoryx2::port::ReceiveError> {
-        while let Some(frame) = self.subscriber.receive()? {
-            if let Err(why) = frame.user_header().validate_frame(frame.payload()) {
-                self.counters.rejected += 1;
-                self.counters.last_rejection = Some(why);
-                continue;
+        while let Some(frame) = self.ports.subscriber.receive()? {
+            let header = frame.user_header();
+            let checked = header
+                .validate_frame(frame.payload())
+                .map(|()| header.seq());
+            if self.ports.accept(checked, frame.origin()) {
+                return Ok(Some(frame));
             }
-            let seq = frame.user_header().seq();
-            track_sequence(&mut self.last, &mut self.counters, frame.origin(), seq);
-            self.counters.received += 1;
-            return Ok(Some(frame));
         }
         Ok(None)
     }
@@ -256,21 +239,17 @@ impl<H: FrameHeader> FrameSubscriber<H> {
         &self,
         timeout: Duration,
     ) -> Result<(), iceoryx2::port::listener::ListenerWaitError> {
-        crate::wait_on(
-            &self.listener,
-            self.subscriber.has_samples().unwrap_or(false),
-            timeout,
-        )
+        self.ports.wait(timeout)
     }
 
     /// The counters so far.
     pub fn counters(&self) -> &ReceiveCounters {
-        &self.counters
+        self.ports.counters()
     }
 
     /// Number of publishers connected to the channel now.
     pub fn publishers(&self) -> usize {
-        self.service.dynamic_config().number_of_publishers()
+        self.ports.publishers()
     }
 }
 

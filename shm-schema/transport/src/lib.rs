@@ -29,8 +29,10 @@
 //! ```
 #![deny(missing_docs)]
 
+mod any;
 mod frames;
 
+pub use any::{AnyReceived, AnySubscriber};
 pub use frames::{FrameHeader, FramePublishError, FramePublisher, FrameSubscriber, ReceivedFrame};
 
 use core::time::Duration;
@@ -392,45 +394,108 @@ pub struct ReceiveCounters {
     pub last_rejection: Option<InvalidSample>,
 }
 
-/// Sleeps on `listener` until a wake-up or `timeout`; returns at once when samples are
-/// already queued, consuming the pending wake-ups so that the next wait sleeps.
-pub(crate) fn wait_on(
-    listener: &Listener<ipc::Service>,
-    queued: bool,
-    timeout: Duration,
-) -> Result<(), iceoryx2::port::listener::ListenerWaitError> {
-    if queued {
-        listener.try_wait(|_| {})?;
-        return Ok(());
-    }
-    listener.timed_wait(|_| {}, timeout).map(|_| ())
+/// What every subscriber has, whatever its payload: the iceoryx2 service and subscriber,
+/// the paired listener, the sequence tracking and the counters. [`Subscriber`] and
+/// [`FrameSubscriber`] add how their samples are received and checked.
+pub(crate) struct SubscriberPorts<P, H>
+where
+    P: IceoryxSend + core::fmt::Debug + ?Sized + 'static,
+    H: ZeroCopySend + core::fmt::Debug,
+{
+    service: PubSubFactory<ipc::Service, P, H>,
+    pub(crate) subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, P, H>,
+    listener: Listener<ipc::Service>,
+    last: Option<(iceoryx2::identifiers::UniquePublisherId, u64)>,
+    counters: ReceiveCounters,
 }
 
-/// Counts the samples lost between the last one seen and this one, and publisher restarts.
-pub(crate) fn track_sequence(
-    last: &mut Option<(iceoryx2::identifiers::UniquePublisherId, u64)>,
-    counters: &mut ReceiveCounters,
-    publisher: iceoryx2::identifiers::UniquePublisherId,
-    seq: u64,
-) {
-    match *last {
-        Some((last_publisher, last_seq)) if last_publisher == publisher && seq > last_seq => {
-            counters.lost += seq - last_seq - 1;
-        }
-        Some(_) => counters.restarts += 1,
-        None => {}
+impl<P, H> SubscriberPorts<P, H>
+where
+    P: IceoryxSend + core::fmt::Debug + ?Sized + 'static,
+    H: ZeroCopySend + core::fmt::Debug,
+{
+    /// A subscriber of `service` (channel `name`) with a queue of `buffer` samples, and its
+    /// listener.
+    pub(crate) fn open(
+        node: &Node,
+        name: &str,
+        service: PubSubFactory<ipc::Service, P, H>,
+        buffer: usize,
+        max_buffer: usize,
+    ) -> Result<Self, TransportError> {
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| subscriber_port_error(name, buffer, max_buffer, e))?;
+        let listener = open_event(node, name)?
+            .listener_builder()
+            .create()
+            .map_err(|e| event_port_error("listener", name, e))?;
+        Ok(Self {
+            service,
+            subscriber,
+            listener,
+            last: None,
+            counters: ReceiveCounters::default(),
+        })
     }
-    *last = Some((publisher, seq));
+
+    /// Books a received sample: rejected (`checked` is its validation error), or accepted
+    /// with its sequence number from `publisher` (losses and publisher restarts counted).
+    /// Whether to hand it out.
+    pub(crate) fn accept(
+        &mut self,
+        checked: Result<u64, InvalidSample>,
+        publisher: iceoryx2::identifiers::UniquePublisherId,
+    ) -> bool {
+        let seq = match checked {
+            Ok(seq) => seq,
+            Err(why) => {
+                self.counters.rejected += 1;
+                self.counters.last_rejection = Some(why);
+                return false;
+            }
+        };
+        let counters = &mut self.counters;
+        match self.last {
+            Some((last_publisher, last_seq)) if last_publisher == publisher && seq > last_seq => {
+                counters.lost += seq - last_seq - 1;
+            }
+            Some(_) => counters.restarts += 1,
+            None => {}
+        }
+        self.last = Some((publisher, seq));
+        counters.received += 1;
+        true
+    }
+
+    /// Sleeps on the listener until a wake-up or `timeout`; returns at once when samples
+    /// are already queued, consuming the pending wake-ups so that the next wait sleeps.
+    pub(crate) fn wait(
+        &self,
+        timeout: Duration,
+    ) -> Result<(), iceoryx2::port::listener::ListenerWaitError> {
+        if self.subscriber.has_samples().unwrap_or(false) {
+            self.listener.try_wait(|_| {})?;
+            return Ok(());
+        }
+        self.listener.timed_wait(|_| {}, timeout).map(|_| ())
+    }
+
+    pub(crate) fn counters(&self) -> &ReceiveCounters {
+        &self.counters
+    }
+
+    pub(crate) fn publishers(&self) -> usize {
+        self.service.dynamic_config().number_of_publishers()
+    }
 }
 
 /// A subscriber of a channel that validates every sample and tracks sequence gaps.
 pub struct Subscriber<T: Topic> {
-    service: PubSubFactory<ipc::Service, T, ()>,
-    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>,
-    listener: Listener<ipc::Service>,
+    ports: SubscriberPorts<T, ()>,
     name: String,
-    last: Option<(iceoryx2::identifiers::UniquePublisherId, u64)>,
-    counters: ReceiveCounters,
 }
 
 impl<T: Topic> Subscriber<T> {
@@ -442,24 +507,16 @@ impl<T: Topic> Subscriber<T> {
     /// [`TransportError`], e.g. when `buffer` exceeds what the channel allows.
     pub fn open(node: &Node, name: &str, buffer: usize) -> Result<Self, TransportError> {
         let service = open_service::<T>(node, name)?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(buffer)
-            .create()
-            .map_err(|e| {
-                subscriber_port_error(name, buffer, T::QOS.subscriber_max_buffer_size, e)
-            })?;
-        let listener = open_event(node, name)?
-            .listener_builder()
-            .create()
-            .map_err(|e| event_port_error("listener", name, e))?;
-        Ok(Self {
+        let ports = SubscriberPorts::open(
+            node,
+            name,
             service,
-            subscriber,
-            listener,
+            buffer,
+            T::QOS.subscriber_max_buffer_size,
+        )?;
+        Ok(Self {
+            ports,
             name: name.to_string(),
-            last: None,
-            counters: ReceiveCounters::default(),
         })
     }
 
@@ -469,20 +526,11 @@ impl<T: Topic> Subscriber<T> {
     /// # Errors
     /// iceoryx2's [`ReceiveError`](iceoryx2::port::ReceiveError).
     pub fn receive(&mut self) -> Result<Option<Received<T>>, iceoryx2::port::ReceiveError> {
-        while let Some(sample) = self.subscriber.receive()? {
-            if let Err(why) = sample.validate() {
-                self.counters.rejected += 1;
-                self.counters.last_rejection = Some(why);
-                continue;
+        while let Some(sample) = self.ports.subscriber.receive()? {
+            let checked = sample.validate().map(|()| sample.seq());
+            if self.ports.accept(checked, sample.origin()) {
+                return Ok(Some(sample));
             }
-            track_sequence(
-                &mut self.last,
-                &mut self.counters,
-                sample.origin(),
-                sample.seq(),
-            );
-            self.counters.received += 1;
-            return Ok(Some(sample));
         }
         Ok(None)
     }
@@ -496,21 +544,17 @@ impl<T: Topic> Subscriber<T> {
         &self,
         timeout: Duration,
     ) -> Result<(), iceoryx2::port::listener::ListenerWaitError> {
-        wait_on(
-            &self.listener,
-            self.subscriber.has_samples().unwrap_or(false),
-            timeout,
-        )
+        self.ports.wait(timeout)
     }
 
     /// The counters so far.
     pub fn counters(&self) -> &ReceiveCounters {
-        &self.counters
+        self.ports.counters()
     }
 
     /// Number of publishers connected to the channel now.
     pub fn publishers(&self) -> usize {
-        self.service.dynamic_config().number_of_publishers()
+        self.ports.publishers()
     }
 
     /// The channel's service name.

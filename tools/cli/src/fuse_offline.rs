@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use posebus_config::Deployment;
+use posebus_config::load_for_process;
 use posebus_record::offline::{OfflineError, fuse_offline};
 use posebus_record::{Compression, WriterOptions};
 
@@ -27,7 +27,7 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> ExitCode {
-    let deployment = match Deployment::load_for_main(args.config.as_deref()) {
+    let deployment = match load_for_process(args.config.as_deref(), "posebus fuse-offline") {
         Ok(d) => d,
         Err(code) => return code,
     };

@@ -14,7 +14,6 @@
 
 use std::io::{Read as _, Write as _};
 use std::net::{Shutdown as SocketShutdown, TcpListener, TcpStream};
-use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -23,7 +22,7 @@ use std::time::Duration;
 use anyhow::Context as _;
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 use posebus_client::PoseReader;
-use posebus_config::{Deployment, DeviceKind};
+use posebus_config::{Deployment, DeploymentArgs, DeviceKind};
 use posebus_igtl::{
     Body, Decoder, DeviceName, HeaderVersion, Image, ImageHeader, Message, MetaEntry, PixelFormat,
     Status, StatusCode, Timestamp, Transform, V3,
@@ -38,9 +37,8 @@ use tracing::{info, warn};
 /// Arguments of `posebus igtl`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Deployment file (default: the embedded default deployment).
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    deployment: DeploymentArgs,
     /// Address to listen on.
     #[arg(long, default_value = "127.0.0.1")]
     bind: String,
@@ -50,9 +48,6 @@ pub struct Args {
     /// Messages per second to each client.
     #[arg(long, default_value_t = 60.0)]
     rate_hz: f64,
-    /// Stop after this many seconds.
-    #[arg(long)]
-    duration: Option<f64>,
     /// Print a JSON summary on stdout when stopping.
     #[arg(long)]
     summary: bool,
@@ -99,7 +94,7 @@ struct Client {
 
 /// Runs the server until Ctrl-C or `--duration`.
 pub fn run(args: &Args) -> ExitCode {
-    let deployment = match Deployment::load_for_main(args.config.as_deref()) {
+    let deployment = match args.deployment.load("posebus igtl") {
         Ok(d) => d,
         Err(code) => return code,
     };
@@ -170,7 +165,7 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
     // The host's wall clock at monotonic zero: OpenIGTLink stamps are Unix time.
     let unix_offset_ns = unix_now_ns().saturating_sub(clock::now_ns());
     let period_ns = (1e9 / args.rate_hz) as u64;
-    let until = args.duration.map(|s| clock::now_ns() + (s * 1e9) as u64);
+    let until = args.deployment.until_ns(clock::now_ns());
     let mut next = clock::now_ns() + period_ns;
     let mut message_id = 0u32;
     while !shutdown.requested() && until.is_none_or(|end| clock::now_ns() < end) {

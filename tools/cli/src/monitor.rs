@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use posebus_config::Deployment;
+use posebus_config::DeploymentArgs;
 use posebus_monitor::Options;
 use posebus_rt::Shutdown;
 use tracing::error;
@@ -14,37 +14,29 @@ use tracing::error;
 /// Arguments of `posebus monitor`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Deployment file whose channels are expected (default: the embedded default).
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    deployment: DeploymentArgs,
     /// Run headless and write `DIR/latency.json` and PNG plots into this directory.
     #[arg(long, value_name = "DIR")]
     report: Option<PathBuf>,
-    /// Stop after this many seconds (default: until a signal, or `q` in the live view).
-    #[arg(long, value_name = "SECS")]
-    duration: Option<f64>,
     /// Time-plot bin width and live refresh interval, seconds.
     #[arg(long, value_name = "SECS", default_value_t = 1.0)]
     interval: f64,
 }
 
 pub fn run(args: &Args) -> ExitCode {
-    let deployment = match Deployment::load_or_default(args.config.as_deref()) {
+    let deployment = match args.deployment.load("posebus monitor") {
         Ok(d) => d,
-        Err(e) => {
-            eprintln!("{e}");
-            return ExitCode::from(posebus_rt::exit::USAGE);
-        }
+        Err(code) => return code,
     };
-    let positive = |v: f64| v.is_finite() && v > 0.0;
-    if args.duration.is_some_and(|d| !positive(d)) || !positive(args.interval) {
-        eprintln!("--duration and --interval must be positive numbers of seconds");
+    if !(args.interval.is_finite() && args.interval > 0.0) {
+        eprintln!("posebus monitor: --interval must be a positive number of seconds");
         return ExitCode::from(posebus_rt::exit::USAGE);
     }
     let options = Options {
         deployment,
         report_dir: args.report.clone(),
-        duration_ns: args.duration.map(|s| (s * 1e9) as u64),
+        duration_ns: args.deployment.duration.map(|s| (s * 1e9) as u64),
         interval_ns: (args.interval * 1e9) as u64,
     };
     let shutdown = match Shutdown::install() {

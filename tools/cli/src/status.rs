@@ -4,21 +4,12 @@
 
 use posebus_config::{Deployment, DeviceKind};
 use posebus_shm_schema::clock;
-use posebus_shm_schema::services::Topic;
-use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, OpticalFrame, UsFrameHeader, services, status,
-};
-use posebus_transport::{FrameSubscriber, Node, Subscriber, TransportError};
-
-enum DeviceSubscriber {
-    Optical(Subscriber<OpticalFrame>),
-    Em(Subscriber<EmFrame>),
-    Video(FrameSubscriber<UsFrameHeader>),
-}
+use posebus_shm_schema::{EngineStats, FusedPose, Health, services, status};
+use posebus_transport::{AnySubscriber, Node, Subscriber, TransportError};
 
 struct DeviceWatch {
     name: String,
-    subscriber: DeviceSubscriber,
+    subscriber: AnySubscriber,
     count: u64,
     newest_t_meas_ns: u64,
 }
@@ -81,17 +72,11 @@ impl StatusBoard {
     ) -> Result<Self, TransportError> {
         let mut devices = Vec::new();
         for d in &deployment.devices {
-            let subscriber = match d.kind {
-                DeviceKind::Optical => {
-                    DeviceSubscriber::Optical(Subscriber::open(node, &d.service(), 128)?)
-                }
-                DeviceKind::Em => DeviceSubscriber::Em(Subscriber::open(node, &d.service(), 128)?),
-                DeviceKind::Ultrasound => DeviceSubscriber::Video(FrameSubscriber::open(
-                    node,
-                    &d.service(),
-                    UsFrameHeader::QOS.subscriber_max_buffer_size,
-                )?),
-            };
+            // Device frames arrive at up to a few hundred Hz: two seconds of them (video
+            // channels allow fewer, their deepest queue is taken).
+            let kind = d.kind.channel_kind();
+            let buffer = (d.kind != DeviceKind::Ultrasound).then_some(128);
+            let subscriber = AnySubscriber::open(node, &d.service(), kind, buffer)?;
             devices.push(DeviceWatch {
                 name: d.name.clone(),
                 subscriber,
@@ -136,20 +121,10 @@ impl StatusBoard {
     pub fn poll(&mut self) {
         for d in &mut self.devices {
             loop {
-                let t_meas = match &mut d.subscriber {
-                    DeviceSubscriber::Optical(s) => {
-                        s.receive().ok().flatten().map(|f| f.stamp.t_meas_ns)
-                    }
-                    DeviceSubscriber::Em(s) => {
-                        s.receive().ok().flatten().map(|f| f.stamp.t_meas_ns)
-                    }
-                    DeviceSubscriber::Video(s) => s
-                        .receive()
-                        .ok()
-                        .flatten()
-                        .map(|f| f.user_header().stamp.t_meas_ns),
+                let Some(received) = d.subscriber.receive().ok().flatten() else {
+                    break;
                 };
-                let Some(t_meas) = t_meas else { break };
+                let t_meas = received.stamp().map_or(0, |s| s.t_meas_ns);
                 d.count += 1;
                 d.newest_t_meas_ns = d.newest_t_meas_ns.max(t_meas);
             }

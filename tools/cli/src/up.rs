@@ -12,11 +12,11 @@
 //! whereas any other process ending stops the deployment.
 
 use std::os::unix::process::CommandExt as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, ExitCode, Stdio};
 
 use anyhow::Context as _;
-use posebus_config::{Deployment, Driver};
+use posebus_config::{Deployment, DeploymentArgs, Driver};
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use tracing::{error, info, warn};
@@ -26,12 +26,8 @@ use crate::status::StatusBoard;
 /// Arguments of `posebus up`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Deployment file (default: the embedded default deployment: simulator, fusion, robot loop).
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Stop everything after this many seconds.
-    #[arg(long)]
-    duration: Option<f64>,
+    #[command(flatten)]
+    deployment: DeploymentArgs,
 }
 
 /// How long children get to exit after SIGTERM before they are killed.
@@ -73,17 +69,10 @@ fn screen_available() -> bool {
 }
 
 pub fn run(args: &Args) -> ExitCode {
-    let deployment = match Deployment::load_or_default(args.config.as_deref()) {
+    let deployment = match args.deployment.load("posebus up") {
         Ok(d) => d,
-        Err(e) => {
-            eprintln!("{e}");
-            return ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
-    if args.duration.is_some_and(|d| d.is_nan() || d <= 0.0) {
-        eprintln!("--duration must be positive");
-        return ExitCode::from(2);
-    }
     match up(args, &deployment) {
         Ok(code) => code,
         Err(e) => {
@@ -180,7 +169,12 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
              `posebus-display --headless --snapshot view.png` renders it off-screen"
         );
     }
-    let plan = plan(deployment, args.config.as_deref(), screen, &run_name());
+    let plan = plan(
+        deployment,
+        args.deployment.config.as_deref(),
+        screen,
+        &run_name(),
+    );
     for Planned { exe, .. } in &plan {
         let path = bin_dir.join(exe);
         anyhow::ensure!(
@@ -244,7 +238,7 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
     );
 
     let start = clock::now_ns();
-    let until = args.duration.map(|s| start + (s * 1e9) as u64);
+    let until = args.deployment.until_ns(start);
     let mut next_line = start + 1_000_000_000;
     let mut failure = None;
     while !shutdown.requested() && until.is_none_or(|end| clock::now_ns() < end) {

@@ -115,11 +115,7 @@ impl PoseReading {
     pub fn tracker_from_tool(&self) -> Option<Isometry3<f64>> {
         self.is_valid().then(|| {
             let p = &self.pose.tracker_from_tool;
-            let [w, x, y, z] = p.orientation_wxyz;
-            Isometry3::from_parts(
-                nalgebra::Translation3::from(p.position_mm),
-                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
-            )
+            posebus_math::geometry::isometry_from_parts(&p.position_mm, &p.orientation_wxyz)
         })
     }
 

@@ -7,7 +7,8 @@
 //! tracker frame at one scale (millimetres are square on screen), the volume's face centred
 //! in its cell. Pure functions only: the drawing lives in [`crate::render`].
 
-use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
+use posebus_math::geometry::isometry_from_parts;
 use posebus_shm_schema::Pose;
 
 /// Width of the canvas, pixels.
@@ -281,12 +282,8 @@ pub fn grid_step_mm(range_mm: f64) -> f64 {
 }
 
 /// A schema pose as a rigid transform (tracker <- tool).
-pub fn isometry(pose: &Pose) -> Isometry3<f64> {
-    let [w, x, y, z] = pose.orientation_wxyz;
-    Isometry3::from_parts(
-        Translation3::from(pose.position_mm),
-        UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-    )
+fn isometry(pose: &Pose) -> Isometry3<f64> {
+    isometry_from_parts(&pose.position_mm, &pose.orientation_wxyz)
 }
 
 /// The tool's tip in the tracker frame: `tip_tool_mm` (the pivot calibration, tool frame)

@@ -17,7 +17,7 @@ use hdrhistogram::Histogram;
 use opencv::core::{Mat, Vector};
 use opencv::{highgui, imgcodecs};
 use posebus_client::PoseReader;
-use posebus_config::{Deployment, DeviceKind, NavigationDisplay};
+use posebus_config::{Deployment, DeploymentArgs, DeviceKind, NavigationDisplay};
 use posebus_display::layout::{CANVAS_HEIGHT, CANVAS_WIDTH, PixelRect, image_area};
 use posebus_display::trail::Trail;
 use posebus_display::video::VideoPane;
@@ -33,9 +33,8 @@ use tracing::{error, info, warn};
 #[derive(Parser)]
 #[command(version)]
 struct Args {
-    /// Deployment file (default: the embedded default deployment).
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    deployment: DeploymentArgs,
     /// Draw off-screen: no window, no display needed (with --snapshot to see the result).
     #[arg(long)]
     headless: bool,
@@ -53,9 +52,6 @@ struct Args {
     /// Rewrite the snapshot every SECS seconds (replaced whole each time) instead of exiting.
     #[arg(long, value_name = "SECS", requires = "snapshot")]
     every: Option<f64>,
-    /// Stop after this many seconds.
-    #[arg(long, value_name = "SECS")]
-    duration: Option<f64>,
     /// Refresh rate, Hz (default: the deployment's `[display] rate_hz`, else 60).
     #[arg(long, value_name = "HZ")]
     rate_hz: Option<f64>,
@@ -120,8 +116,8 @@ fn seconds(value: f64, flag: &str) -> Result<u64, String> {
 }
 
 fn settings(args: &Args) -> Result<Settings, String> {
-    let deployment =
-        Deployment::load_or_default(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let deployment = Deployment::load_or_default(args.deployment.config.as_deref())
+        .map_err(|e| e.to_string())?;
     let display = deployment.display.clone().unwrap_or_default();
     let rate_hz = args.rate_hz.unwrap_or(display.rate_hz);
     if !(rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= 240.0) {
@@ -161,11 +157,11 @@ fn settings(args: &Args) -> Result<Settings, String> {
             })
         }
     };
-    let duration_ns = match args.duration {
-        Some(d) if d > 0.0 => Some(seconds(d, "--duration")?),
-        Some(d) => return Err(format!("--duration {d} must be positive")),
-        None => None,
-    };
+    let duration_ns = args
+        .deployment
+        .duration
+        .map(|d| seconds(d, "--duration"))
+        .transpose()?;
     Ok(Settings {
         deployment,
         display,
@@ -479,7 +475,7 @@ mod tests {
             (&["--headless", "--rate-hz", "NaN"], "must be positive"),
             (
                 &["--headless", "--duration=-1"],
-                "--duration -1 must be positive",
+                "\"-1\" is not a positive number of seconds",
             ),
             (
                 &["--headless", "--snapshot", "v.png", "--every", "0"],

@@ -6,10 +6,8 @@ use std::collections::BTreeMap;
 
 use posebus_config::{Deployment, DeviceKind, Driver};
 use posebus_shm_schema::services;
-use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, OpticalFrame, TruthFrame, UsFrameHeader, status,
-};
-use posebus_transport::{FrameSubscriber, Node, Subscriber, TransportError};
+use posebus_shm_schema::{EngineStats, Health, status};
+use posebus_transport::{AnyReceived, AnySubscriber, Node, TransportError};
 
 use crate::drift::DriftEstimator;
 use crate::liveness::{self, ChannelState, Observed};
@@ -130,17 +128,6 @@ enum Detail {
     Stats(Box<EngineStats>),
 }
 
-/// The subscriber of a channel.
-enum Port {
-    Optical(Subscriber<OpticalFrame>),
-    Em(Subscriber<EmFrame>),
-    Truth(Subscriber<TruthFrame>),
-    Fused(Subscriber<FusedPose>),
-    Stats(Subscriber<EngineStats>),
-    Health(Subscriber<Health>),
-    Ultrasound(FrameSubscriber<UsFrameHeader>),
-}
-
 fn stamped(s: &posebus_shm_schema::Stamp) -> Observation {
     Observation {
         seq: s.seq,
@@ -161,84 +148,27 @@ fn own(seq: u64, t_publish_ns: u64, t_meas_ns: u64) -> Observation {
     }
 }
 
-impl Port {
-    fn open(node: &Node, kind: ChannelKind, service: &str) -> Result<Self, TransportError> {
-        let q = kind.qos().subscriber_max_buffer_size;
-        Ok(match kind {
-            ChannelKind::Optical => Self::Optical(Subscriber::open(node, service, q)?),
-            ChannelKind::Em => Self::Em(Subscriber::open(node, service, q)?),
-            ChannelKind::Truth => Self::Truth(Subscriber::open(node, service, q)?),
-            ChannelKind::Fused => Self::Fused(Subscriber::open(node, service, q)?),
-            ChannelKind::EngineStats => Self::Stats(Subscriber::open(node, service, q)?),
-            ChannelKind::Health => Self::Health(Subscriber::open(node, service, q)?),
-            ChannelKind::Ultrasound => Self::Ultrasound(FrameSubscriber::open(node, service, q)?),
-        })
-    }
-
-    /// The next sample, if any (receive errors end the drain; they are counted).
-    fn next(&mut self) -> Result<Option<(Observation, Detail)>, ()> {
-        let r = match self {
-            Self::Optical(s) => s
-                .receive()
-                .map(|o| o.map(|f| (stamped(&f.stamp), Detail::None))),
-            Self::Em(s) => s
-                .receive()
-                .map(|o| o.map(|f| (stamped(&f.stamp), Detail::None))),
-            Self::Truth(s) => s
-                .receive()
-                .map(|o| o.map(|f| (stamped(&f.stamp), Detail::None))),
-            Self::Fused(s) => s.receive().map(|o| {
-                o.map(|p| {
-                    (
-                        own(p.seq, p.t_publish_ns, p.t_meas_ns),
-                        Detail::Fused {
-                            valid: p.valid == 1,
-                            status: p.status,
-                        },
-                    )
-                })
-            }),
-            Self::Stats(s) => s.receive().map(|o| {
-                o.map(|st| {
-                    (
-                        own(st.seq, st.t_publish_ns, 0),
-                        Detail::Stats(Box::new(*st)),
-                    )
-                })
-            }),
-            Self::Health(s) => s
-                .receive()
-                .map(|o| o.map(|h| (own(h.seq, h.t_publish_ns, 0), Detail::Health(Box::new(*h))))),
-            Self::Ultrasound(s) => s
-                .receive()
-                .map(|o| o.map(|f| (stamped(&f.user_header().stamp), Detail::None))),
-        };
-        r.map_err(|_| ())
-    }
-
-    fn counters(&self) -> posebus_transport::ReceiveCounters {
-        match self {
-            Self::Optical(s) => *s.counters(),
-            Self::Em(s) => *s.counters(),
-            Self::Truth(s) => *s.counters(),
-            Self::Fused(s) => *s.counters(),
-            Self::Stats(s) => *s.counters(),
-            Self::Health(s) => *s.counters(),
-            Self::Ultrasound(s) => *s.counters(),
-        }
-    }
-
-    fn publishers(&self) -> usize {
-        match self {
-            Self::Optical(s) => s.publishers(),
-            Self::Em(s) => s.publishers(),
-            Self::Truth(s) => s.publishers(),
-            Self::Fused(s) => s.publishers(),
-            Self::Stats(s) => s.publishers(),
-            Self::Health(s) => s.publishers(),
-            Self::Ultrasound(s) => s.publishers(),
-        }
-    }
+/// The next sample of `port`, if any (receive errors end the drain; they are counted).
+fn next(port: &mut AnySubscriber) -> Result<Option<(Observation, Detail)>, ()> {
+    let received = port.receive().map_err(|_| ())?;
+    Ok(received.map(|r| match r {
+        AnyReceived::Optical(f) => (stamped(&f.stamp), Detail::None),
+        AnyReceived::Em(f) => (stamped(&f.stamp), Detail::None),
+        AnyReceived::Truth(f) => (stamped(&f.stamp), Detail::None),
+        AnyReceived::Ultrasound(f) => (stamped(&f.user_header().stamp), Detail::None),
+        AnyReceived::Fused(p) => (
+            own(p.seq, p.t_publish_ns, p.t_meas_ns),
+            Detail::Fused {
+                valid: p.valid == 1,
+                status: p.status,
+            },
+        ),
+        AnyReceived::EngineStats(st) => (
+            own(st.seq, st.t_publish_ns, 0),
+            Detail::Stats(Box::new(*st)),
+        ),
+        AnyReceived::Health(h) => (own(h.seq, h.t_publish_ns, 0), Detail::Health(Box::new(*h))),
+    }))
 }
 
 /// How the monitor learns of a channel's samples.
@@ -292,7 +222,7 @@ pub struct Channel {
     pub expected_rate_hz: Option<f64>,
     /// How samples are received.
     pub mode: ReceiveMode,
-    port: Option<Port>,
+    port: Option<AnySubscriber>,
     /// Why the channel could not be opened, if it could not.
     pub open_error: Option<String>,
     /// When the monitor subscribed, ns.
@@ -410,7 +340,7 @@ impl Channel {
     /// # Errors
     /// The transport's error; the channel stays closed.
     pub fn open(&mut self, node: &Node, now_ns: u64) -> Result<(), TransportError> {
-        self.port = Some(Port::open(node, self.kind, &self.service)?);
+        self.port = Some(AnySubscriber::open(node, &self.service, self.kind, None)?);
         self.subscribed_ns = Some(now_ns);
         self.open_error = None;
         Ok(())
@@ -423,7 +353,10 @@ impl Channel {
 
     /// The transport's counters (lost, restarts, rejected), zero when not open.
     pub fn counters(&self) -> posebus_transport::ReceiveCounters {
-        self.port.as_ref().map(Port::counters).unwrap_or_default()
+        self.port
+            .as_ref()
+            .map(|p| *p.counters())
+            .unwrap_or_default()
     }
 
     /// The expected interval between samples: the deployment's, else the median observed.
@@ -445,7 +378,7 @@ impl Channel {
         // (sample, whether the publisher restarted at it); the buffer is reused.
         let mut batch = core::mem::take(&mut self.batch);
         loop {
-            match port.next() {
+            match next(port) {
                 Ok(Some((o, detail))) => {
                     let restarts = port.counters().restarts;
                     batch.push((o, detail, restarts > self.last_restarts));

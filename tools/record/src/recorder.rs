@@ -22,13 +22,10 @@ use std::time::Duration;
 
 use crossbeam_channel::{Receiver, SendTimeoutError, Sender};
 use posebus_shm_schema::clock;
-use posebus_shm_schema::services::{PREFIX, Topic};
-use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, OpticalFrame, TruthFrame, UsFrameHeader,
-};
+use posebus_shm_schema::services::PREFIX;
 use posebus_transport::iceoryx2::prelude::*;
 use posebus_transport::iceoryx2::service::static_config::messaging_pattern::MessagingPattern as Pattern;
-use posebus_transport::{FrameSubscriber, Node, ReceiveCounters, Subscriber, TransportError};
+use posebus_transport::{AnyReceived, AnySubscriber, Node, TransportError};
 
 use crate::sample::{ChannelKind, Sample};
 use crate::writer::{ChannelId, RecordingWriter, WriterOptions};
@@ -149,70 +146,24 @@ pub fn matches(pattern: &str, name: &str) -> bool {
 /// The deepest subscriber queue of any channel (bounds the discard after a cut drain).
 const MAX_QUEUE_DEPTH: usize = 4096;
 
-enum Port {
-    Optical(Subscriber<OpticalFrame>),
-    Em(Subscriber<EmFrame>),
-    Truth(Subscriber<TruthFrame>),
-    Fused(Subscriber<FusedPose>),
-    Stats(Subscriber<EngineStats>),
-    Health(Subscriber<Health>),
-    Us(FrameSubscriber<UsFrameHeader>),
-}
-
-impl Port {
-    fn open(node: &Node, service: &str, kind: ChannelKind) -> Result<Port, TransportError> {
-        fn deepest<T: Topic>(node: &Node, service: &str) -> Result<Subscriber<T>, TransportError> {
-            Subscriber::open(node, service, T::QOS.subscriber_max_buffer_size)
-        }
-        Ok(match kind {
-            ChannelKind::Optical => Port::Optical(deepest(node, service)?),
-            ChannelKind::Em => Port::Em(deepest(node, service)?),
-            ChannelKind::Truth => Port::Truth(deepest(node, service)?),
-            ChannelKind::Fused => Port::Fused(deepest(node, service)?),
-            ChannelKind::EngineStats => Port::Stats(deepest(node, service)?),
-            ChannelKind::Health => Port::Health(deepest(node, service)?),
-            ChannelKind::Ultrasound => Port::Us(FrameSubscriber::open(
-                node,
-                service,
-                UsFrameHeader::QOS.subscriber_max_buffer_size,
-            )?),
-        })
-    }
-
-    /// The next sample, copied out of shared memory. A receive error counts as nothing
-    /// received (retried next pass).
-    fn receive(&mut self) -> Option<Sample> {
-        match self {
-            Port::Optical(s) => s.receive().ok()?.map(|v| Sample::Optical(Box::new(*v))),
-            Port::Em(s) => s.receive().ok()?.map(|v| Sample::Em(Box::new(*v))),
-            Port::Truth(s) => s.receive().ok()?.map(|v| Sample::Truth(Box::new(*v))),
-            Port::Fused(s) => s.receive().ok()?.map(|v| Sample::Fused(Box::new(*v))),
-            Port::Stats(s) => s.receive().ok()?.map(|v| Sample::Stats(Box::new(*v))),
-            Port::Health(s) => s.receive().ok()?.map(|v| Sample::Health(Box::new(*v))),
-            Port::Us(s) => s
-                .receive()
-                .ok()?
-                .map(|f| Sample::Us(Box::new(*f.user_header()), f.payload().to_vec())),
-        }
-    }
-
-    fn counters(&self) -> ReceiveCounters {
-        match self {
-            Port::Optical(s) => *s.counters(),
-            Port::Em(s) => *s.counters(),
-            Port::Truth(s) => *s.counters(),
-            Port::Fused(s) => *s.counters(),
-            Port::Stats(s) => *s.counters(),
-            Port::Health(s) => *s.counters(),
-            Port::Us(s) => *s.counters(),
-        }
-    }
+/// The next sample of `port`, copied out of shared memory. A receive error counts as
+/// nothing received (retried next pass).
+fn receive(port: &mut AnySubscriber) -> Option<Sample> {
+    Some(match port.receive().ok()?? {
+        AnyReceived::Optical(v) => Sample::Optical(Box::new(*v)),
+        AnyReceived::Em(v) => Sample::Em(Box::new(*v)),
+        AnyReceived::Truth(v) => Sample::Truth(Box::new(*v)),
+        AnyReceived::Fused(v) => Sample::Fused(Box::new(*v)),
+        AnyReceived::EngineStats(v) => Sample::Stats(Box::new(*v)),
+        AnyReceived::Health(v) => Sample::Health(Box::new(*v)),
+        AnyReceived::Ultrasound(f) => Sample::Us(Box::new(*f.user_header()), f.payload().to_vec()),
+    })
 }
 
 struct Recorded {
     service: String,
     kind: ChannelKind,
-    port: Port,
+    port: AnySubscriber,
     /// Samples taken out of shared memory but not recorded (the drain ran out of time).
     dropped: u64,
 }
@@ -365,7 +316,7 @@ pub fn record(
         for (index, channel) in recorded.iter_mut().enumerate() {
             // At most a queue's worth per channel per pass, so no channel starves the others.
             for _ in 0..64 {
-                let Some(sample) = channel.port.receive() else {
+                let Some(sample) = receive(&mut channel.port) else {
                     break;
                 };
                 let log_time = clock::now_ns();
@@ -422,7 +373,7 @@ pub fn record(
         // most a queue's worth per channel, the publishers go on) to count it as lost.
         for channel in &mut recorded {
             for _ in 0..MAX_QUEUE_DEPTH {
-                if channel.port.receive().is_none() {
+                if receive(&mut channel.port).is_none() {
                     break;
                 }
                 channel.dropped += 1;
@@ -508,7 +459,7 @@ fn discover(
         if !selected(&name) || recorded.iter().any(|r| r.service == name) {
             continue;
         }
-        match Port::open(node, &name, kind) {
+        match AnySubscriber::open(node, &name, kind, None) {
             Ok(port) => {
                 tracing::info!("recording {name} ({})", kind.type_name());
                 recorded.push(Recorded {

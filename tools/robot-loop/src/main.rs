@@ -5,14 +5,13 @@
 //! moment the pose is not valid (stale, never seen) it holds the command. It counts every
 //! kind of read and, on exit, prints a JSON summary with the receive-latency percentiles.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
 use hdrhistogram::Histogram;
 use nalgebra::Vector3;
 use posebus_client::{Freshness, PoseReader};
-use posebus_config::{Deployment, RealtimeRequest};
+use posebus_config::{Deployment, DeploymentArgs, RealtimeRequest};
 use posebus_rt::{DeadlineLoop, Shutdown, realtime};
 use posebus_shm_schema::HealthState;
 use posebus_shm_schema::clock;
@@ -23,9 +22,8 @@ use tracing::{error, info};
 #[derive(Parser)]
 #[command(version)]
 struct Args {
-    /// Deployment file (default: the embedded default deployment).
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    deployment: DeploymentArgs,
     /// Which `[[robot_loops]]` entry to run (default: the first).
     #[arg(long)]
     name: Option<String>,
@@ -35,9 +33,6 @@ struct Args {
     /// Loop rate in Hz (overrides the deployment).
     #[arg(long)]
     rate: Option<f64>,
-    /// Stop after this many seconds.
-    #[arg(long)]
-    duration: Option<f64>,
 }
 
 /// The resolved settings of this loop.
@@ -50,8 +45,8 @@ struct Settings {
 }
 
 fn settings(args: &Args) -> Result<Settings, String> {
-    let deployment =
-        Deployment::load_or_default(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let deployment = Deployment::load_or_default(args.deployment.config.as_deref())
+        .map_err(|e| e.to_string())?;
     let entry = match &args.name {
         Some(name) => Some(
             deployment
@@ -97,7 +92,7 @@ fn main() -> ExitCode {
             return ExitCode::from(posebus_rt::exit::USAGE);
         }
     };
-    posebus_rt::exit::from_run(run(&settings, args.duration))
+    posebus_rt::exit::from_run(run(&settings, args.deployment.duration))
 }
 
 /// What the loop counted.

@@ -1097,6 +1097,23 @@ mod tests {
     }
 
     proptest! {
+        /// A reply buffer reused across replies (as the driver does) holds exactly the
+        /// newest one: nothing of a previous, longer reply remains, and an error leaves a
+        /// buffer that still decodes the next reply correctly.
+        #[test]
+        fn decode_into_a_reused_reply_is_decode(
+            (options, first) in arb_options_and_reply(),
+            second in arb_options().prop_flat_map(|o| (Just(o), arb_reply(o))),
+            garbage in proptest::collection::vec(any::<u8>(), 0..100),
+        ) {
+            let (second_options, second) = second;
+            let mut reused = BxReply::with_capacity();
+            decode_into(&encoded(&first, options), options, &mut reused).unwrap();
+            let _ = decode_into(&garbage, second_options, &mut reused);
+            decode_into(&encoded(&second, second_options), second_options, &mut reused).unwrap();
+            prop_assert_eq!(reused, second);
+        }
+
         #[test]
         fn round_trip((options, reply) in arb_options_and_reply()) {
             let bytes = encoded(&reply, options);

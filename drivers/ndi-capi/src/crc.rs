@@ -1,42 +1,14 @@
 //! CRC-16/ARC, the checksum of every CAPI command and reply: polynomial 0x8005 reflected
 //! (0xA001), initial value 0, no final xor. The check value of `"123456789"` is 0xBB3D.
 
-/// The reflected polynomial 0x8005.
-const POLY: u16 = 0xA001;
+use crc::{CRC_16_ARC, Crc};
 
-/// The CRC of every byte value, for the byte-at-a-time update.
-const TABLE: [u16; 256] = build_table();
-
-const fn build_table() -> [u16; 256] {
-    let mut table = [0u16; 256];
-    let mut byte = 0;
-    while byte < 256 {
-        let mut crc = byte as u16;
-        let mut bit = 0;
-        while bit < 8 {
-            crc = if crc & 1 != 0 {
-                (crc >> 1) ^ POLY
-            } else {
-                crc >> 1
-            };
-            bit += 1;
-        }
-        table[byte] = crc;
-        byte += 1;
-    }
-    table
-}
+/// CRC-16/ARC, table-driven (the `crc` crate's catalog entry).
+const ARC: Crc<u16> = Crc::<u16>::new(&CRC_16_ARC);
 
 /// The CRC-16/ARC of `data`.
 pub fn crc16(data: &[u8]) -> u16 {
-    crc16_update(0, data)
-}
-
-/// Continues a CRC-16/ARC over more bytes (`crc16(a ++ b) == crc16_update(crc16(a), b)`).
-pub fn crc16_update(crc: u16, data: &[u8]) -> u16 {
-    data.iter().fold(crc, |crc, &byte| {
-        (crc >> 8) ^ TABLE[usize::from((crc ^ u16::from(byte)) & 0xFF)]
-    })
+    ARC.checksum(data)
 }
 
 #[cfg(test)]
@@ -44,7 +16,10 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    /// Bit-at-a-time reference implementation.
+    /// The reflected polynomial 0x8005.
+    const POLY: u16 = 0xA001;
+
+    /// Bit-at-a-time reference implementation, straight from the definition.
     fn crc16_bitwise(data: &[u8]) -> u16 {
         let mut crc = 0u16;
         for &byte in data {
@@ -98,16 +73,6 @@ mod tests {
             let mut framed = data.clone();
             framed.extend_from_slice(&crc16(&data).to_le_bytes());
             prop_assert_eq!(crc16(&framed), 0);
-        }
-
-        #[test]
-        fn update_continues(
-            a in proptest::collection::vec(any::<u8>(), 0..100),
-            b in proptest::collection::vec(any::<u8>(), 0..100),
-        ) {
-            let mut ab = a.clone();
-            ab.extend_from_slice(&b);
-            prop_assert_eq!(crc16(&ab), crc16_update(crc16(&a), &b));
         }
     }
 }

@@ -574,6 +574,21 @@ mod tests {
     }
 
     proptest! {
+        /// A reply buffer reused across replies (as the driver does) holds exactly the
+        /// newest one, also after a body that failed to decode.
+        #[test]
+        fn decode_into_a_reused_reply_is_decode(
+            first in arb_reply(),
+            second in arb_reply(),
+            garbage in proptest::collection::vec(any::<u8>(), 0..100),
+        ) {
+            let mut reused = TxReply::with_capacity();
+            decode_into(&encode(&first), &mut reused).unwrap();
+            let _ = decode_into(&garbage, &mut reused);
+            decode_into(&encode(&second), &mut reused).unwrap();
+            prop_assert_eq!(reused, decode(&encode(&second)).unwrap());
+        }
+
         #[test]
         fn round_trip_within_resolution(reply in arb_reply()) {
             let body = encode(&reply);

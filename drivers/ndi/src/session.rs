@@ -151,8 +151,6 @@ pub struct Polled {
     pub t_last_byte_ns: u64,
     /// Its length, bytes.
     pub len: usize,
-    /// The BX options it was asked with.
-    pub options: u16,
 }
 
 /// A live session: the device is tracking.
@@ -510,7 +508,6 @@ impl Session {
         Ok(Polled {
             t_last_byte_ns,
             len,
-            options: self.options,
         })
     }
 

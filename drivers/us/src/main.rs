@@ -4,7 +4,7 @@ use std::process::ExitCode;
 
 use anyhow::Context as _;
 use clap::Parser;
-use posebus_config::{Deployment, DeploymentArgs, Driver};
+use posebus_config::{Deployment, Driver, DriverArgs};
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_us::driver::{UsDriver, process_name};
@@ -14,34 +14,23 @@ use posebus_us::driver::{UsDriver, process_name};
 #[command(version)]
 struct Args {
     #[command(flatten)]
-    deployment: DeploymentArgs,
-    /// The device to drive (default: the deployment's only video device).
-    #[arg(long)]
-    device: Option<String>,
-    /// Print a JSON summary of the run on stdout when stopping.
-    #[arg(long)]
-    summary: bool,
+    driver: DriverArgs,
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let deployment = match args.deployment.load("posebus-us") {
-        Ok(deployment) => deployment,
+    let (deployment, device) = match args
+        .driver
+        .load("posebus-us", |d| matches!(d, Driver::Us(_)))
+    {
+        Ok(driven) => driven,
         Err(code) => return code,
     };
-    let device =
-        match deployment.driven_device(args.device.as_deref(), |d| matches!(d, Driver::Us(_))) {
-            Ok(device) => device,
-            Err(advice) => {
-                eprintln!("posebus-us: {advice}");
-                return ExitCode::from(posebus_rt::exit::USAGE);
-            }
-        };
     posebus_rt::logging::init(&process_name(&device));
-    posebus_rt::exit::from_run(run(&deployment, &device, &args))
+    posebus_rt::exit::from_run(run(&deployment, &device, &args.driver))
 }
 
-fn run(deployment: &Deployment, device: &str, args: &Args) -> anyhow::Result<()> {
+fn run(deployment: &Deployment, device: &str, args: &DriverArgs) -> anyhow::Result<()> {
     let shutdown = Shutdown::install()?;
     let node = posebus_transport::create_node(&process_name(device))?;
     let mut driver = UsDriver::open(&node, deployment, device)?;

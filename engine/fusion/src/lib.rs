@@ -32,7 +32,7 @@ pub mod queue;
 mod settings;
 
 pub use convert::truncated_name;
-pub use live::{Fusion, InputDrivenPoll};
+pub use live::{Fusion, FusionSummary, InputDrivenPoll, InputSummary, Quantiles, ToolSummary};
 pub use offline::OfflineFusion;
 pub use per_tick::{FusionCore, PoseSink};
 pub use settings::{estimator_for, filter_settings};

@@ -330,29 +330,134 @@ impl Fusion {
         let _ = self.stats_publisher.publish(s);
     }
 
-    /// A one-line JSON summary of the run so far (for the process's exit).
-    pub fn summary_json(&self) -> String {
+    /// What the run did so far (printed as one JSON line at the process's exit).
+    pub fn summary(&self) -> FusionSummary {
         let s = &self.stats;
         let q = |h: &posebus_shm_schema::LatencyHistogram, p: f64| h.quantile(p).unwrap_or(0);
-        serde_json::json!({
-            "process": "fusion",
-            "input_driven": s.rt_flags & rt_flags::INPUT_DRIVEN != 0,
-            "period_ns": s.period_ns,
-            "ticks": s.ticks,
-            "skipped_periods": s.skipped_periods,
-            "overruns": s.overruns,
-            "poses_published": s.poses_published,
-            "lateness_ns": {"p50": q(&s.lateness, 0.5), "p90": q(&s.lateness, 0.9), "p99": q(&s.lateness, 0.99), "max": s.lateness_max_ns},
-            "compute_ns": {"p50": q(&s.compute, 0.5), "p99": q(&s.compute, 0.99), "max": s.compute_max_ns},
-            "inputs": self.inputs.iter().zip(&self.core.inputs).map(|(live, book)| {
-                let c = live.counters();
-                serde_json::json!({"service": book.service.as_str(), "received": c.received, "rejected": c.rejected, "lost": c.lost, "restarts": c.restarts, "out_of_order": book.out_of_order})
-            }).collect::<Vec<_>>(),
-            "tools": self.core.tracks.iter().map(|t| {
-                let c = t.estimator.counters();
-                serde_json::json!({"tool": t.name.as_str(), "fused": c.fused, "markers_rejected": c.markers_rejected, "em_rejected": c.em_rejected, "too_old": c.too_old, "replays": c.replays, "resets": c.resets})
-            }).collect::<Vec<_>>(),
-        })
-        .to_string()
+        FusionSummary {
+            process: "fusion",
+            input_driven: s.rt_flags & rt_flags::INPUT_DRIVEN != 0,
+            period_ns: s.period_ns,
+            ticks: s.ticks,
+            skipped_periods: s.skipped_periods,
+            overruns: s.overruns,
+            poses_published: s.poses_published,
+            lateness_ns: Quantiles {
+                p50: q(&s.lateness, 0.5),
+                p90: Some(q(&s.lateness, 0.9)),
+                p99: q(&s.lateness, 0.99),
+                max: s.lateness_max_ns,
+            },
+            compute_ns: Quantiles {
+                p50: q(&s.compute, 0.5),
+                p90: None,
+                p99: q(&s.compute, 0.99),
+                max: s.compute_max_ns,
+            },
+            inputs: (self.inputs.iter().zip(&self.core.inputs))
+                .map(|(live, book)| {
+                    let c = live.counters();
+                    InputSummary {
+                        service: book.service.as_str().map(str::to_string),
+                        received: c.received,
+                        rejected: c.rejected,
+                        lost: c.lost,
+                        restarts: c.restarts,
+                        out_of_order: book.out_of_order,
+                    }
+                })
+                .collect(),
+            tools: (self.core.tracks.iter())
+                .map(|t| {
+                    let c = t.estimator.counters();
+                    ToolSummary {
+                        tool: t.name.as_str().map(str::to_string),
+                        fused: c.fused,
+                        markers_rejected: c.markers_rejected,
+                        em_rejected: c.em_rejected,
+                        too_old: c.too_old,
+                        replays: c.replays,
+                        resets: c.resets,
+                    }
+                })
+                .collect(),
+        }
     }
+}
+
+/// What a fusion run did: the JSON line `posebus-fusion` prints at its exit.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct FusionSummary {
+    /// Always `"fusion"`.
+    pub process: &'static str,
+    /// Whether ticks followed the inputs instead of the clock.
+    pub input_driven: bool,
+    /// The tick period, ns.
+    pub period_ns: u64,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Periods skipped because a tick ran late.
+    pub skipped_periods: u64,
+    /// Ticks that did not finish before the next deadline.
+    pub overruns: u64,
+    /// Fused poses published.
+    pub poses_published: u64,
+    /// How late ticks woke, ns.
+    pub lateness_ns: Quantiles,
+    /// How long a tick's work took, ns.
+    pub compute_ns: Quantiles,
+    /// Per input channel.
+    pub inputs: Vec<InputSummary>,
+    /// Per tool.
+    pub tools: Vec<ToolSummary>,
+}
+
+/// Quantiles of a latency histogram, ns.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct Quantiles {
+    /// Median.
+    pub p50: u64,
+    /// 90th percentile, where reported.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub p90: Option<u64>,
+    /// 99th percentile.
+    pub p99: u64,
+    /// Largest seen.
+    pub max: u64,
+}
+
+/// One input channel of a [`FusionSummary`].
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct InputSummary {
+    /// The channel (`None`: a name that is not UTF-8).
+    pub service: Option<String>,
+    /// Samples received.
+    pub received: u64,
+    /// Samples rejected as invalid.
+    pub rejected: u64,
+    /// Samples overwritten before they were read.
+    pub lost: u64,
+    /// Publishers that restarted.
+    pub restarts: u64,
+    /// Samples older than one already fused.
+    pub out_of_order: u64,
+}
+
+/// One tool of a [`FusionSummary`].
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ToolSummary {
+    /// The tool (`None`: a name that is not UTF-8).
+    pub tool: Option<String>,
+    /// Measurements fused.
+    pub fused: u64,
+    /// Optical frames whose markers failed the gate.
+    pub markers_rejected: u64,
+    /// EM measurements that failed the gate.
+    pub em_rejected: u64,
+    /// Measurements too old to replay.
+    pub too_old: u64,
+    /// Out-of-order measurements replayed.
+    pub replays: u64,
+    /// Filter resets.
+    pub resets: u64,
 }

@@ -99,7 +99,7 @@ fn run(deployment: &Deployment, args: &Args) -> anyhow::Result<()> {
     }
 
     health.set_state(HealthState::Stopping, "shutting down");
-    println!("{}", fusion.summary_json());
+    println!("{}", serde_json::to_string(&fusion.summary())?);
     // The logger thread ends when the loop's event sink (inside `fusion`) is gone.
     drop(fusion);
     drop(logger);

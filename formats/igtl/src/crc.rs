@@ -2,31 +2,10 @@
 //! polynomial 0x42F0E1EBA9EA3693, initial value 0, not reflected, no final xor. The check
 //! value of `"123456789"` is 0x6C40DF5F0B497347.
 
-/// The ECMA-182 polynomial (not reflected).
-const POLY: u64 = 0x42F0_E1EB_A9EA_3693;
+use crc::{CRC_64_ECMA_182, Crc};
 
-/// The CRC of every byte value in the top byte, for the byte-at-a-time update.
-const TABLE: [u64; 256] = build_table();
-
-const fn build_table() -> [u64; 256] {
-    let mut table = [0u64; 256];
-    let mut byte = 0;
-    while byte < 256 {
-        let mut crc = (byte as u64) << 56;
-        let mut bit = 0;
-        while bit < 8 {
-            crc = if crc & (1 << 63) != 0 {
-                (crc << 1) ^ POLY
-            } else {
-                crc << 1
-            };
-            bit += 1;
-        }
-        table[byte] = crc;
-        byte += 1;
-    }
-    table
-}
+/// CRC-64/ECMA-182, table-driven (the `crc` crate's catalog entry).
+const ECMA_182: Crc<u64> = Crc::<u64>::new(&CRC_64_ECMA_182);
 
 /// The CRC-64/ECMA-182 of `data`, as an OpenIGTLink header carries it.
 ///
@@ -34,21 +13,25 @@ const fn build_table() -> [u64; 256] {
 /// assert_eq!(posebus_igtl::crc64(b"123456789"), 0x6C40_DF5F_0B49_7347);
 /// ```
 pub fn crc64(data: &[u8]) -> u64 {
-    crc64_update(0, data)
+    ECMA_182.checksum(data)
 }
 
 /// Continues a CRC-64/ECMA-182 over more bytes (`crc64(a ++ b) == crc64_update(crc64(a), b)`),
 /// so a body written in pieces (image header, borrowed pixels, metadata) needs no copy.
 pub fn crc64_update(crc: u64, data: &[u8]) -> u64 {
-    data.iter().fold(crc, |crc, &byte| {
-        (crc << 8) ^ TABLE[usize::from((crc >> 56) as u8 ^ byte)]
-    })
+    // No final xor and no reflection: a finished CRC is the register itself.
+    let mut digest = ECMA_182.digest_with_initial(crc);
+    digest.update(data);
+    digest.finalize()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// The ECMA-182 polynomial (not reflected).
+    const POLY: u64 = 0x42F0_E1EB_A9EA_3693;
 
     /// Bit-at-a-time reference implementation, straight from the definition.
     fn crc64_bitwise(data: &[u8]) -> u64 {

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use crate::Deployment;
+use crate::{Deployment, Driver};
 
 /// `--config FILE` and `--duration SECS`.
 ///
@@ -47,6 +47,44 @@ impl DeploymentArgs {
     /// `start_ns`.
     pub fn until_ns(&self, start_ns: u64) -> Option<u64> {
         self.duration.map(|s| start_ns + (s * 1e9) as u64)
+    }
+}
+
+/// What a driver process takes: the deployment, the device to drive, and whether to print
+/// a summary of the run.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct DriverArgs {
+    /// The deployment, and how long to run.
+    #[command(flatten)]
+    pub deployment: DeploymentArgs,
+    /// The device to drive (default: the deployment's only device of this driver).
+    #[arg(long)]
+    pub device: Option<String>,
+    /// Print a JSON summary of the run on stdout when stopping.
+    #[arg(long)]
+    pub summary: bool,
+}
+
+impl DriverArgs {
+    /// The deployment and the name of the device to drive (`--device`, else the only one
+    /// whose driver `drives` accepts). What is wrong is printed as by
+    /// [`DeploymentArgs::load`].
+    ///
+    /// # Errors
+    /// The exit code to return when the deployment or the device cannot be used.
+    pub fn load(
+        &self,
+        process: &str,
+        drives: impl Fn(&Driver) -> bool,
+    ) -> Result<(Deployment, String), ExitCode> {
+        let deployment = self.deployment.load(process)?;
+        match deployment.driven_device(self.device.as_deref(), drives) {
+            Ok(device) => Ok((deployment, device)),
+            Err(advice) => {
+                eprintln!("{process}: {advice}");
+                Err(ExitCode::from(posebus_rt::exit::USAGE))
+            }
+        }
     }
 }
 

@@ -24,7 +24,7 @@ mod resolve;
 
 use std::path::{Path, PathBuf};
 
-pub use args::{DeploymentArgs, load_for_process};
+pub use args::{DeploymentArgs, DriverArgs, load_for_process};
 pub use posebus_rt::RealtimeRequest;
 
 /// The embedded default deployment: a simulated optical and EM tracker, the fusion engine

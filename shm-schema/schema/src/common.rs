@@ -1,5 +1,6 @@
 //! Building blocks shared by every sample: names, poses and time stamps.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
 use crate::NAME_LEN;
@@ -15,7 +16,7 @@ use crate::validate::{InvalidSample, check_pose};
 /// assert!(Name::new("a name that is far too long to fit in 32 bytes").is_err());
 /// ```
 #[repr(C)]
-#[derive(Clone, Copy, PartialEq, Eq, Hash, ZeroCopySend)]
+#[derive(Clone, Copy, PartialEq, Eq, Hash, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.Name.v1")]
 pub struct Name {
     /// The UTF-8 bytes, followed by NUL bytes up to the end.
@@ -94,7 +95,7 @@ impl core::fmt::Debug for Name {
 /// As a field named `a_from_b` it maps coordinates of frame `b` into frame `a`:
 /// `p_a = R(q) * p_b + position_mm`.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.Pose.v1")]
 pub struct Pose {
     /// Translation in millimetres.
@@ -123,7 +124,7 @@ impl Pose {
 ///
 /// All times are nanoseconds of the host's `CLOCK_MONOTONIC`.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.Stamp.v1")]
 pub struct Stamp {
     /// Per-channel sequence number: 0 for the first sample a publisher sends, +1 for each

@@ -1,5 +1,6 @@
 //! Electromagnetic tracker frames: per sensor (coil) a 6-DoF pose and a quality value.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
 use crate::validate::{InvalidSample, check_count, check_finite, check_name};
@@ -23,7 +24,7 @@ pub mod em_flags {
 
 /// One EM sensor (coil) in one frame.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.EmSensor.v1")]
 pub struct EmSensor {
     /// Pose of the coil in the EM tracker (field generator) frame, if `flags` has
@@ -92,7 +93,7 @@ impl EmSensor {
 /// assert_eq!(frame.sensors().len(), 1);
 /// ```
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.EmFrame.v1")]
 pub struct EmFrame {
     /// Time stamps and counters.

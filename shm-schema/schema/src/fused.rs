@@ -6,6 +6,7 @@
 //! [`FusedPose::is_valid_at`] with its own clock, not only the flag the engine set when it
 //! published.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
 use crate::validate::{InvalidSample, check_count, check_finite, check_name};
@@ -93,7 +94,7 @@ const _: () = assert!(COVARIANCE_LEN == STATE_DIM * STATE_DIM);
 /// assert!(!pose.is_valid_at(1_060_000_000)); // older than K now: not usable
 /// ```
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.FusedPose.v1")]
 pub struct FusedPose {
     /// Sequence number of this tool's output: +1 per tick, no gaps while the engine runs.

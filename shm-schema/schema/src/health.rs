@@ -1,6 +1,7 @@
 //! Process health (`posebus/health/<process>`): what state each process is in, published
 //! about once per second and on every state change.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
 use crate::validate::{InvalidSample, check_name};
@@ -69,7 +70,7 @@ impl HealthState {
 /// assert_eq!(health.detail(), "3 tools, 60 Hz");
 /// ```
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.Health.v1")]
 pub struct Health {
     /// Sequence number of this report.

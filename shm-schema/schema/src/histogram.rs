@@ -18,13 +18,14 @@
 //! assert!((median as f64 - 50_000.0).abs() < 50_000.0 * 0.04);
 //! ```
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
 use crate::HISTOGRAM_BUCKETS;
 
 /// Counts of durations in log-linear buckets (see the module documentation).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.LatencyHistogram.v1")]
 pub struct LatencyHistogram {
     /// Number of recorded values per bucket.

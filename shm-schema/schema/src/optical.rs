@@ -1,6 +1,7 @@
 //! Optical tracker frames: per tool the device's transform and the 3-D position and
 //! visibility of each marker, plus stray markers.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
 use crate::validate::{
@@ -29,7 +30,7 @@ pub mod tool_flags {
 /// Marker `i` is marker `i` of the tool's geometry (its definition file), so a consumer can
 /// pair measured and model points without a search.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.OpticalTool.v1")]
 pub struct OpticalTool {
     /// The device's pose of the tool (valid if `flags` has [`tool_flags::TRANSFORM_VALID`]).
@@ -131,7 +132,7 @@ impl OpticalTool {
 /// assert_eq!(frame.tools()[0].visible_count(), 2);
 /// ```
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.OpticalFrame.v1")]
 pub struct OpticalFrame {
     /// Time stamps and counters.

@@ -1,6 +1,7 @@
 //! Statistics of the fusion loop (`posebus/engine/stats`): deadline bookkeeping, compute
 //! time, input counters and the real-time setup actually obtained.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
 use crate::validate::{InvalidSample, check_count};
@@ -22,7 +23,7 @@ pub mod rt_flags {
 
 /// Counters of one input channel of the engine.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.InputStats.v1")]
 pub struct InputStats {
     /// Samples received and accepted.
@@ -62,7 +63,7 @@ impl InputStats {
 
 /// Counters of one tool's estimator.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.ToolStats.v1")]
 pub struct ToolStats {
     /// Measurements fused (optical frames and EM poses).
@@ -101,7 +102,7 @@ impl ToolStats {
 /// runs the newest due tick only; it never emits two outputs for one stamp). So
 /// `ticks + skipped_periods` is the number of periods since the loop started.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.EngineStats.v1")]
 pub struct EngineStats {
     /// Sequence number of this statistics sample.

@@ -1,6 +1,7 @@
 //! Ground truth of the simulator (`posebus/sim/truth`): the true pose and motion of every
 //! simulated tool, for tests and evaluation. Never used by the fusion.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
 use crate::validate::{InvalidSample, check_count, check_finite, check_name};
@@ -8,7 +9,7 @@ use crate::{MAX_TOOLS, Name, Pose, Stamp};
 
 /// The true state of one simulated tool at one instant.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.TruthTool.v1")]
 pub struct TruthTool {
     /// True pose of the tool in the optical tracker frame.
@@ -39,7 +40,7 @@ impl TruthTool {
 
 /// The true state of every simulated tool at `stamp.t_meas_ns`.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.TruthFrame.v1")]
 pub struct TruthFrame {
     /// Time stamps; `t_meas_ns` is the instant described, `device_frame` the simulator step.

@@ -5,6 +5,7 @@
 //! header. The driver grabs each frame straight into a loaned shared-memory slice; every
 //! consumer reads those same bytes.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
 use crate::validate::{InvalidSample, check_finite, check_name};
@@ -47,7 +48,7 @@ pub const MAX_IMAGE_SIDE: u32 = 8192;
 /// assert_eq!(header.payload_len(), Some(720 * 576));
 /// ```
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("posebus.UsFrameHeader.v1")]
 pub struct UsFrameHeader {
     /// Time stamps and counters. `t_arrival_ns` is the host clock right after the grab;

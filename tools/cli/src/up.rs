@@ -226,6 +226,12 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
                 anyhow::bail!("cannot start {exe}: {e}");
             }
         }
+        if exe == "posebus-sim" {
+            // The drivers open the emulated devices' links: start them once the links exist,
+            // not while the simulator is still making them.
+            let simulator = processes.last_mut().expect("just started");
+            wait_for_emulated_links(deployment, &mut simulator.child);
+        }
     }
     let started: Vec<String> = processes
         .iter()
@@ -290,9 +296,42 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
     }
 }
 
-/// Sends SIGTERM to every running child, waits up to [`STOP_GRACE_NS`], kills the rest.
-/// Returns whether every child exited successfully.
+/// How long `posebus up` waits for the simulator to create its emulated devices' links.
+const EMULATOR_START_NS: u64 = 10_000_000_000;
+
+/// Waits until every emulated device's link exists, the simulator exits or
+/// [`EMULATOR_START_NS`] passes (then the drivers start anyway and report what they find).
+fn wait_for_emulated_links(deployment: &Deployment, simulator: &mut std::process::Child) {
+    let links: Vec<&Path> = deployment
+        .emulated_devices()
+        .filter_map(|(device, _)| match &device.driver {
+            Driver::Ndi(ndi) => Some(ndi.port.as_path()),
+            _ => None,
+        })
+        .collect();
+    let deadline = clock::now_ns() + EMULATOR_START_NS;
+    while !links.iter().all(|link| link.exists())
+        && clock::now_ns() < deadline
+        && simulator.try_wait().ok().flatten().is_none()
+    {
+        let _ = clock::sleep_ns(10_000_000, || false);
+    }
+}
+
+/// Stops every child: first everything but the simulator, then the simulator, whose
+/// emulated devices the drivers read (a device that vanished before its driver stopped
+/// would look like a pulled cable to the driver). Returns whether every child exited
+/// successfully.
 fn stop_all(processes: &mut [Process]) -> bool {
+    let simulators = processes.iter().take_while(|p| p.name == "sim").count();
+    let (simulator, others) = processes.split_at_mut(simulators);
+    let others_clean = stop_wave(others);
+    stop_wave(simulator) && others_clean
+}
+
+/// Sends SIGTERM to every running child of `processes`, waits up to [`STOP_GRACE_NS`],
+/// kills the rest. Returns whether every one exited successfully.
+fn stop_wave(processes: &mut [Process]) -> bool {
     for p in processes.iter_mut() {
         if p.child.try_wait().ok().flatten().is_none() {
             // SAFETY: kill with a valid pid and signal.

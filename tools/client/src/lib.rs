@@ -124,9 +124,10 @@ impl PoseReading {
         self.received_ns.saturating_sub(self.pose.t_publish_ns)
     }
 
-    /// Delay from the newest measurement to this process's reception, ns.
-    pub fn end_to_end_latency_ns(&self) -> u64 {
-        self.received_ns.saturating_sub(self.pose.t_meas_ns)
+    /// Delay from the newest measurement to this process's reception, ns (`None` before
+    /// the tool's first measurement: the pose has no measurement time then).
+    pub fn end_to_end_latency_ns(&self) -> Option<u64> {
+        (self.pose.t_meas_ns != 0).then(|| self.received_ns.saturating_sub(self.pose.t_meas_ns))
     }
 
     /// The names of the status bits, e.g. `["partial_optical"]`.

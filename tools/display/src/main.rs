@@ -26,6 +26,7 @@ use posebus_rt::{DeadlineLoop, Shutdown};
 use posebus_shm_schema::clock;
 use posebus_shm_schema::{HealthState, UsFrameHeader};
 use posebus_transport::{FrameSubscriber, HealthReporter};
+use serde::Serialize;
 use tracing::{error, info, warn};
 
 /// The posebus navigation display: three orthogonal views of the tracker volume, each
@@ -418,25 +419,74 @@ fn write_png(path: &Path, canvas: &Mat) -> anyhow::Result<()> {
         .with_context(|| format!("cannot write the snapshot {}", path.display()))
 }
 
+/// The JSON line printed at the display's exit.
+#[derive(Serialize)]
+struct Summary<'a> {
+    process: &'a str,
+    frames: u64,
+    skipped_periods: u64,
+    snapshots: u64,
+    render_ns: RenderTimes,
+    tools: Vec<ToolSummary<'a>>,
+    video: Option<VideoSummary<'a>>,
+}
+
+#[derive(Serialize)]
+struct RenderTimes {
+    p50: u64,
+    p99: u64,
+    max: u64,
+}
+
+#[derive(Serialize)]
+struct ToolSummary<'a> {
+    tool: &'a str,
+    state: &'a str,
+    received: u64,
+    rejected: u64,
+}
+
+#[derive(Serialize)]
+struct VideoSummary<'a> {
+    service: &'a str,
+    frames_shown: u64,
+    received: u64,
+    rejected: u64,
+    /// Why the newest frame could not be shown, if it could not.
+    unsupported: Option<&'a str>,
+}
+
 fn summary(counts: &Counts, ticks: &DeadlineLoop, model: &Model, inputs: &Inputs) -> String {
     let q = |p: f64| counts.frame_ns.value_at_quantile(p);
-    serde_json::json!({
-        "process": "display",
-        "frames": counts.frames,
-        "skipped_periods": ticks.skipped_periods(),
-        "snapshots": counts.snapshots,
-        "render_ns": {"p50": q(0.5), "p99": q(0.99), "max": counts.frame_ns.max()},
-        "tools": model.tools.iter().zip(&inputs.readers).map(|(t, r)| serde_json::json!({
-            "tool": t.name, "state": t.state.words(), "received": r.counters().received,
-            "rejected": r.counters().rejected,
-        })).collect::<Vec<_>>(),
-        "video": inputs.video_frames.as_ref().zip(model.video.as_ref()).map(|(subscriber, pane)| serde_json::json!({
-            "service": pane.service, "frames_shown": pane.frames_shown,
-            "received": subscriber.counters().received, "rejected": subscriber.counters().rejected,
-            "unsupported": pane.unsupported,
-        })),
-    })
-    .to_string()
+    let summary = Summary {
+        process: "display",
+        frames: counts.frames,
+        skipped_periods: ticks.skipped_periods(),
+        snapshots: counts.snapshots,
+        render_ns: RenderTimes {
+            p50: q(0.5),
+            p99: q(0.99),
+            max: counts.frame_ns.max(),
+        },
+        tools: (model.tools.iter().zip(&inputs.readers))
+            .map(|(t, r)| ToolSummary {
+                tool: &t.name,
+                state: t.state.words(),
+                received: r.counters().received,
+                rejected: r.counters().rejected,
+            })
+            .collect(),
+        video: (inputs.video_frames.as_ref().zip(model.video.as_ref())).map(
+            |(subscriber, pane)| VideoSummary {
+                service: &pane.service,
+                frames_shown: pane.frames_shown,
+                received: subscriber.counters().received,
+                rejected: subscriber.counters().rejected,
+                unsupported: pane.unsupported.as_deref(),
+            },
+        ),
+    };
+    serde_json::to_string(&summary).expect("a summary of numbers and names serializes")
 }
 
 #[cfg(test)]

@@ -19,7 +19,7 @@ use std::path::Path;
 
 use posebus_config::{Distortion, TrajectoryKind};
 
-use crate::dataset::{Setup, class_key, record};
+use crate::dataset::{Setup, record};
 use crate::experiment::{
     Results, THESIS_WINDOWS, Tuning, Windows, accumulate, em_rmse_mm, evaluate,
 };
@@ -148,13 +148,4 @@ pub fn write(evaluation: &Evaluation, dir: &Path) -> Result<(), EvaluateError> {
         }
     }
     Ok(())
-}
-
-/// The class keys in results, for callers that list them.
-pub fn class_keys() -> Vec<String> {
-    dataset::THESIS_CLASSES
-        .iter()
-        .map(|(k, _)| class_key(*k))
-        .chain(std::iter::once("overall".to_string()))
-        .collect()
 }

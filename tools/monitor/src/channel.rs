@@ -194,7 +194,7 @@ impl ReceiveMode {
 }
 
 /// The newest health report of a process.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct HealthSummary {
     /// The process name.
     pub process: String,

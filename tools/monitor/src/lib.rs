@@ -258,6 +258,8 @@ fn settings(options: &Options) -> Settings {
 pub fn run_live(options: &Options, shutdown: &Shutdown) -> Result<(), MonitorError> {
     let start = clock::now_ns();
     let mut monitor = Monitor::new(&options.deployment, settings(options), start)?;
+    // Log lines would tear the view: they are written after it.
+    let log_hold = posebus_rt::logging::hold();
     let mut terminal = ratatui::try_init()?;
     let mut next_draw = 0;
     let refresh = options.interval_ns.min(500_000_000);
@@ -287,6 +289,7 @@ pub fn run_live(options: &Options, shutdown: &Shutdown) -> Result<(), MonitorErr
         },
     );
     ratatui::restore();
+    drop(log_hold);
     result?;
     if let Some(e) = failure {
         return Err(MonitorError::Terminal(e));

@@ -139,7 +139,7 @@ pub struct ChannelReport {
     /// Fused poses: share valid when published, and counts per status bit.
     pub fused: Option<FusedReport>,
     /// Health channels: the newest report.
-    pub health: Option<HealthReport>,
+    pub health: Option<HealthSummary>,
     /// Per-bin rate and main latency (fused: end to end; measurements: measurement to
     /// publish; others: publish to receive).
     pub timeline: Vec<TimeBin>,
@@ -152,39 +152,6 @@ pub struct FusedReport {
     pub valid_share: f64,
     /// Poses per status bit.
     pub status: BTreeMap<&'static str, u64>,
-}
-
-/// The newest health report of a process.
-#[derive(Debug, Clone, Serialize)]
-pub struct HealthReport {
-    /// Its process name.
-    pub process: String,
-    /// Its state.
-    pub state: String,
-    /// Its detail text.
-    pub detail: String,
-    /// Its process id.
-    pub pid: u32,
-    /// Samples it published.
-    pub published: u64,
-    /// Errors it recovered from.
-    pub errors: u64,
-    /// Reconnections.
-    pub reconnects: u64,
-}
-
-impl From<&HealthSummary> for HealthReport {
-    fn from(h: &HealthSummary) -> Self {
-        Self {
-            process: h.process.clone(),
-            state: h.state.clone(),
-            detail: h.detail.clone(),
-            pid: h.pid,
-            published: h.published,
-            errors: h.errors,
-            reconnects: h.reconnects,
-        }
-    }
 }
 
 /// The fusion loop's figures and time plot.
@@ -242,7 +209,7 @@ pub fn channel_report(c: &Channel, start_ns: u64, now_ns: u64) -> ChannelReport 
                 status: c.fused_status.clone(),
             }
         }),
-        health: c.health.as_ref().map(HealthReport::from),
+        health: c.health.clone(),
         timeline: c.timeline.bins.clone(),
     }
 }

@@ -8,15 +8,13 @@
 //! and type, nested types included, so a reader in any language can decode the bytes.
 //!
 //! Reading raw bytes back is a checked copy ([`RawSample::from_bytes`]): the length must be
-//! the type's size, the bytes are copied into a value (every field is an integer, a float or
-//! a byte array, for which any bit pattern is a value) and the sample's own validation runs
-//! on it. The layout tables are checked against the compiled types at compile time: every
-//! entry's offset is the field's `offset_of!`, its declared type has the size of the real
-//! field and the same scalar (or nested struct), the real field's type is one of the
-//! [`Plain`] types (integers, floats, arrays and laid-out structs of those: only such fields
-//! are allowed, any bit pattern is a value of them), and the fields tile each struct exactly
-//! (no padding), so a sample's bytes are all initialized. A table that disagrees with its
-//! struct does not compile.
+//! the type's size, the bytes are copied into a value and the sample's own validation runs on
+//! it. That every bit pattern is a value and that a sample has no padding is
+//! `bytemuck::Pod`, derived on the schema's types (the derive refuses padding and non-plain
+//! fields). The layout tables, which other languages read, are checked against the compiled
+//! types at compile time: every entry's offset is the field's `offset_of!`, its declared type
+//! has the size of the real field and the same scalar (or nested struct), and the fields tile
+//! each struct exactly. A table that disagrees with its struct does not compile.
 
 use core::mem::{align_of, offset_of, size_of};
 
@@ -155,30 +153,23 @@ impl Leaf {
 }
 
 /// The types a recorded field may have: integers, floats, and arrays and laid-out structs
-/// of those (no `bool`, `char`, enum, reference or pointer: any bit pattern of the right
-/// size is a value of a `Plain` type).
-///
-/// # Safety
-/// Every bit pattern of `size_of::<Self>()` bytes must be a valid `Self`, and `LEAF` must
-/// say what `Self` is made of. The laid-out structs get their implementation from the
-/// `layout!` table, which checks each of their fields.
-pub unsafe trait Plain: Copy + 'static {
+/// of those, with what they are made of (for the compile-time check of the tables). The
+/// laid-out structs get their implementation from their `layout!` table.
+pub trait Plain: bytemuck::Pod {
     /// The scalar or struct it is made of.
     const LEAF: Leaf;
 }
 
 macro_rules! plain_scalar {
     ($($ty:ty => $scalar:ident),*) => {$(
-        // SAFETY: an integer or float: every bit pattern is a value.
-        unsafe impl Plain for $ty {
+        impl Plain for $ty {
             const LEAF: Leaf = Leaf::Scalar(Scalar::$scalar);
         }
     )*};
 }
 plain_scalar!(u8 => U8, u32 => U32, i32 => I32, u64 => U64, f64 => F64);
 
-// SAFETY: an array of plain values is plain.
-unsafe impl<T: Plain, const N: usize> Plain for [T; N] {
+impl<T: Plain, const N: usize> Plain for [T; N] {
     const LEAF: Leaf = T::LEAF;
 }
 
@@ -281,9 +272,7 @@ macro_rules! layout {
             concat!("the layout entry of ", stringify!($ty), "::", stringify!($field),
                 " does not match the field's type (size or scalar), or the field is not plain data"),
         );)*
-        // SAFETY: every field is `Plain` and matches its entry (checked just above) and the
-        // fields tile the struct (no padding): any bit pattern is a value.
-        unsafe impl Plain for $ty {
+        impl Plain for $ty {
             const LEAF: Leaf = Leaf::Struct($type_name);
         }
     };
@@ -410,13 +399,9 @@ pub enum DecodeError {
     },
 }
 
-/// A sample type whose bytes are recorded: its layout and a checked conversion from bytes.
-///
-/// # Safety
-/// `LAYOUT` must be `Self`'s table and `Self` must be [`Plain`] (both checked at compile
-/// time by `raw_sample!`: the table's fields are checked against the struct's by `layout!`),
-/// so that any bit pattern of the right length is a value of `Self`.
-pub unsafe trait RawSample: Plain {
+/// A sample type whose bytes are recorded: its layout (checked to be `Self`'s by
+/// `raw_sample!`) and a checked conversion from bytes.
+pub trait RawSample: Plain {
     /// The layout table.
     const LAYOUT: &'static TypeLayout;
 
@@ -428,11 +413,7 @@ pub unsafe trait RawSample: Plain {
 
     /// The sample's bytes (its whole `repr(C)` representation; it has no padding).
     fn as_bytes(&self) -> &[u8] {
-        // SAFETY: the layout table proves the struct has no padding (`is_dense`, checked at
-        // compile time), so all `size_of` bytes are initialized; the slice lives as `self`.
-        unsafe {
-            core::slice::from_raw_parts((self as *const Self).cast::<u8>(), size_of::<Self>())
-        }
+        bytemuck::bytes_of(self)
     }
 
     /// A sample from recorded bytes: length checked, copied, then validated.
@@ -461,17 +442,8 @@ pub unsafe trait RawSample: Plain {
                 expected: size_of::<Self>(),
             });
         }
-        let mut value = core::mem::MaybeUninit::<Self>::uninit();
-        // SAFETY: `bytes` has exactly `size_of::<Self>()` bytes and does not overlap the new
-        // value; every bit pattern is a valid `Self` (the trait's safety contract).
-        unsafe {
-            core::ptr::copy_nonoverlapping(
-                bytes.as_ptr(),
-                value.as_mut_ptr().cast::<u8>(),
-                bytes.len(),
-            );
-            Ok(value.assume_init())
-        }
+        // Recorded bytes need not be aligned for `Self`: read them unaligned (a copy).
+        Ok(bytemuck::pod_read_unaligned(bytes))
     }
 }
 
@@ -486,9 +458,7 @@ macro_rules! raw_sample {
                 stringify!($ty)
             ),
         );
-        // SAFETY: `$ty` is `Plain` (its table checked every field) and `$layout` is its
-        // table (checked just above).
-        unsafe impl RawSample for $ty {
+        impl RawSample for $ty {
             const LAYOUT: &'static TypeLayout = &$layout;
             fn check(&self) -> Result<(), InvalidSample> {
                 <$ty as Topic>::validate(self)

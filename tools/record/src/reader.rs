@@ -7,10 +7,20 @@
 //! without one is refused: posebus always writes one), walks the chunk's records with
 //! checked lengths, and hands every message to the caller in file order. Nothing a file
 //! says is trusted before it is checked against the bytes that are really there: a crafted
-//! or damaged file is reported, never a crash or an allocation of what it claims. What is wrong is reported, not fatal: a chunk that fails to decompress or
+//! or damaged file is reported, never a crash or an allocation of what it claims. What is
+//! wrong is reported, not fatal: a chunk that fails to decompress or
 //! whose CRC does not match is skipped whole and listed; a record cut off by the end of the
 //! file ends the scan and is listed with the bytes it lost. A file of another posebus
 //! schema version is refused (in strict mode) before any of its messages is delivered.
+//!
+//! Why not the `mcap` crate's `LinearReader` (0.26), which validates chunk CRCs and limits
+//! record lengths too: a bad chunk CRC or a failed decompression is the end of its reading
+//! (its `next_event` returns the same error again, with no way to step over the chunk), so
+//! one damaged chunk would lose every chunk after it; it accepts a chunk whose CRC field is
+//! 0 (the format's "not computed"), which posebus refuses; and it does not say how many
+//! bytes a truncated tail lost. Records are still parsed by the crate
+//! (`mcap::read::parse_record`); only the walk from record to record and the chunk checks
+//! are written here.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs::File;

@@ -16,6 +16,7 @@ use posebus_rt::{DeadlineLoop, Shutdown, realtime};
 use posebus_shm_schema::HealthState;
 use posebus_shm_schema::clock;
 use posebus_transport::HealthReporter;
+use serde::Serialize;
 use tracing::{error, info};
 
 /// Example robot control loop reading a tool's fused pose at a fixed rate.
@@ -148,9 +149,9 @@ fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
                     counts
                         .receive_latency
                         .saturating_record(reading.receive_latency_ns().max(1));
-                    counts
-                        .end_to_end
-                        .saturating_record(reading.end_to_end_latency_ns().max(1));
+                    if let Some(latency) = reading.end_to_end_latency_ns() {
+                        counts.end_to_end.saturating_record(latency.max(1));
+                    }
                 }
                 match reading.freshness() {
                     Freshness::Valid => {
@@ -181,14 +182,59 @@ fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn percentiles(h: &Histogram<u64>) -> serde_json::Value {
-    if h.is_empty() {
-        return serde_json::Value::Null;
-    }
-    serde_json::json!({
-        "p50": h.value_at_quantile(0.5), "p90": h.value_at_quantile(0.9),
-        "p99": h.value_at_quantile(0.99), "max": h.max(), "count": h.len(),
+/// Quantiles of a latency histogram, ns (`null` in the JSON when nothing was measured).
+#[derive(Serialize)]
+struct Percentiles {
+    p50: u64,
+    p90: u64,
+    p99: u64,
+    max: u64,
+    count: u64,
+}
+
+fn percentiles(h: &Histogram<u64>) -> Option<Percentiles> {
+    (!h.is_empty()).then(|| Percentiles {
+        p50: h.value_at_quantile(0.5),
+        p90: h.value_at_quantile(0.9),
+        p99: h.value_at_quantile(0.99),
+        max: h.max(),
+        count: h.len(),
     })
+}
+
+/// The JSON line printed at the loop's exit.
+#[derive(Serialize)]
+struct Summary<'a> {
+    process: &'a str,
+    tool: &'a str,
+    period_ns: u64,
+    ticks: u64,
+    skipped_periods: u64,
+    new_poses: u64,
+    reads: Reads,
+    poses: PoseCounts,
+    receive_latency_ns: Option<Percentiles>,
+    end_to_end_latency_ns: Option<Percentiles>,
+    lateness_ns: Option<Percentiles>,
+    final_command_mm: [f64; 3],
+}
+
+/// What each read of the pose found.
+#[derive(Serialize)]
+struct Reads {
+    valid: u64,
+    stale: u64,
+    invalid: u64,
+    no_data: u64,
+}
+
+/// The pose channel's counters.
+#[derive(Serialize)]
+struct PoseCounts {
+    received: u64,
+    rejected: u64,
+    overwritten_unread: u64,
+    publisher_restarts: u64,
 }
 
 fn summary(
@@ -199,19 +245,29 @@ fn summary(
     command: &Vector3<f64>,
 ) -> String {
     let r = reader.counters();
-    serde_json::json!({
-        "process": settings.name,
-        "tool": settings.tool,
-        "period_ns": settings.period_ns,
-        "ticks": c.ticks,
-        "skipped_periods": ticks.skipped_periods(),
-        "new_poses": c.new_poses,
-        "reads": {"valid": c.valid, "stale": c.stale, "invalid": c.invalid, "no_data": c.no_data},
-        "poses": {"received": r.received, "rejected": r.rejected, "overwritten_unread": r.lost, "publisher_restarts": r.restarts},
-        "receive_latency_ns": percentiles(&c.receive_latency),
-        "end_to_end_latency_ns": percentiles(&c.end_to_end),
-        "lateness_ns": percentiles(&c.lateness),
-        "final_command_mm": [command.x, command.y, command.z],
-    })
-    .to_string()
+    let summary = Summary {
+        process: &settings.name,
+        tool: &settings.tool,
+        period_ns: settings.period_ns,
+        ticks: c.ticks,
+        skipped_periods: ticks.skipped_periods(),
+        new_poses: c.new_poses,
+        reads: Reads {
+            valid: c.valid,
+            stale: c.stale,
+            invalid: c.invalid,
+            no_data: c.no_data,
+        },
+        poses: PoseCounts {
+            received: r.received,
+            rejected: r.rejected,
+            overwritten_unread: r.lost,
+            publisher_restarts: r.restarts,
+        },
+        receive_latency_ns: percentiles(&c.receive_latency),
+        end_to_end_latency_ns: percentiles(&c.end_to_end),
+        lateness_ns: percentiles(&c.lateness),
+        final_command_mm: [command.x, command.y, command.z],
+    };
+    serde_json::to_string(&summary).expect("a summary of numbers and names serializes")
 }

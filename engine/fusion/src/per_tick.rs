@@ -5,7 +5,7 @@
 use anyhow::Context as _;
 use nalgebra::Vector3;
 use posebus_config::{Deployment, DeviceKind};
-use posebus_math::estimator::PoseEstimator;
+use posebus_math::estimator::{PoseEstimator, Source};
 use posebus_shm_schema::{EmFrame, FusedPose, MAX_INPUTS, Name, OpticalFrame, ToolStats, status};
 
 use crate::QUEUE_CAPACITY;
@@ -23,6 +23,15 @@ pub(crate) struct InputBook {
     pub(crate) kind: DeviceKind,
     pub(crate) out_of_order: u64,
     pub(crate) last_t_meas_ns: u64,
+    /// The device counts as lost when its newest frame is older than this.
+    silent_after_ns: u64,
+}
+
+impl InputBook {
+    /// Whether the device has spoken before and has been silent too long at `t_ns`.
+    fn lost_at(&self, t_ns: u64) -> bool {
+        self.last_t_meas_ns != 0 && t_ns.saturating_sub(self.last_t_meas_ns) > self.silent_after_ns
+    }
 }
 
 pub(crate) struct Track {
@@ -35,6 +44,10 @@ pub(crate) struct Track {
     /// Newest measurement time fed per stream (optical, EM): older arrivals are out of order.
     fed_until_ns: [u64; 2],
     valid: bool,
+    /// How long a pose on EM data alone stays valid.
+    em_only_valid_ns: u64,
+    /// The last tick whose pose came from optical markers (0: none yet).
+    optical_pose_ns: u64,
 }
 
 /// Where the poses of a tick go: shared memory in the live process, a file offline.
@@ -90,6 +103,7 @@ impl FusionCore {
                 kind: spec.kind,
                 out_of_order: 0,
                 last_t_meas_ns: 0,
+                silent_after_ns: spec.silent_after_ns,
             });
             input_devices.push(&spec.name);
             Ok(inputs.len() - 1)
@@ -118,6 +132,8 @@ impl FusionCore {
                 out,
                 fed_until_ns: [0; 2],
                 valid: false,
+                em_only_valid_ns: tool.em_only_valid_ns,
+                optical_pose_ns: 0,
             });
         }
         Ok(Self {
@@ -209,6 +225,12 @@ impl FusionCore {
     fn fill_pose(&mut self, index: usize, t: u64) {
         let valid_for = self.valid_for_ns;
         let track = &mut self.tracks[index];
+        // Liveness of the tool's inputs, judged every tick: a device that stopped sending
+        // is noticed whether or not anything else arrives.
+        let optical_lost = self.inputs[track.optical_input].lost_at(t);
+        let em_lost = track
+            .em
+            .is_some_and(|(input, _)| self.inputs[input].lost_at(t));
         let estimate = track.estimator.estimate(t);
         let out = &mut track.out;
         out.t_tick_ns = t;
@@ -217,16 +239,33 @@ impl FusionCore {
                 out.status = status::NOT_INITIALIZED;
                 out.valid = 0;
             }
-            Some(e) => {
+            Some(mut e) => {
+                if optical_lost {
+                    // Whatever the last frame showed, no marker vouches for this pose now.
+                    e.markers_used = 0;
+                    if matches!(e.source, Source::FullOptical | Source::PartialOptical) {
+                        e.source = Source::PredictedOnly;
+                    }
+                }
+                if em_lost && e.source == Source::EmAided {
+                    e.source = Source::PredictedOnly;
+                }
                 fill_estimate(out, &e);
                 out.measurement_age_ns = t.saturating_sub(e.measurement.t_meas_ns);
+                if matches!(e.source, Source::FullOptical | Source::PartialOptical) {
+                    track.optical_pose_ns = t;
+                }
+                let em_only_expired = e.source == Source::EmAided
+                    && t.saturating_sub(track.optical_pose_ns) > track.em_only_valid_ns;
                 let fresh = out.measurement_age_ns <= valid_for;
-                out.valid = fresh as u32;
+                out.valid = (fresh && !em_only_expired) as u32;
                 let flag = |on: bool, bit: u32| if on { bit } else { 0 };
                 out.status = source_bit(e.source)
                     | flag(!fresh, status::STALE)
                     | flag(e.outlier_rejected, status::OUTLIER_REJECTED)
-                    | flag(e.reset, status::FILTER_RESET);
+                    | flag(e.reset, status::FILTER_RESET)
+                    | flag(optical_lost, status::OPTICAL_LOST)
+                    | flag(em_lost, status::EM_LOST);
             }
         }
         out.markers_total = track.markers_total;

@@ -573,22 +573,45 @@ impl ToolFilter {
         }
     }
 
-    fn source(&self) -> Source {
+    /// How the estimate at `t_ns` is obtained. The newest optical frame vouches for its
+    /// markers only while it is younger than the optical timeout: when frames stop (the
+    /// device silent, not an occlusion it reported), the markers count as hidden since that
+    /// frame.
+    fn source(&self, t_ns: u64) -> Source {
         let core = &self.core;
-        // EM-aided: markers are hidden and EM poses have been fused since the occlusion
-        // began, the newest recently enough to matter.
-        let em_aiding = core.occlusion_start_ns != 0
-            && core.em_fused_ns >= core.occlusion_start_ns
-            && core.fused.t_meas_ns.saturating_sub(core.em_fused_ns)
-                <= self.settings.optical_timeout_ns;
-        if core.occlusion_start_ns == 0 && core.optical_used == self.all_markers() {
+        let timeout = self.settings.optical_timeout_ns;
+        // (Asked only once initialized, that is after an optical frame.)
+        let optical_current = t_ns.saturating_sub(core.optical_t_ns) <= timeout;
+        let hidden_since = if core.occlusion_start_ns != 0 {
+            Some(core.occlusion_start_ns)
+        } else if !optical_current {
+            Some(core.optical_t_ns)
+        } else {
+            None
+        };
+        // EM-aided: markers are hidden and EM poses have been fused since, the newest
+        // recently enough to matter.
+        let em_aiding = hidden_since.is_some_and(|since| {
+            core.em_fused_ns >= since && t_ns.saturating_sub(core.em_fused_ns) <= timeout
+        });
+        if hidden_since.is_none() && core.optical_used == self.all_markers() {
             Source::FullOptical
         } else if em_aiding {
             Source::EmAided
-        } else if core.optical_used != 0 {
+        } else if optical_current && core.optical_used != 0 {
             Source::PartialOptical
         } else {
             Source::PredictedOnly
+        }
+    }
+
+    /// The markers the newest optical frame contributed, if it is still current at `t_ns`.
+    fn markers_used(&self, t_ns: u64) -> u32 {
+        let core = &self.core;
+        if t_ns.saturating_sub(core.optical_t_ns) <= self.settings.optical_timeout_ns {
+            core.optical_used.count_ones()
+        } else {
+            0
         }
     }
 }
@@ -681,8 +704,8 @@ impl PoseEstimator for ToolFilter {
             velocity_mm_s: ukf.state.velocity_mm_s,
             angular_velocity_rad_s: ukf.state.angular_velocity_rad_s,
             covariance: ukf.covariance,
-            source: self.source(),
-            markers_used: self.core.optical_used.count_ones(),
+            source: self.source(t_ns),
+            markers_used: self.markers_used(t_ns),
             outlier_rejected: self.core.outlier,
             reset,
             em_discrepancy: if self.core.discrepancy_valid {
@@ -862,6 +885,43 @@ mod tests {
             nsf[8] > 3.0 * nsf[0] && nsf[8] > sf[8] * 3.0,
             "NSF {nsf:?} should grow past SF {sf:?}"
         );
+    }
+
+    #[test]
+    fn when_optical_frames_stop_the_estimate_stops_saying_optical() {
+        // The optical device falls silent after a complete frame (no occlusion reported:
+        // no frame at all), the EM device goes on.
+        let geometry = pointer();
+        let a = aiding();
+        let mut filter = ToolFilter::new(&geometry, FilterSettings::new(0.3, Some(a)));
+        let timeout = filter.settings.optical_timeout_ns;
+        let mut noise = Noise::new(4);
+        let last_optical = 29 * 25 * MS;
+        for k in 0..80u64 {
+            let t = k * 25 * MS;
+            let truth = smooth_pose(t as f64 * 1e-9);
+            if t <= last_optical {
+                filter.optical(&observe(&geometry, &truth, t, 0b1111, 0.3, &mut noise));
+            }
+            filter.em(&em_at(&a, &truth, t + 5 * MS, &mut noise));
+            let e = filter.estimate(t + 5 * MS).unwrap();
+            let since = (t + 5 * MS).saturating_sub(last_optical);
+            if since <= timeout {
+                assert_eq!(e.source, Source::FullOptical, "step {k}");
+            } else {
+                assert_ne!(e.source, Source::FullOptical, "step {k}");
+                assert_ne!(e.source, Source::PartialOptical, "step {k}");
+                assert_eq!(e.markers_used, 0, "step {k}");
+            }
+            if since > timeout + 25 * MS {
+                // EM poses fused since the frames stopped: EM-aided, and fresh.
+                assert_eq!(
+                    (e.source, e.measurement.t_meas_ns),
+                    (Source::EmAided, t + 5 * MS),
+                    "step {k}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -24,6 +24,14 @@ pub const EM_RATE_HZ: f64 = 40.0;
 pub const VIDEO_RATE_HZ: f64 = 25.0;
 /// `devices[].latency_ms`: frame to reply, ms.
 pub const DEVICE_LATENCY_MS: f64 = 0.0;
+/// A device is lost (silent) when its newest frame is older than its latency plus this
+/// many frame periods: a few missed frames, not one late frame.
+pub const SILENT_AFTER_FRAME_PERIODS: f64 = 5.0;
+/// How long a tool's pose stays valid on EM data alone (markers hidden or the optical device
+/// lost), ms: twice the longest occlusion the thesis validated SF on (10 samples at 20 Hz,
+/// 0.5 s, translation error below 2.1 mm); beyond it the optical-EM discrepancy learnt
+/// before the occlusion is not known to hold.
+pub const EM_ONLY_VALID_MS: f64 = 1000.0;
 
 /// `devices[].sim.noise_mm` of a simulated optical tracker (per marker and axis), mm.
 pub const SIM_OPTICAL_NOISE_MM: [f64; 3] = [0.25; 3];

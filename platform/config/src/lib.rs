@@ -170,6 +170,9 @@ pub struct Device {
     /// Its latency (measurement to arrival), which the driver subtracts from arrival times;
     /// the simulator delays each frame by this much.
     pub latency_ns: u64,
+    /// When the device counts as lost: its newest frame's measurement time is this much
+    /// older than now (`silent_after_ms`; default: the latency plus five frame periods).
+    pub silent_after_ns: u64,
     /// Which process drives it.
     pub driver: Driver,
     /// How the simulator plays it: always present for `driver = "sim"`; for a real driver,
@@ -379,6 +382,9 @@ pub struct Tool {
     /// `posebus calibrate pivot`); `None` when not calibrated (the display then shows the
     /// tool's origin).
     pub tip_mm: Option<[f64; 3]>,
+    /// How long its pose stays valid on EM data alone, without optical markers since
+    /// (`em_only_valid_ms`), ns.
+    pub em_only_valid_ns: u64,
 }
 
 impl Tool {

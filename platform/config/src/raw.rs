@@ -92,6 +92,7 @@ pub struct Device {
     pub driver: Spanned<DriverName>,
     pub rate_hz: Option<Spanned<f64>>,
     pub latency_ms: Option<Spanned<f64>>,
+    pub silent_after_ms: Option<Spanned<f64>>,
     pub sim: Option<SimDevice>,
     pub ndi: Option<NdiDevice>,
     pub us: Option<UsDevice>,
@@ -151,6 +152,7 @@ pub struct Tool {
     pub em_calibration: Option<EmCalibration>,
     pub rom: Option<Spanned<String>>,
     pub tip_mm: Option<Spanned<Vec<f64>>>,
+    pub em_only_valid_ms: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -517,6 +517,13 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             &format!("{key}.latency_ms"),
             Bounds::within(0.0, 10_000.0, "between 0 and 10000 ms"),
         )?;
+        let default_silent_ms = latency_ms + defaults::SILENT_AFTER_FRAME_PERIODS * 1e3 / rate_hz;
+        let silent_after_ms = c.optional(
+            &d.silent_after_ms,
+            default_silent_ms,
+            &format!("{key}.silent_after_ms"),
+            Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
+        )?;
         let emulate = match d.sim.as_ref().and_then(|s| s.model.as_ref()) {
             Some(model) if model.get_ref().kind() != kind => {
                 return Err(c.at(
@@ -594,6 +601,7 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             kind,
             rate_hz,
             latency_ns: (latency_ms * 1e6).round() as u64,
+            silent_after_ns: (silent_after_ms * 1e6).round() as u64,
             driver,
             sim,
         });
@@ -900,6 +908,12 @@ fn resolve_tools(
             Some(v) => Some(c.vector3(v, &format!("{key}.tip_mm"))?),
             None => None,
         };
+        let em_only_valid_ms = c.optional(
+            &t.em_only_valid_ms,
+            defaults::EM_ONLY_VALID_MS,
+            &format!("{key}.em_only_valid_ms"),
+            Bounds::within(0.0, 3_600_000.0, "between 0 and 3600000 ms"),
+        )?;
         tools.push(Tool {
             name,
             optical_device,
@@ -908,6 +922,7 @@ fn resolve_tools(
             em,
             rom,
             tip_mm,
+            em_only_valid_ns: (em_only_valid_ms * 1e6).round() as u64,
         });
     }
     for device in devices {

@@ -16,7 +16,7 @@ use crate::{MAX_MARKERS_PER_TOOL, Name, Pose};
 ///
 /// Exactly one of the source bits (`FULL_OPTICAL`, `PARTIAL_OPTICAL`, `EM_AIDED`,
 /// `PREDICTED_ONLY`, `NOT_INITIALIZED`) is set, possibly with `IMU_AIDED`, `STALE`,
-/// `OUTLIER_REJECTED` and `FILTER_RESET`.
+/// `OUTLIER_REJECTED`, `FILTER_RESET`, `OPTICAL_LOST` and `EM_LOST`.
 pub mod status {
     /// Updated from an optical frame in which every marker of the tool was visible.
     pub const FULL_OPTICAL: u32 = 1 << 0;
@@ -37,14 +37,19 @@ pub mod status {
     /// The filter had diverged and re-initialized itself from a closed-form fit of the
     /// newest optical frame (reported on the first pose after the reset).
     pub const FILTER_RESET: u32 = 1 << 8;
+    /// The tool's optical device has gone silent (no frame within its `silent_after_ms`):
+    /// the pose uses no markers, whatever the last frame showed.
+    pub const OPTICAL_LOST: u32 = 1 << 9;
+    /// The tool's EM device has gone silent: no EM data can aid the pose.
+    pub const EM_LOST: u32 = 1 << 10;
     /// Every bit defined in this version.
-    pub const ALL: u32 = (1 << 9) - 1;
+    pub const ALL: u32 = (1 << 11) - 1;
     /// The bits of which exactly one is set.
     pub const SOURCE_MASK: u32 =
         FULL_OPTICAL | PARTIAL_OPTICAL | EM_AIDED | PREDICTED_ONLY | NOT_INITIALIZED;
 
     /// The name of each bit, lowest bit first, as used in JSON and logs.
-    pub const NAMES: [(u32, &str); 9] = [
+    pub const NAMES: [(u32, &str); 11] = [
         (FULL_OPTICAL, "full_optical"),
         (PARTIAL_OPTICAL, "partial_optical"),
         (EM_AIDED, "em_aided"),
@@ -54,6 +59,8 @@ pub mod status {
         (STALE, "stale"),
         (OUTLIER_REJECTED, "outlier_rejected"),
         (FILTER_RESET, "filter_reset"),
+        (OPTICAL_LOST, "optical_lost"),
+        (EM_LOST, "em_lost"),
     ];
 
     /// The names of the bits set in `bits`, lowest bit first.

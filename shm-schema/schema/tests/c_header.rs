@@ -338,7 +338,9 @@ fn flag_defines() -> Vec<(&'static str, u32)> {
             NOT_INITIALIZED,
             STALE,
             OUTLIER_REJECTED,
-            FILTER_RESET
+            FILTER_RESET,
+            OPTICAL_LOST,
+            EM_LOST
         ]
     ));
     all.extend(flags!(

@@ -6,7 +6,7 @@ use posebus_config::{Deployment, DeviceKind};
 use posebus_scene::Scene;
 use posebus_scene::frames::optical_tool;
 use posebus_shm_schema::services::ENGINE_STATS;
-use posebus_shm_schema::{EngineStats, FusedPose, Name, OpticalFrame, Stamp};
+use posebus_shm_schema::{EngineStats, FusedPose, Name, OpticalFrame, Stamp, status};
 use posebus_tests::{Namespace, Watchdog, wait_until};
 use posebus_transport::iceoryx2::prelude::*;
 use posebus_transport::{Publisher, Subscriber};
@@ -213,4 +213,130 @@ fn nan_and_out_of_range_frames_are_rejected_and_counted_by_the_fusion() {
         "{}",
         fusion.stderr()
     );
+}
+
+/// The measured case of the faults issue: the optical driver stopped (SIGSTOP) while the EM
+/// tracker goes on. Within the optical device's `silent_after_ms` plus a tick no pose says
+/// optical or uses markers and every pose names the lost input; EM then aids the pose until
+/// the tool's `em_only_valid_ms`, after which it is invalid; when the driver resumes, optical
+/// poses return.
+#[test]
+fn a_stopped_optical_driver_with_em_alive_is_reported_lost_not_optical() {
+    let _watchdog = Watchdog::start("optical lost test", Duration::from_secs(150));
+    let ns = Namespace::new("optlost");
+    let deployment = Deployment::load_or_default(None).unwrap();
+    let optical = deployment.device("optical").unwrap();
+    let silent_after = optical.silent_after_ns;
+    let em_only_valid = deployment.tools[0].em_only_valid_ns;
+    let node = ns.node("test");
+    let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
+    let mut frames = Subscriber::<OpticalFrame>::open(&node, &optical.service(), 128).unwrap();
+    let mut sim = ns.spawn("posebus-sim", &[]);
+    let mut drivers = ["optical", "em"].map(|d| ns.spawn("posebus-ndi", &["--device", d]));
+    let mut fusion = ns.spawn("posebus-fusion", &[]);
+    let mut poses = Vec::new();
+    let optical_bits = status::FULL_OPTICAL | status::PARTIAL_OPTICAL;
+    assert!(
+        wait_until(Duration::from_secs(30), || {
+            drain(&mut fused, &mut poses);
+            poses
+                .iter()
+                .rev()
+                .take(200)
+                .filter(|p| p.valid == 1 && p.status & status::FULL_OPTICAL != 0)
+                .count()
+                > 100
+        }),
+        "never tracked optically; fusion stderr:\n{}",
+        fusion.stderr()
+    );
+
+    let mut last_frame_ns = 0;
+    let newest_frame = |frames: &mut Subscriber<OpticalFrame>, last: &mut u64| {
+        while let Some(f) = frames.receive().unwrap() {
+            *last = (*last).max(f.stamp.t_meas_ns);
+        }
+    };
+    drivers[0].signal(libc::SIGSTOP);
+    let stopped = Instant::now();
+    while stopped.elapsed() < Duration::from_millis(2500) {
+        std::thread::sleep(Duration::from_millis(20));
+        drain(&mut fused, &mut poses);
+        newest_frame(&mut frames, &mut last_frame_ns);
+    }
+    let resumed_at = poses.len();
+    drivers[0].signal(libc::SIGCONT);
+
+    // The newest optical frame published before the stop: no frame came during it.
+    let gap = &poses[..resumed_at];
+    let lost_from = last_frame_ns + silent_after + 1_000_000;
+    let during: Vec<&FusedPose> = gap.iter().filter(|p| p.t_tick_ns > lost_from).collect();
+    assert!(during.len() > 1000, "{} poses while stopped", during.len());
+    let false_statuses = during
+        .iter()
+        .filter(|p| {
+            p.status & optical_bits != 0
+                || p.markers_used != 0
+                || p.status & status::OPTICAL_LOST == 0
+        })
+        .count();
+    assert_eq!(
+        false_statuses,
+        0,
+        "poses saying optical (or not naming the lost input) after the optical device went \
+         silent; first: {:?}",
+        during
+            .iter()
+            .find(|p| p.status & optical_bits != 0 || p.markers_used != 0)
+    );
+    // The last optical pose, then EM aid within the EM-only limit, invalid after it.
+    let last_optical_tick = gap
+        .iter()
+        .filter(|p| p.status & optical_bits != 0)
+        .map(|p| p.t_tick_ns)
+        .max()
+        .unwrap();
+    assert!(
+        during.iter().any(|p| p.valid == 1
+            && p.status & status::EM_AIDED != 0
+            && p.t_tick_ns <= last_optical_tick + em_only_valid),
+        "EM never aided the pose while optical was lost"
+    );
+    let expired: Vec<&&FusedPose> = during
+        .iter()
+        .filter(|p| p.t_tick_ns > last_optical_tick + em_only_valid)
+        .collect();
+    assert!(
+        !expired.is_empty(),
+        "the stop did not outlast the EM-only limit"
+    );
+    assert!(
+        expired.iter().all(|p| p.valid == 0),
+        "{} valid poses beyond the EM-only limit",
+        expired.iter().filter(|p| p.valid == 1).count()
+    );
+    eprintln!(
+        "optical stopped: last frame t_meas {last_frame_ns}, {} poses lost-and-honest, first \
+         invalid by the EM-only limit at +{} ms after the last optical pose",
+        during.len(),
+        (expired[0].t_tick_ns - last_optical_tick) / 1_000_000
+    );
+
+    // Resumed: optical poses come back.
+    assert!(
+        wait_until(Duration::from_secs(10), || {
+            drain(&mut fused, &mut poses);
+            poses[resumed_at..].iter().any(|p| {
+                p.valid == 1
+                    && p.status & status::FULL_OPTICAL != 0
+                    && p.status & status::OPTICAL_LOST == 0
+            })
+        }),
+        "optical status never returned after the driver resumed"
+    );
+    assert!(fusion.terminate().success());
+    for d in &mut drivers {
+        assert!(d.terminate().success());
+    }
+    assert!(sim.terminate().success());
 }

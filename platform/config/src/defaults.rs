@@ -32,6 +32,13 @@ pub const SILENT_AFTER_FRAME_PERIODS: f64 = 5.0;
 /// 0.5 s, translation error below 2.1 mm); beyond it the optical-EM discrepancy learnt
 /// before the occlusion is not known to hold.
 pub const EM_ONLY_VALID_MS: f64 = 1000.0;
+/// `posebus up` kills and restarts a streaming process whose health reports (one a second)
+/// have been missing this long, ms.
+pub const HUNG_AFTER_MS: f64 = 3000.0;
+/// The first wait before a restart, ms; doubled on every restart that follows quickly.
+pub const RESTART_BACKOFF_MS: f64 = 250.0;
+/// The longest wait before a restart, ms.
+pub const RESTART_BACKOFF_MAX_MS: f64 = 8000.0;
 
 /// `devices[].sim.noise_mm` of a simulated optical tracker (per marker and axis), mm.
 pub const SIM_OPTICAL_NOISE_MM: [f64; 3] = [0.25; 3];

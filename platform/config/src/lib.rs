@@ -649,6 +649,36 @@ pub struct LatencyMonitor {
     pub report_dir: PathBuf,
 }
 
+/// `[supervision]`: what `posebus up` does when a process ends or hangs. Every process is
+/// restarted (after a backoff) unless it is named in `stop_on_exit`; a process that ended
+/// with success on its own (the display's window closed) is left ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Supervision {
+    /// A streaming process whose health has been silent this long is killed and restarted.
+    pub hung_after_ns: u64,
+    /// The first wait before a restart; doubled after each restart that follows within a
+    /// minute of the previous one, up to `restart_backoff_max_ns`.
+    pub restart_backoff_ns: u64,
+    /// The longest wait before a restart.
+    pub restart_backoff_max_ns: u64,
+    /// The processes (as `posebus up` names them: `sim`, `ndi-<device>`, `us-<device>`,
+    /// `fusion`, `igtl`, the robot loops' names, `monitor`, `display`) whose end stops the
+    /// whole deployment instead.
+    pub stop_on_exit: Vec<String>,
+}
+
+impl Default for Supervision {
+    fn default() -> Self {
+        let ns = |ms: f64| (ms * 1e6) as u64;
+        Self {
+            hung_after_ns: ns(defaults::HUNG_AFTER_MS),
+            restart_backoff_ns: ns(defaults::RESTART_BACKOFF_MS),
+            restart_backoff_max_ns: ns(defaults::RESTART_BACKOFF_MAX_MS),
+            stop_on_exit: Vec::new(),
+        }
+    }
+}
+
 /// A checked deployment.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Deployment {
@@ -670,6 +700,8 @@ pub struct Deployment {
     pub display: Option<NavigationDisplay>,
     /// The headless latency monitor, if the deployment has a `[monitor]` section.
     pub monitor: Option<LatencyMonitor>,
+    /// How `posebus up` supervises the processes.
+    pub supervision: Supervision,
 }
 
 impl Deployment {

@@ -19,6 +19,16 @@ pub struct File {
     pub igtl: Option<Igtl>,
     pub display: Option<Display>,
     pub monitor: Option<Monitor>,
+    pub supervision: Option<Supervision>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Supervision {
+    pub hung_after_ms: Option<Spanned<f64>>,
+    pub restart_backoff_ms: Option<Spanned<f64>>,
+    pub restart_backoff_max_ms: Option<Spanned<f64>>,
+    pub stop_on_exit: Option<Vec<Spanned<String>>>,
 }
 
 #[derive(Debug, Deserialize)]

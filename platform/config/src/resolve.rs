@@ -306,6 +306,10 @@ pub(crate) fn resolve(
             },
         }),
     };
+    let supervision = match &file.supervision {
+        None => Supervision::default(),
+        Some(raw) => resolve_supervision(&c, raw)?,
+    };
     Ok(Deployment {
         origin: origin.to_string(),
         engine,
@@ -316,6 +320,54 @@ pub(crate) fn resolve(
         igtl,
         display,
         monitor,
+        supervision,
+    })
+}
+
+fn resolve_supervision(c: &Checker, s: &raw::Supervision) -> Result<Supervision, ConfigError> {
+    let ms = |value: &Option<Spanned<f64>>, default: f64, key: &str| {
+        c.optional(
+            value,
+            default,
+            key,
+            Bounds::above(0.0, 3_600_000.0, "positive and at most 3600000 ms"),
+        )
+        .map(|ms| (ms * 1e6).round() as u64)
+    };
+    let restart_backoff_ns = ms(
+        &s.restart_backoff_ms,
+        defaults::RESTART_BACKOFF_MS,
+        "supervision.restart_backoff_ms",
+    )?;
+    let restart_backoff_max_ns = ms(
+        &s.restart_backoff_max_ms,
+        defaults::RESTART_BACKOFF_MAX_MS,
+        "supervision.restart_backoff_max_ms",
+    )?;
+    if restart_backoff_max_ns < restart_backoff_ns {
+        let span = s
+            .restart_backoff_max_ms
+            .as_ref()
+            .or(s.restart_backoff_ms.as_ref())
+            .map_or(0..0, |v| v.span());
+        return Err(c.at(
+            span,
+            "supervision.restart_backoff_max_ms must be at least restart_backoff_ms",
+        ));
+    }
+    let mut stop_on_exit = Vec::new();
+    for name in s.stop_on_exit.iter().flatten() {
+        stop_on_exit.push(c.name(name, "supervision.stop_on_exit")?);
+    }
+    Ok(Supervision {
+        hung_after_ns: ms(
+            &s.hung_after_ms,
+            defaults::HUNG_AFTER_MS,
+            "supervision.hung_after_ms",
+        )?,
+        restart_backoff_ns,
+        restart_backoff_max_ns,
+        stop_on_exit,
     })
 }
 

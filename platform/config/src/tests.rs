@@ -634,3 +634,52 @@ fn the_filter_tuning_defaults_to_the_math_defaults_and_the_default_file_states_t
         assert!(err.contains(expected), "{expected:?} not in {err}");
     }
 }
+
+#[test]
+fn liveness_and_supervision_have_documented_defaults_and_checked_values() {
+    let d = resolve(&minimal()).unwrap();
+    // 60 Hz optical without latency: five frame periods.
+    assert_eq!(d.devices[0].silent_after_ns, 83_333_333);
+    assert_eq!(d.tools[0].em_only_valid_ns, 1_000_000_000);
+    assert_eq!(d.supervision, Supervision::default());
+    // The default deployment writes the defaults out (87 ms: 4 ms latency + 5 periods).
+    let default = Deployment::embedded_default();
+    assert_eq!(
+        default.device("optical").unwrap().silent_after_ns,
+        87_000_000
+    );
+    assert_eq!(default.tools[0].em_only_valid_ns, 1_000_000_000);
+    assert_eq!(default.supervision, Supervision::default());
+
+    let tuned = resolve(&format!(
+        "[supervision]\nhung_after_ms = 500\nstop_on_exit = [\"fusion\"]\n{}",
+        minimal().replace("driver = \"sim\"", "driver = \"sim\"\nsilent_after_ms = 40")
+    ))
+    .unwrap();
+    assert_eq!(tuned.supervision.hung_after_ns, 500_000_000);
+    assert_eq!(tuned.supervision.stop_on_exit, ["fusion"]);
+    assert_eq!(tuned.devices[0].silent_after_ns, 40_000_000);
+    for (table, expected) in [
+        (
+            "[supervision]\nhung_after_ms = 0",
+            "test.toml:2:17: supervision.hung_after_ms must be positive",
+        ),
+        (
+            "[supervision]\nrestart_backoff_ms = 900\nrestart_backoff_max_ms = 100",
+            "must be at least restart_backoff_ms",
+        ),
+        ("[supervision]\nrestart = true", "unknown field `restart`"),
+    ] {
+        let err = resolve(&format!("{table}\n{}", minimal()))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+    }
+    let err = resolve(&minimal().replace("markers_mm", "em_only_valid_ms = -1\nmarkers_mm"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("tools[0].em_only_valid_ms must be between"),
+        "{err}"
+    );
+}

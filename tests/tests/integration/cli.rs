@@ -1,8 +1,10 @@
 //! The `posebus` command line: up, echo, list, and configuration errors.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
+use posebus_shm_schema::{FusedPose, status};
 use posebus_tests::{Namespace, Proc, Watchdog, wait_until};
+use posebus_transport::Subscriber;
 
 #[test]
 fn up_runs_the_default_deployment_prints_status_and_exits_zero() {
@@ -54,6 +56,12 @@ fn malformed_or_unknown_configuration_exits_2_naming_file_line_and_column() {
         ("posebus-fusion", vec![]),
         ("posebus-sim", vec![]),
         ("posebus-robot-loop", vec![]),
+        ("posebus-ndi", vec![]),
+        ("posebus-us", vec![]),
+        ("posebus-display", vec!["--headless"]),
+        ("posebus", vec!["monitor"]),
+        ("posebus", vec!["igtl"]),
+        ("posebus", vec!["fuse-offline", "in.mcap", "-o", "out.mcap"]),
     ] {
         for (file, expected) in [(&syntax, ":3:16"), (&unknown, ":3:1: unknown field `rat`")] {
             let mut command = ns.command(binary);
@@ -252,4 +260,83 @@ fn evaluate_occlusion_writes_results_report_and_plots() {
         assert_eq!(&png[1..4], b"PNG");
     }
     std::fs::remove_dir_all(&out).ok();
+}
+
+/// The pid `posebus up` printed for `process` on its first line.
+fn started_pid(stdout: &str, process: &str) -> Option<libc::pid_t> {
+    let line = stdout.lines().next()?;
+    let at = line.find(&format!(" {process} (pid "))? + process.len() + 7;
+    line[at..].split(')').next()?.parse().ok()
+}
+
+/// Supervision: under `posebus up`, a driver killed with SIGKILL and one stopped with
+/// SIGSTOP (hung: its health reports stop) are restarted, the pose turns valid again, and
+/// the deployment runs to its end and exits 0.
+#[test]
+fn up_restarts_a_killed_and_a_hung_driver_and_exits_zero() {
+    let _watchdog = Watchdog::start("posebus up supervision", Duration::from_secs(150));
+    let ns = Namespace::new("upsup");
+    let node = ns.node("test");
+    let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
+    let mut up = ns.spawn("posebus", &["up", "--duration", "40"]);
+    let valid_since = |fused: &mut Subscriber<FusedPose>, after: Instant| {
+        let mut valid_at = None;
+        let found = wait_until(Duration::from_secs(20), || {
+            while let Some(p) = fused.receive().unwrap() {
+                if p.valid == 1 && p.status & status::FULL_OPTICAL != 0 && valid_at.is_none() {
+                    valid_at = Some(Instant::now());
+                }
+            }
+            valid_at.is_some()
+        });
+        found.then(|| valid_at.unwrap().duration_since(after))
+    };
+    assert!(
+        valid_since(&mut fused, Instant::now()).is_some(),
+        "never valid; stderr:\n{}",
+        up.stderr()
+    );
+    let stdout = up.stdout();
+    let optical = started_pid(&stdout, "ndi-optical").expect("optical driver pid");
+    let em = started_pid(&stdout, "ndi-em").expect("EM driver pid");
+
+    // SIGKILL of the optical driver: restarted, and optical poses come back.
+    unsafe { libc::kill(optical, libc::SIGKILL) };
+    let killed = Instant::now();
+    std::thread::sleep(Duration::from_millis(500));
+    while fused.receive().unwrap().is_some() {}
+    let recovered = valid_since(&mut fused, killed).expect("valid again after the kill");
+    // SIGSTOP of the EM driver: noticed as hung, killed and restarted.
+    unsafe { libc::kill(em, libc::SIGSTOP) };
+    let stopped = Instant::now();
+    assert!(
+        wait_until(Duration::from_secs(20), || up
+            .stderr()
+            .contains("ndi-em is hung")),
+        "the stopped EM driver was not noticed; stderr:\n{}",
+        up.stderr()
+    );
+    assert!(
+        wait_until(Duration::from_secs(20), || up
+            .stderr()
+            .contains("ndi-em restarted")),
+        "the hung EM driver was not restarted; stderr:\n{}",
+        up.stderr()
+    );
+    let noticed = stopped.elapsed();
+    eprintln!(
+        "supervision: optical driver killed -> optical pose valid again after {:.2} s; EM \
+         driver stopped -> killed and restarted after {:.2} s",
+        recovered.as_secs_f64(),
+        noticed.as_secs_f64()
+    );
+    let status = up
+        .wait_timeout(Duration::from_secs(60))
+        .expect("posebus up ends by itself");
+    assert!(status.success(), "exit {status}; stderr:\n{}", up.stderr());
+    assert!(
+        up.stdout().contains("ndi-optical streaming (restarted 1)"),
+        "the status line does not show the restart:\n{}",
+        up.stdout()
+    );
 }

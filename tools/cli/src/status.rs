@@ -5,7 +5,7 @@
 use posebus_config::{Deployment, DeviceKind};
 use posebus_shm_schema::clock;
 use posebus_shm_schema::{EngineStats, FusedPose, Health, services, status};
-use posebus_transport::{AnySubscriber, Node, Subscriber, TransportError};
+use posebus_transport::{AnySubscriber, HEALTH_PERIOD_NS, Node, Subscriber, TransportError};
 
 struct DeviceWatch {
     name: String,
@@ -25,6 +25,14 @@ struct HealthWatch {
     process: String,
     subscriber: Subscriber<Health>,
     last: Option<Health>,
+    /// When `last` arrived, host clock.
+    last_received_ns: u64,
+    /// What the supervisor says of it, when it says something (`restarting`, `hung`).
+    supervisor: Option<&'static str>,
+    restarts: u32,
+    /// When the supervisor replaced the process: reports of processes started before are
+    /// not news of the running one.
+    replaced_at_ns: u64,
 }
 
 /// Subscribes to every channel of a deployment and summarizes it.
@@ -56,7 +64,19 @@ pub fn status_words(p: &FusedPose, now_ns: u64) -> String {
     } else {
         "STALE"
     };
-    format!("{source} {}/{} {validity}", p.markers_used, p.markers_total)
+    let lost = match (
+        p.status & status::OPTICAL_LOST != 0,
+        p.status & status::EM_LOST != 0,
+    ) {
+        (true, true) => " (optical and EM lost)",
+        (true, false) => " (optical lost)",
+        (false, true) => " (EM lost)",
+        (false, false) => "",
+    };
+    format!(
+        "{source}{lost} {}/{} {validity}",
+        p.markers_used, p.markers_total
+    )
 }
 
 fn ms(ns: u64) -> String {
@@ -99,6 +119,10 @@ impl StatusBoard {
                 process: p.clone(),
                 subscriber: Subscriber::open(node, &services::health(p), 16)?,
                 last: None,
+                last_received_ns: 0,
+                supervisor: None,
+                restarts: 0,
+                replaced_at_ns: 0,
             });
         }
         Ok(Self {
@@ -115,6 +139,27 @@ impl StatusBoard {
     /// Stops showing the health of `process` (a viewer that ended while the rest runs).
     pub fn forget(&mut self, process: &str) {
         self.health.retain(|h| h.process != process);
+    }
+
+    /// The newest health report of `process` and how long ago it arrived, ns.
+    pub fn health_of(&self, process: &str, now_ns: u64) -> Option<(Health, u64)> {
+        let h = self.health.iter().find(|h| h.process == process)?;
+        h.last
+            .map(|report| (report, now_ns.saturating_sub(h.last_received_ns)))
+    }
+
+    /// What the supervisor did to `process`: `Some("restarting")` or `Some("hung")` until
+    /// its next health report, with its restart count.
+    pub fn supervised(&mut self, process: &str, what: Option<&'static str>, restarts: u32) {
+        if let Some(h) = self.health.iter_mut().find(|h| h.process == process) {
+            if what.is_some() {
+                // The old process's reports say nothing of the new one.
+                h.last = None;
+                h.replaced_at_ns = clock::now_ns();
+            }
+            h.supervisor = what;
+            h.restarts = restarts;
+        }
     }
 
     /// Takes every queued sample. Call often (every 50 ms keeps up with 1 kHz poses).
@@ -138,9 +183,15 @@ impl StatusBoard {
         while let Ok(Some(stats)) = self.stats.receive() {
             self.stats_now = Some(*stats);
         }
+        let now = clock::now_ns();
         for h in &mut self.health {
             while let Ok(Some(report)) = h.subscriber.receive() {
+                if report.t_start_ns < h.replaced_at_ns {
+                    continue;
+                }
                 h.last = Some(*report);
+                h.last_received_ns = now;
+                h.supervisor = None;
             }
         }
     }
@@ -213,14 +264,22 @@ impl StatusBoard {
             .health
             .iter()
             .map(|h| {
-                format!(
-                    "{} {}",
-                    h.process,
-                    h.last
+                let silent_ns = now.saturating_sub(h.last_received_ns);
+                let state = match (h.supervisor, &h.last) {
+                    (Some(what), _) => what.to_string(),
+                    // Reports come every second: two missed say the state shown is old.
+                    (None, Some(_)) if silent_ns > 2 * HEALTH_PERIOD_NS => {
+                        format!("silent {:.1} s", silent_ns as f64 * 1e-9)
+                    }
+                    (None, last) => last
                         .and_then(|r| r.state())
-                        .map(|s| s.as_str())
-                        .unwrap_or("?")
-                )
+                        .map_or("?", |s| s.as_str())
+                        .to_string(),
+                };
+                match h.restarts {
+                    0 => format!("{} {state}", h.process),
+                    n => format!("{} {state} (restarted {n})", h.process),
+                }
             })
             .collect();
         parts.push(health.join(", "));

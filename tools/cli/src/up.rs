@@ -8,8 +8,11 @@
 //! The navigation display (`[display]` in the deployment) is started only when a screen is
 //! available (`DISPLAY` or `WAYLAND_DISPLAY` set); without one `posebus up` says so and runs
 //! the rest (`posebus-display --headless --snapshot FILE.png` renders the view off-screen).
-//! The display is a viewer: when it ends (its window closed) the deployment keeps running,
-//! whereas any other process ending stops the deployment.
+//! Supervision (`[supervision]` in the deployment): a process that ends is restarted after
+//! a backoff (250 ms, doubling while it keeps failing, up to 8 s), unless it is named in
+//! `stop_on_exit`, whose end stops the deployment. A streaming process whose health reports
+//! stop (hung, e.g. stopped with SIGSTOP) is killed after `hung_after_ms` and restarted. The
+//! viewers (the display, the monitor) ending with success (a window closed) are left ended.
 
 use std::os::unix::process::CommandExt as _;
 use std::path::Path;
@@ -18,7 +21,7 @@ use std::process::{Child, Command, ExitCode, Stdio};
 use anyhow::Context as _;
 use posebus_config::{Deployment, DeploymentArgs, Driver};
 use posebus_rt::Shutdown;
-use posebus_shm_schema::clock;
+use posebus_shm_schema::{HealthState, clock};
 use tracing::{error, info, warn};
 
 use crate::status::StatusBoard;
@@ -34,10 +37,15 @@ pub struct Args {
 const STOP_GRACE_NS: u64 = 5_000_000_000;
 
 struct Process {
-    name: String,
+    planned: Planned,
     child: Child,
-    /// Whether the deployment stops when this process ends.
-    essential: bool,
+    /// When the running child started, host clock.
+    started_ns: u64,
+    restarts: u32,
+    /// The wait before the next restart.
+    backoff_ns: u64,
+    /// When the ended child is to be started again (`None`: it runs).
+    restart_at_ns: Option<u64>,
 }
 
 /// A process of a deployment.
@@ -46,8 +54,8 @@ struct Planned {
     name: String,
     exe: &'static str,
     args: Vec<String>,
-    /// Whether the deployment stops when it ends (false for the display, a viewer).
-    essential: bool,
+    /// A viewer (the display, the monitor): it may end on its own (its window closed).
+    viewer: bool,
 }
 
 impl Planned {
@@ -56,7 +64,7 @@ impl Planned {
             name: name.into(),
             exe,
             args,
-            essential: true,
+            viewer: false,
         }
     }
 }
@@ -135,13 +143,13 @@ fn plan(deployment: &Deployment, config: Option<&Path>, screen: bool, run: &str)
             monitor.report_dir.join(run).display().to_string(),
         ]);
         plan.push(Planned {
-            essential: false,
+            viewer: true,
             ..Planned::new("monitor", "posebus", args)
         });
     }
     if deployment.display.as_ref().is_some_and(|d| d.enabled) && screen {
         plan.push(Planned {
-            essential: false,
+            viewer: true,
             ..Planned::new("display", "posebus-display", config_args)
         });
     }
@@ -198,44 +206,44 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
         .collect();
     let mut board = StatusBoard::open(&node, deployment, &names)?;
 
-    let mut processes = Vec::new();
-    for Planned {
-        name,
-        exe,
-        args: exe_args,
-        essential,
-    } in plan
-    {
-        let mut command = Command::new(bin_dir.join(exe));
-        command.args(&exe_args).stdin(Stdio::null());
-        // SAFETY: prctl is async-signal-safe; the child gets SIGTERM if `posebus up` dies.
-        unsafe {
-            command.pre_exec(|| {
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-                Ok(())
-            });
-        }
-        match command.spawn() {
+    for name in &deployment.supervision.stop_on_exit {
+        anyhow::ensure!(
+            plan.iter().any(|p| &p.name == name),
+            "supervision.stop_on_exit names {name:?}, which is not a process of this deployment \
+             (they are: {})",
+            plan.iter()
+                .map(|p| p.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    let supervision = &deployment.supervision;
+    let mut processes: Vec<Process> = Vec::new();
+    for planned in plan {
+        match spawn(&bin_dir, &planned) {
             Ok(child) => processes.push(Process {
-                name,
+                planned,
                 child,
-                essential,
+                started_ns: clock::now_ns(),
+                restarts: 0,
+                backoff_ns: supervision.restart_backoff_ns,
+                restart_at_ns: None,
             }),
             Err(e) => {
                 stop_all(&mut processes);
-                anyhow::bail!("cannot start {exe}: {e}");
+                anyhow::bail!("cannot start {}: {e}", planned.exe);
             }
         }
-        if exe == "posebus-sim" {
+        let started = processes.last_mut().expect("just started");
+        if started.planned.exe == "posebus-sim" {
             // The drivers open the emulated devices' links: start them once the links exist,
             // not while the simulator is still making them.
-            let simulator = processes.last_mut().expect("just started");
-            wait_for_emulated_links(deployment, &mut simulator.child);
+            wait_for_emulated_links(deployment, &mut started.child);
         }
     }
     let started: Vec<String> = processes
         .iter()
-        .map(|p| format!("{} (pid {})", p.name, p.child.id()))
+        .map(|p| format!("{} (pid {})", p.planned.name, p.child.id()))
         .collect();
     println!(
         "posebus up: {}: started {}; Ctrl-C stops",
@@ -255,34 +263,9 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
             println!("{}", board.line((now - start) as f64 * 1e-9));
             next_line += 1_000_000_000;
         }
-        let exited = processes.iter_mut().enumerate().find_map(|(i, p)| {
-            p.child
-                .try_wait()
-                .ok()
-                .flatten()
-                .map(|s| (i, p.essential, s))
-        });
-        match exited {
-            Some((i, false, status)) => {
-                let viewer = processes.remove(i);
-                board.forget(&viewer.name);
-                if status.success() {
-                    info!("{} ended; the deployment keeps running", viewer.name);
-                } else {
-                    warn!(
-                        "{} failed ({status}); the deployment keeps running",
-                        viewer.name
-                    );
-                }
-            }
-            Some((i, true, status)) => {
-                failure = Some(format!(
-                    "{} exited unexpectedly ({status})",
-                    processes[i].name
-                ));
-                break;
-            }
-            None => {}
+        if let Some(f) = supervise(&mut processes, &mut board, deployment, &bin_dir, now) {
+            failure = Some(f);
+            break;
         }
     }
     if let Some(f) = &failure {
@@ -294,6 +277,110 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
         (None, false) => Ok(ExitCode::from(1)),
         (Some(_), _) => Ok(ExitCode::from(1)),
     }
+}
+
+/// One round of supervision at `now`: ended processes restarted (or the deployment
+/// stopped, for those in `stop_on_exit`), hung ones killed, due restarts made. Returns why
+/// the deployment must stop, if it must.
+fn supervise(
+    processes: &mut Vec<Process>,
+    board: &mut StatusBoard,
+    deployment: &Deployment,
+    bin_dir: &Path,
+    now: u64,
+) -> Option<String> {
+    let supervision = &deployment.supervision;
+    let mut index = 0;
+    while index < processes.len() {
+        let p = &mut processes[index];
+        let name = p.planned.name.clone();
+        if let Some(at) = p.restart_at_ns {
+            if now >= at {
+                match spawn(bin_dir, &p.planned) {
+                    Ok(child) => {
+                        p.child = child;
+                        p.started_ns = clock::now_ns();
+                        p.restart_at_ns = None;
+                        info!(
+                            "{name} restarted (pid {}, restart {})",
+                            p.child.id(),
+                            p.restarts
+                        );
+                        if p.planned.exe == "posebus-sim" {
+                            wait_for_emulated_links(deployment, &mut p.child);
+                        }
+                    }
+                    Err(e) => {
+                        warn!("cannot restart {name}: {e}");
+                        p.restart_at_ns = Some(now + p.backoff_ns);
+                    }
+                }
+            }
+            index += 1;
+            continue;
+        }
+        match p.child.try_wait() {
+            Ok(Some(status)) if p.planned.viewer && status.success() => {
+                info!("{name} ended; the deployment keeps running");
+                board.forget(&name);
+                processes.remove(index);
+                continue;
+            }
+            Ok(Some(status)) => {
+                if supervision.stop_on_exit.contains(&name) {
+                    return Some(format!("{name} exited unexpectedly ({status})"));
+                }
+                // A process that ran a while before failing starts again from the first
+                // backoff; one that keeps failing waits longer each time.
+                if now.saturating_sub(p.started_ns) > RESTART_RESET_NS {
+                    p.backoff_ns = supervision.restart_backoff_ns;
+                } else if p.restarts > 0 {
+                    p.backoff_ns = (2 * p.backoff_ns).min(supervision.restart_backoff_max_ns);
+                }
+                p.restarts += 1;
+                p.restart_at_ns = Some(now + p.backoff_ns);
+                warn!(
+                    "{name} exited ({status}); restarting it in {} ms",
+                    p.backoff_ns / 1_000_000
+                );
+                board.supervised(&name, Some("restarting"), p.restarts);
+            }
+            Ok(None) => {
+                let hung = board.health_of(&name, now).is_some_and(|(report, silent)| {
+                    report.state() == Some(HealthState::Streaming)
+                        && silent > supervision.hung_after_ns
+                });
+                if hung {
+                    warn!(
+                        "{name} is hung (no health report for {} ms while streaming): killing it",
+                        supervision.hung_after_ns / 1_000_000
+                    );
+                    let _ = p.child.kill();
+                    board.supervised(&name, Some("hung"), p.restarts);
+                }
+            }
+            Err(e) => warn!("cannot check {name}: {e}"),
+        }
+        index += 1;
+    }
+    None
+}
+
+/// A process that ran this long before it ended gets the first backoff again.
+const RESTART_RESET_NS: u64 = 60_000_000_000;
+
+/// Starts a planned process, next to `posebus` in `bin_dir`.
+fn spawn(bin_dir: &Path, planned: &Planned) -> std::io::Result<Child> {
+    let mut command = Command::new(bin_dir.join(planned.exe));
+    command.args(&planned.args).stdin(Stdio::null());
+    // SAFETY: prctl is async-signal-safe; the child gets SIGTERM if `posebus up` dies.
+    unsafe {
+        command.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    command.spawn()
 }
 
 /// How long `posebus up` waits for the simulator to create its emulated devices' links.
@@ -323,7 +410,10 @@ fn wait_for_emulated_links(deployment: &Deployment, simulator: &mut std::process
 /// would look like a pulled cable to the driver). Returns whether every child exited
 /// successfully.
 fn stop_all(processes: &mut [Process]) -> bool {
-    let simulators = processes.iter().take_while(|p| p.name == "sim").count();
+    let simulators = processes
+        .iter()
+        .take_while(|p| p.planned.name == "sim")
+        .count();
     let (simulator, others) = processes.split_at_mut(simulators);
     let others_clean = stop_wave(others);
     stop_wave(simulator) && others_clean
@@ -332,7 +422,9 @@ fn stop_all(processes: &mut [Process]) -> bool {
 /// Sends SIGTERM to every running child of `processes`, waits up to [`STOP_GRACE_NS`],
 /// kills the rest. Returns whether every one exited successfully.
 fn stop_wave(processes: &mut [Process]) -> bool {
-    for p in processes.iter_mut() {
+    // A process waiting to be restarted has already been reported and is not restarted.
+    let running = |p: &&mut Process| p.restart_at_ns.is_none();
+    for p in processes.iter_mut().filter(running) {
         if p.child.try_wait().ok().flatten().is_none() {
             // SAFETY: kill with a valid pid and signal.
             unsafe { libc::kill(p.child.id() as libc::pid_t, libc::SIGTERM) };
@@ -340,7 +432,7 @@ fn stop_wave(processes: &mut [Process]) -> bool {
     }
     let deadline = clock::now_ns() + STOP_GRACE_NS;
     let mut clean = true;
-    for p in processes.iter_mut() {
+    for p in processes.iter_mut().filter(running) {
         let status = loop {
             match p.child.try_wait() {
                 Ok(Some(status)) => break Some(status),
@@ -351,13 +443,13 @@ fn stop_wave(processes: &mut [Process]) -> bool {
             }
         };
         match status {
-            Some(s) if s.success() => info!("{} stopped", p.name),
+            Some(s) if s.success() => info!("{} stopped", p.planned.name),
             Some(s) => {
-                warn!("{} stopped with {s}", p.name);
+                warn!("{} stopped with {s}", p.planned.name);
                 clean = false;
             }
             None => {
-                warn!("{} did not stop within 5 s: killing it", p.name);
+                warn!("{} did not stop within 5 s: killing it", p.planned.name);
                 let _ = p.child.kill();
                 let _ = p.child.wait();
                 clean = false;
@@ -382,12 +474,12 @@ mod tests {
         let display = with_screen.iter().find(|p| p.name == "display").unwrap();
         assert_eq!(display.exe, "posebus-display");
         assert_eq!(display.args, ["--config", "d.toml"]);
-        assert!(!display.essential);
+        assert!(display.viewer);
         assert!(
             with_screen
                 .iter()
                 .filter(|p| p.name != "display" && p.name != "monitor")
-                .all(|p| p.essential)
+                .all(|p| !p.viewer)
         );
         let without = plan(&deployment, None, false, "r");
         assert!(!names(&without).contains(&"display"));
@@ -419,7 +511,7 @@ mod tests {
             monitor.args,
             ["monitor", "--report", report.to_str().unwrap()]
         );
-        assert!(!monitor.essential);
+        assert!(monitor.viewer);
         assert_ne!(run_name(), "");
         deployment.monitor.as_mut().unwrap().enabled = false;
         assert!(!names(&plan(&deployment, None, false, "r")).contains(&"monitor"));

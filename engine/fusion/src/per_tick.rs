@@ -48,6 +48,8 @@ pub(crate) struct Track {
     em_only_valid_ns: u64,
     /// The last tick whose pose came from optical markers (0: none yet).
     optical_pose_ns: u64,
+    /// The estimator was reset for an unsound estimate: the next pose says `filter_reset`.
+    restarted: bool,
 }
 
 /// Where the poses of a tick go: shared memory in the live process, a file offline.
@@ -134,6 +136,7 @@ impl FusionCore {
                 valid: false,
                 em_only_valid_ns: tool.em_only_valid_ns,
                 optical_pose_ns: 0,
+                restarted: false,
             });
         }
         Ok(Self {
@@ -231,7 +234,14 @@ impl FusionCore {
         let em_lost = track
             .em
             .is_some_and(|(input, _)| self.inputs[input].lost_at(t));
-        let estimate = track.estimator.estimate(t);
+        let mut estimate = track.estimator.estimate(t);
+        if estimate.is_some_and(|e| !e.is_sound()) {
+            // Never published: the tool starts again from its next measurements, and its
+            // first pose then says so.
+            track.estimator.reset();
+            track.restarted = true;
+            estimate = None;
+        }
         let out = &mut track.out;
         out.t_tick_ns = t;
         match estimate {
@@ -263,7 +273,10 @@ impl FusionCore {
                 out.status = source_bit(e.source)
                     | flag(!fresh, status::STALE)
                     | flag(e.outlier_rejected, status::OUTLIER_REJECTED)
-                    | flag(e.reset, status::FILTER_RESET)
+                    | flag(
+                        e.reset || std::mem::take(&mut track.restarted),
+                        status::FILTER_RESET,
+                    )
                     | flag(optical_lost, status::OPTICAL_LOST)
                     | flag(em_lost, status::EM_LOST);
             }

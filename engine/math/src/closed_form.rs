@@ -19,6 +19,8 @@ use crate::{MAX_MARKERS, Matrix12};
 const UNKNOWN_VELOCITY_MM_S: f64 = 1_000.0;
 /// Angular velocity standard deviation reported before two fits exist (rad/s).
 const UNKNOWN_ANGULAR_VELOCITY_RAD_S: f64 = 10.0;
+/// Rotation standard deviation assumed when no fit gives one, rad (a radian: uninformative).
+const UNKNOWN_ROTATION_RAD: f64 = 1.0;
 
 /// A fit and when it was measured.
 #[derive(Debug, Clone, Copy)]
@@ -144,6 +146,14 @@ impl PoseEstimator for ClosedForm {
             covariance
                 .fixed_view_mut::<3, 3>(6, 0)
                 .copy_from(&cov.position_rotation.transpose());
+        } else {
+            // No fit to propagate (a pose the device computed, or a degenerate marker set):
+            // the marker noise for the position and an uninformative rotation, so the
+            // covariance stays positive definite and says little.
+            for i in 0..3 {
+                covariance[(i, i)] = self.sigma_mm * self.sigma_mm;
+                covariance[(i + 6, i + 6)] = UNKNOWN_ROTATION_RAD * UNKNOWN_ROTATION_RAD;
+            }
         }
         let (velocity, angular_velocity) = match self.previous {
             Some(previous) if latest.stamp.t_meas_ns > previous.stamp.t_meas_ns => {

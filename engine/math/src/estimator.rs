@@ -105,6 +105,22 @@ pub struct Estimate {
     pub em_discrepancy: (f64, f64),
 }
 
+impl Estimate {
+    /// Whether the estimate can be published as a pose: every number finite, a unit
+    /// orientation, and a covariance that is positive definite (it factors).
+    pub fn is_sound(&self) -> bool {
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        let pose = &self.tracker_from_tool;
+        finite(pose.translation.vector.as_slice())
+            && finite(pose.rotation.coords.as_slice())
+            && (pose.rotation.coords.norm() - 1.0).abs() < 1e-6
+            && finite(self.velocity_mm_s.as_slice())
+            && finite(self.angular_velocity_rad_s.as_slice())
+            && finite(self.covariance.as_slice())
+            && nalgebra::Cholesky::new(self.covariance).is_some()
+    }
+}
+
 /// What an estimator counted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct EstimatorCounters {

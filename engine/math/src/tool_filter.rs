@@ -460,9 +460,10 @@ impl ToolFilter {
         core.optical_visible = visible;
         core.optical_used = 0;
         core.outlier = false;
+        // Diverged: too uncertain to trust, or no longer finite numbers at all.
         let diverged = core.ukf.is_some_and(|u| {
             let variance = u.covariance.fixed_view::<3, 3>(P, P).trace() / 3.0;
-            variance > self.settings.reset_position_sigma_mm.powi(2)
+            !u.is_finite() || variance > self.settings.reset_position_sigma_mm.powi(2)
         });
         let Some(mut ukf) = core.ukf.filter(|_| !diverged) else {
             if self.initialize(core, o, visible) {
@@ -695,6 +696,10 @@ impl PoseEstimator for ToolFilter {
 
     fn estimate(&mut self, t_ns: u64) -> Option<Estimate> {
         let ukf = self.core.ukf?.predicted(t_ns, &self.settings.process);
+        if !ukf.is_finite() {
+            // No estimate until the next good optical frame starts the filter again.
+            return None;
+        }
         let d = &self.core.discrepancy;
         let reset = std::mem::take(&mut self.reset_pending);
         Some(Estimate {
@@ -885,6 +890,89 @@ mod tests {
             nsf[8] > 3.0 * nsf[0] && nsf[8] > sf[8] * 3.0,
             "NSF {nsf:?} should grow past SF {sf:?}"
         );
+    }
+
+    /// One adversarial input: a time step (possibly none: a repeated stamp) and a
+    /// measurement whose pose may jump anywhere and whose markers may be degenerate.
+    #[derive(Debug, Clone)]
+    struct Step {
+        dt_ns: u64,
+        em: bool,
+        jump_mm: [f64; 3],
+        rotation: [f64; 3],
+        visible: u32,
+        degenerate: u8,
+    }
+
+    fn arb_step() -> impl proptest::strategy::Strategy<Value = Step> {
+        use proptest::prelude::*;
+        (
+            prop_oneof![
+                Just(0u64),
+                1u64..1_000,
+                1_000_000u64..50_000_000,
+                1_000_000_000u64..1_000_000_000_000
+            ],
+            any::<bool>(),
+            prop::array::uniform3(prop_oneof![-1.0..1.0, -1e4..1e4, -1e9..1e9]),
+            prop::array::uniform3(-10.0..10.0f64),
+            0u32..16,
+            0u8..4,
+        )
+            .prop_map(|(dt_ns, em, jump_mm, rotation, visible, degenerate)| Step {
+                dt_ns,
+                em,
+                jump_mm,
+                rotation,
+                visible,
+                degenerate,
+            })
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::test_runner::Config::with_cases(64))]
+        /// Huge jumps, repeated stamps, hours between frames, collinear or coincident
+        /// markers: whatever comes, the filter neither panics nor gives an estimate that is
+        /// not sound (finite, unit orientation, positive definite covariance).
+        #[test]
+        fn adversarial_sequences_never_give_an_unsound_estimate(
+            steps in proptest::collection::vec(arb_step(), 1..60),
+            aided in proptest::bool::ANY,
+        ) {
+            let geometry = pointer();
+            let a = aiding();
+            let mut filter =
+                ToolFilter::new(&geometry, FilterSettings::new(0.3, aided.then_some(a)));
+            let mut noise = Noise::new(9);
+            let mut t = 1_000_000_000u64;
+            for step in steps {
+                t = t.saturating_add(step.dt_ns);
+                let pose = Isometry3::new(
+                    Vector3::from(step.jump_mm),
+                    Vector3::from(step.rotation),
+                );
+                if step.em {
+                    filter.em(&em_at(&a, &pose, t, &mut noise));
+                } else {
+                    let mut o = observe(&geometry, &pose, t, step.visible, 0.3, &mut noise);
+                    match step.degenerate {
+                        // All markers on one point, or on one line.
+                        1 => o.markers_mm = [o.markers_mm[0]; MAX_MARKERS],
+                        2 => {
+                            let first = o.markers_mm[0];
+                            for (k, m) in o.markers_mm.iter_mut().enumerate() {
+                                *m = first + Vector3::x() * k as f64;
+                            }
+                        }
+                        _ => {}
+                    }
+                    filter.optical(&o);
+                }
+                if let Some(e) = filter.estimate(t) {
+                    proptest::prop_assert!(e.is_sound(), "unsound estimate {e:?}");
+                }
+            }
+        }
     }
 
     #[test]

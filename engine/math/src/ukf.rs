@@ -236,7 +236,9 @@ impl Ukf {
     /// back to tangent coordinates. Any square root gives a valid sigma set; the order decides which columns
     /// leave which blocks untouched: with a block ordered first, the columns of the blocks
     /// after it have zeros in it (the factor is lower triangular).
-    fn square_root(&mut self, order: &[usize; 4]) -> [Tangent; N] {
+    /// `None` when even the repaired covariance has no factor (it is not finite): the
+    /// filter is then [poisoned](Self::poison).
+    fn square_root(&mut self, order: &[usize; 4]) -> Option<[Tangent; N]> {
         let permuted = |p: &Matrix12| {
             let mut out = Matrix12::zeros();
             for (bi, &a) in order.iter().enumerate() {
@@ -251,8 +253,11 @@ impl Ukf {
             Some(c) => c,
             None => {
                 self.repair();
-                Cholesky::new(permuted(&self.covariance))
-                    .expect("a repaired covariance is positive definite")
+                let Some(c) = Cholesky::new(permuted(&self.covariance)) else {
+                    self.poison();
+                    return None;
+                };
+                c
             }
         };
         let l = factor.l();
@@ -264,7 +269,25 @@ impl Ukf {
                     .copy_from(&l.fixed_view::<3, 1>(3 * bi, k));
             }
         }
-        columns
+        Some(columns)
+    }
+
+    /// Whether the mean and the covariance are finite numbers. A filter that is not (fed
+    /// non-finite numbers, or a covariance no repair can factor) has no estimate to give:
+    /// its owner starts it again from the next good measurement.
+    pub fn is_finite(&self) -> bool {
+        let s = &self.state;
+        s.position_mm.iter().all(|v| v.is_finite())
+            && s.velocity_mm_s.iter().all(|v| v.is_finite())
+            && s.orientation.coords.iter().all(|v| v.is_finite())
+            && s.angular_velocity_rad_s.iter().all(|v| v.is_finite())
+            && self.covariance.iter().all(|v| v.is_finite())
+    }
+
+    /// Marks the filter as failed ([`is_finite`](Self::is_finite) turns false), so nothing
+    /// it computes afterwards is taken for an estimate.
+    fn poison(&mut self) {
+        self.covariance.fill(f64::NAN);
     }
 
     /// Propagates the filter to `t_ns` (no-op if `t_ns` is not later than its time).
@@ -275,7 +298,9 @@ impl Ukf {
         let dt = (t_ns - self.t_ns) as f64 * 1e-9;
         // Rotation blocks first: the columns of the position / velocity blocks then leave the
         // orientation and angular velocity of their sigma points at the mean's.
-        let columns = self.square_root(&PREDICT_ORDER);
+        let Some(columns) = self.square_root(&PREDICT_ORDER) else {
+            return;
+        };
         let centre = self.state.predict(dt);
         let mut points = [centre; SIGMA];
         for (k, column) in columns.iter().enumerate() {
@@ -340,7 +365,9 @@ impl Ukf {
         let r = sigma_mm * sigma_mm;
         // Position and rotation first: the velocity and angular-velocity columns then do not
         // move the markers, so those sigma points predict the centre's markers exactly.
-        let columns = self.square_root(&UPDATE_ORDER);
+        let Some(columns) = self.square_root(&UPDATE_ORDER) else {
+            return MarkerUpdate::default();
+        };
         let mut predicted = [[Vector3::zeros(); MAX_MARKERS]; MARKER_POINTS];
         let markers_at = |position: Vector3<f64>,
                           orientation: nalgebra::UnitQuaternion<f64>,
@@ -443,6 +470,9 @@ impl Ukf {
         // K S K^T = C K^T, since K = C S^-1.
         self.covariance -= cross * gain.transpose();
         self.reset_attitude(&correction);
+        // The subtraction can lose definiteness to rounding (far from the origin, or after a
+        // very precise measurement): repaired here rather than found broken by the next step.
+        self.condition();
         innovation.dot(&factor.solve(&innovation))
     }
 
@@ -489,6 +519,7 @@ impl Ukf {
         self.apply_correction(&correction);
         self.covariance -= gain * s * gain.transpose();
         self.reset_attitude(&correction);
+        self.condition();
         PoseUpdate {
             accepted: true,
             nis,

@@ -535,6 +535,26 @@ impl<T: Topic> Subscriber<T> {
         Ok(None)
     }
 
+    /// The next valid sample, copied out of shared memory first and validated as the copy:
+    /// what was checked is what the caller holds, whatever the publisher's memory says
+    /// later. For consumers that act on a sample (a robot). Allocation-free.
+    ///
+    /// # Errors
+    /// iceoryx2's [`ReceiveError`](iceoryx2::port::ReceiveError).
+    pub fn receive_copy(&mut self) -> Result<Option<T>, iceoryx2::port::ReceiveError>
+    where
+        T: Copy,
+    {
+        while let Some(sample) = self.ports.subscriber.receive()? {
+            let copy: T = *sample;
+            let checked = copy.validate().map(|()| copy.seq());
+            if self.ports.accept(checked, sample.origin()) {
+                return Ok(Some(copy));
+            }
+        }
+        Ok(None)
+    }
+
     /// Sleeps until the publisher signals new data or `timeout` passes (whichever first).
     /// Returns immediately if samples are already queued.
     ///

@@ -4,7 +4,11 @@
 //! newest pose without blocking; [`PoseReader::wait_next`] sleeps until the fusion publishes
 //! the next one (or a timeout passes). Every reading is judged with this process's clock at
 //! the moment of reading: a pose that was valid when published but whose newest measurement
-//! is now older than the engine's bound K is *not* valid. The safe call is the short one:
+//! is now older than the engine's bound K is *not* valid. The consumer may tighten K
+//! ([`PoseReader::with_max_valid_for`]): a pose is then valid for the smaller of the two. A
+//! pose whose measurement time lies in this process's future (beyond
+//! [`FUTURE_TOLERANCE_NS`]) is never valid: its clock is not ours. Every pose is copied out
+//! of shared memory before it is checked. The safe call is the short one:
 //! [`PoseReader::latest_valid`] returns a pose only if it may be acted on now.
 //!
 //! ```
@@ -41,6 +45,10 @@ use posebus_shm_schema::clock;
 use posebus_shm_schema::{FusedPose, services, status};
 use posebus_transport::{Node, ReceiveCounters, Subscriber, TransportError};
 
+/// How far in this process's future a measurement time may lie (clock reading order between
+/// processes, a tick's rounding) before the pose is refused as stamped by another clock.
+pub const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
+
 /// Errors of the client.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -70,6 +78,12 @@ pub enum Freshness {
         /// The pose's [`status`] bits.
         status: u32,
     },
+    /// Its measurement time is later than now by more than [`FUTURE_TOLERANCE_NS`]: it was
+    /// stamped by another clock (another host, a replay), never to be acted on.
+    FromTheFuture {
+        /// How far ahead of this process's clock, ns.
+        ahead_ns: u64,
+    },
 }
 
 /// A pose as read by this process, with when it was received and how old it is now.
@@ -83,6 +97,8 @@ pub struct PoseReading {
     pub read_ns: u64,
     /// Whether it arrived since the previous call (false: the same pose again).
     pub is_new: bool,
+    /// The consumer's own bound on K, ns (`u64::MAX`: the engine's `valid_for_ns` alone).
+    pub max_valid_for_ns: u64,
 }
 
 impl PoseReading {
@@ -91,13 +107,21 @@ impl PoseReading {
         self.pose.age_at(self.read_ns)
     }
 
+    /// The validity bound applied: the engine's K, capped by the consumer's.
+    pub fn valid_for_ns(&self) -> u64 {
+        self.pose.valid_for_ns.min(self.max_valid_for_ns)
+    }
+
     /// How usable the pose is at the time of reading.
     pub fn freshness(&self) -> Freshness {
+        let ahead_ns = self.pose.t_meas_ns.saturating_sub(self.read_ns);
         if self.pose.valid != 1 {
             Freshness::Invalid {
                 status: self.pose.status,
             }
-        } else if self.pose.is_valid_at(self.read_ns) {
+        } else if ahead_ns > FUTURE_TOLERANCE_NS {
+            Freshness::FromTheFuture { ahead_ns }
+        } else if self.age_ns() <= self.valid_for_ns() {
             Freshness::Valid
         } else {
             Freshness::Stale {
@@ -142,6 +166,7 @@ pub struct PoseReader {
     subscriber: Subscriber<FusedPose>,
     newest: Option<(FusedPose, u64)>,
     returned_seq: Option<u64>,
+    max_valid_for_ns: u64,
 }
 
 impl PoseReader {
@@ -165,14 +190,28 @@ impl PoseReader {
             subscriber,
             newest: None,
             returned_seq: None,
+            max_valid_for_ns: u64::MAX,
         })
+    }
+
+    /// Caps K for this consumer: a pose is valid while its newest measurement is younger
+    /// than both the engine's `valid_for_ns` and `max_valid_for` (a control loop that needs
+    /// fresher data than the engine promises sets its own bound).
+    #[must_use]
+    pub fn with_max_valid_for(mut self, max_valid_for: Duration) -> Self {
+        self.max_valid_for_ns = u64::try_from(max_valid_for.as_nanos()).unwrap_or(u64::MAX);
+        self
     }
 
     /// Takes every queued pose, keeps the newest. Returns how many arrived.
     fn drain(&mut self) -> Result<u64, ClientError> {
         let mut arrived = 0;
-        while let Some(sample) = self.subscriber.receive().map_err(ClientError::Receive)? {
-            self.newest = Some((*sample, clock::now_ns()));
+        while let Some(pose) = self
+            .subscriber
+            .receive_copy()
+            .map_err(ClientError::Receive)?
+        {
+            self.newest = Some((pose, clock::now_ns()));
             arrived += 1;
         }
         Ok(arrived)
@@ -187,6 +226,7 @@ impl PoseReader {
             received_ns,
             read_ns: clock::now_ns(),
             is_new,
+            max_valid_for_ns: self.max_valid_for_ns,
         })
     }
 
@@ -295,6 +335,55 @@ mod tests {
         assert!(matches!(reading.freshness(), Freshness::Stale { age_ns } if age_ns >= 60_000_000));
         assert!(reader.latest_valid().is_none());
         assert!(reading.tracker_from_tool().is_none(), "no pose to act on");
+    }
+
+    #[test]
+    fn the_consumer_s_own_k_caps_the_engine_s() {
+        let (_namespace, _node, reader, mut publisher) = setup("cap");
+        let mut reader = reader.with_max_valid_for(Duration::from_millis(10));
+        let now = clock::now_ns();
+        // Valid by the engine's K (50 ms), too old for this consumer's (10 ms).
+        publisher.publish(&mut pose(now, 20_000_000)).unwrap();
+        let reading = reader.latest().unwrap();
+        assert_eq!(reading.valid_for_ns(), 10_000_000);
+        assert!(matches!(reading.freshness(), Freshness::Stale { .. }));
+        assert!(reader.latest_valid().is_none());
+        publisher
+            .publish(&mut pose(clock::now_ns(), 1_000_000))
+            .unwrap();
+        assert!(reader.latest_valid().is_some(), "fresh enough for both");
+    }
+
+    #[test]
+    fn a_measurement_time_in_the_future_is_never_valid() {
+        // The channel itself refuses a pose measured after it was published; a pose stamped
+        // by a clock ahead of this process's (imported from another host) is judged here.
+        let now = clock::now_ns();
+        let mut ahead = pose(now, 0);
+        ahead.t_meas_ns = now + 5_000_000_000;
+        let reading = PoseReading {
+            pose: ahead,
+            received_ns: now,
+            read_ns: now,
+            is_new: true,
+            max_valid_for_ns: u64::MAX,
+        };
+        assert_eq!(
+            reading.freshness(),
+            Freshness::FromTheFuture {
+                ahead_ns: 5_000_000_000
+            }
+        );
+        assert!(reading.tracker_from_tool().is_none());
+        // Within the tolerance: valid.
+        let slightly = PoseReading {
+            pose: FusedPose {
+                t_meas_ns: now + FUTURE_TOLERANCE_NS / 2,
+                ..ahead
+            },
+            ..reading
+        };
+        assert_eq!(slightly.freshness(), Freshness::Valid);
     }
 
     #[test]

@@ -17,6 +17,7 @@ use posebus_shm_schema::HealthState;
 use posebus_shm_schema::clock;
 use posebus_transport::HealthReporter;
 use serde::Serialize;
+use std::time::Duration;
 use tracing::{error, info};
 
 /// Example robot control loop reading a tool's fused pose at a fixed rate.
@@ -43,6 +44,8 @@ struct Settings {
     period_ns: u64,
     phase_ns: u64,
     realtime: RealtimeRequest,
+    /// The K this loop holds poses to: its deployment's.
+    max_valid_for_ns: u64,
 }
 
 fn settings(args: &Args) -> Result<Settings, String> {
@@ -80,6 +83,7 @@ fn settings(args: &Args) -> Result<Settings, String> {
         period_ns: (1e9 / rate).round() as u64,
         phase_ns: entry.map(|e| e.phase_ns).unwrap_or(250_000),
         realtime: entry.map(|e| e.realtime).unwrap_or_default(),
+        max_valid_for_ns: deployment.engine.valid_for_ns,
     })
 }
 
@@ -103,6 +107,7 @@ struct Counts {
     valid: u64,
     stale: u64,
     invalid: u64,
+    from_the_future: u64,
     no_data: u64,
     receive_latency: Histogram<u64>,
     end_to_end: Histogram<u64>,
@@ -118,7 +123,9 @@ fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
     let shutdown = Shutdown::install()?;
     let node = posebus_transport::create_node(&format!("posebus-{}", settings.name))?;
     let mut health = HealthReporter::open(&node, &settings.name)?;
-    let mut reader = PoseReader::open(&node, &settings.tool)?;
+    // This loop's own K: the deployment's, whatever a publisher's poses claim.
+    let mut reader = PoseReader::open(&node, &settings.tool)?
+        .with_max_valid_for(Duration::from_nanos(settings.max_valid_for_ns));
     let rt = realtime::apply(&settings.realtime);
     let mut counts = Counts {
         ticks: 0,
@@ -126,6 +133,7 @@ fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
         valid: 0,
         stale: 0,
         invalid: 0,
+        from_the_future: 0,
         no_data: 0,
         receive_latency: histogram(),
         end_to_end: histogram(),
@@ -164,6 +172,7 @@ fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
                     // Never act on an old or unknown pose: hold the command.
                     Freshness::Stale { .. } => counts.stale += 1,
                     Freshness::Invalid { .. } => counts.invalid += 1,
+                    Freshness::FromTheFuture { .. } => counts.from_the_future += 1,
                 }
             }
         }
@@ -225,6 +234,7 @@ struct Reads {
     valid: u64,
     stale: u64,
     invalid: u64,
+    from_the_future: u64,
     no_data: u64,
 }
 
@@ -256,6 +266,7 @@ fn summary(
             valid: c.valid,
             stale: c.stale,
             invalid: c.invalid,
+            from_the_future: c.from_the_future,
             no_data: c.no_data,
         },
         poses: PoseCounts {

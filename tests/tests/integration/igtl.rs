@@ -249,10 +249,33 @@ fn clients_receive_the_fused_poses_and_images_and_a_garbage_client_is_closed() {
         "transforms after the pose turned invalid"
     );
 
+    // A client that speaks v3 goes on receiving the last pose, marked INVALID.
+    let mut late_v3 = connect(port);
+    late_v3.write_all(&hello.to_bytes().unwrap()).unwrap();
+    let v3_after = read_for(
+        &mut late_v3,
+        &mut Decoder::new(1 << 24),
+        Duration::from_secs(2),
+        || {},
+    );
+    let statuses: Vec<&str> = named(&v3_after, "pointerToTracker")
+        .filter(|m| matches!(m.body, Body::Transform(_)))
+        .filter_map(|m| m.v3.as_ref()?.get("TransformStatus")?.value_str())
+        .collect();
+    assert_eq!(
+        statuses.last(),
+        Some(&"INVALID"),
+        "v3 transforms after the pose turned invalid: {statuses:?}"
+    );
+
     assert!(server.terminate().success(), "{}", server.stderr());
     let summary: serde_json::Value = serde_json::from_str(server.stdout().trim()).unwrap();
     eprintln!("igtl server: {summary}");
-    assert_eq!(summary["clients_accepted"], 3, "{summary}");
+    assert!(
+        summary["invalid_transforms"].as_u64() > Some(0),
+        "{summary}"
+    );
+    assert_eq!(summary["clients_accepted"], 4, "{summary}");
     assert_eq!(summary["clients_closed_for_garbage"], 1, "{summary}");
 }
 

@@ -2,7 +2,13 @@
 //!
 //! At a fixed rate it sends each tool's fused pose as a TRANSFORM named `<Tool>ToTracker`
 //! while the pose is valid, a STATUS of the same name when the tool turns invalid or valid
-//! again, and the newest ultrasound frame as an IMAGE named `Image`. Each tick's messages
+//! again, and the newest ultrasound frame as an IMAGE named `Image`. While a pose is invalid
+//! (but the tool was tracked before) clients that speak version 2 keep receiving it with
+//! `TransformStatus` `INVALID`, so a viewer does not take a frozen pose for a current one;
+//! version-1 clients, which cannot be told, receive no transform then. At most
+//! `--max-clients` clients are served (others are closed at once); listening on an address
+//! other than loopback is logged as a warning, since poses and patient images go to
+//! whoever connects. Each tick's messages
 //! are encoded once per protocol version and shared by every client: header version 1 by
 //! default, version 2 (with `TransformStatus` metadata) to a client once it has sent a
 //! version-2 message.
@@ -27,9 +33,10 @@ use posebus_igtl::{
     Body, Decoder, DeviceName, HeaderVersion, Image, ImageHeader, Message, MetaEntry, PixelFormat,
     Status, StatusCode, Timestamp, Transform, V3,
 };
+use posebus_math::geometry::isometry_from_parts;
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
-use posebus_shm_schema::{HealthState, UsFrameHeader, pixel_format};
+use posebus_shm_schema::{HealthState, UsFrameHeader, pixel_format, status};
 use posebus_transport::{FrameSubscriber, HealthReporter};
 use serde::Serialize;
 use tracing::{info, warn};
@@ -48,6 +55,9 @@ pub struct Args {
     /// Messages per second to each client.
     #[arg(long, default_value_t = 60.0)]
     rate_hz: f64,
+    /// Clients served at once; more are closed on connection.
+    #[arg(long, default_value_t = 16)]
+    max_clients: usize,
     /// Print a JSON summary on stdout when stopping.
     #[arg(long)]
     summary: bool,
@@ -66,6 +76,14 @@ struct Batch {
     v2: Vec<u8>,
 }
 
+/// A message of a tick, with its version-2 metadata.
+struct Outgoing {
+    message: Message,
+    metadata: Vec<MetaEntry>,
+    /// Only for version-2 clients (an invalid pose: version 1 cannot say so).
+    v2_only: bool,
+}
+
 /// What the server did.
 #[derive(Debug, Default, Serialize)]
 struct Summary {
@@ -75,12 +93,15 @@ struct Summary {
     clients_closed_for_slowness: u64,
     ticks_dropped_for_slow_clients: u64,
     transforms: u64,
+    invalid_transforms: u64,
     statuses: u64,
     images: u64,
+    clients_refused: u64,
 }
 
 struct Counters {
     garbage: AtomicU64,
+    refused: AtomicU64,
     slow: AtomicU64,
 }
 
@@ -111,6 +132,13 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
         .with_context(|| format!("cannot listen on {}:{}", args.bind, args.port))?;
     listener.set_nonblocking(true)?;
     info!(address = %listener.local_addr()?, "OpenIGTLink server listening");
+    if !listener.local_addr()?.ip().is_loopback() {
+        warn!(
+            address = %listener.local_addr()?,
+            "listening beyond this host: every tool's pose and the ultrasound images (patient \
+             data) go to whoever connects; OpenIGTLink has no authentication or encryption"
+        );
+    }
     let node = posebus_transport::create_node("posebus-igtl")?;
     let mut health = HealthReporter::open(&node, "igtl")?;
     health.set_state(
@@ -146,10 +174,12 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
     let clients: Arc<Mutex<Vec<Client>>> = Arc::default();
     let counters = Arc::new(Counters {
         garbage: AtomicU64::new(0),
+        refused: AtomicU64::new(0),
         slow: AtomicU64::new(0),
     });
     let mut summary = Summary::default();
     let accepted = Arc::new(AtomicU64::new(0));
+    let max_clients = args.max_clients;
     let acceptor = {
         let (clients, counters, shutdown, accepted) = (
             clients.clone(),
@@ -159,7 +189,16 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
         );
         std::thread::Builder::new()
             .name("igtl-accept".into())
-            .spawn(move || accept(&listener, &clients, &counters, &shutdown, &accepted))?
+            .spawn(move || {
+                accept(
+                    &listener,
+                    &clients,
+                    &counters,
+                    &shutdown,
+                    &accepted,
+                    max_clients,
+                )
+            })?
     };
 
     // The host's wall clock at monotonic zero: OpenIGTLink stamps are Unix time.
@@ -180,7 +219,7 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
         }
         summary.ticks += 1;
         health.tick(now);
-        let mut messages: Vec<(Message, Vec<MetaEntry>)> = Vec::new();
+        let mut messages: Vec<Outgoing> = Vec::new();
         for (reader, name, was_valid) in &mut tools {
             let Some(reading) = reader.latest() else {
                 continue;
@@ -208,19 +247,44 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
                         ),
                     }
                 };
-                messages.push((Message::new(*name, stamp, Body::Status(status)), Vec::new()));
+                messages.push(Outgoing {
+                    message: Message::new(*name, stamp, Body::Status(status)),
+                    metadata: Vec::new(),
+                    v2_only: false,
+                });
                 summary.statuses += 1;
             }
             *was_valid = Some(valid);
             if let Some(pose) = pose {
                 let body = Body::Transform(Transform::from_isometry(&pose));
-                let meta = vec![
+                let metadata = vec![
                     MetaEntry::ascii("TransformStatus", "OK"),
                     MetaEntry::ascii("TransformValid", "true"),
                 ];
-                messages.push((Message::new(*name, stamp, body), meta));
+                messages.push(Outgoing {
+                    message: Message::new(*name, stamp, body),
+                    metadata,
+                    v2_only: false,
+                });
                 summary.transforms += 1;
                 health.counters().published += 1;
+            } else if reading.pose.status & status::NOT_INITIALIZED == 0 {
+                // The last estimate, marked for what it is.
+                let p = &reading.pose.tracker_from_tool;
+                let last = isometry_from_parts(&p.position_mm, &p.orientation_wxyz);
+                messages.push(Outgoing {
+                    message: Message::new(
+                        *name,
+                        stamp,
+                        Body::Transform(Transform::from_isometry(&last)),
+                    ),
+                    metadata: vec![
+                        MetaEntry::ascii("TransformStatus", "INVALID"),
+                        MetaEntry::ascii("TransformValid", "false"),
+                    ],
+                    v2_only: true,
+                });
+                summary.invalid_transforms += 1;
             }
         }
         if let Some(subscriber) = video.as_mut()
@@ -230,10 +294,11 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
             let h = frame.user_header();
             let stamp =
                 Timestamp::from_unix_ns(unix_offset_ns + h.stamp.t_meas_ns).unwrap_or(Timestamp(0));
-            messages.push((
-                Message::new(image_name, stamp, Body::Image(image)),
-                Vec::new(),
-            ));
+            messages.push(Outgoing {
+                message: Message::new(image_name, stamp, Body::Image(image)),
+                metadata: Vec::new(),
+                v2_only: false,
+            });
             summary.images += 1;
         }
         if messages.is_empty() {
@@ -264,6 +329,7 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
     let _ = acceptor.join();
     summary.clients_accepted = accepted.load(Ordering::Relaxed);
     summary.clients_closed_for_garbage = counters.garbage.load(Ordering::Relaxed);
+    summary.clients_refused = counters.refused.load(Ordering::Relaxed);
     summary.clients_closed_for_slowness = counters.slow.load(Ordering::Relaxed);
     if args.summary {
         println!("{}", serde_json::to_string(&summary)?);
@@ -312,13 +378,21 @@ fn image_of(header: &UsFrameHeader, payload: &[u8]) -> Option<Image> {
 
 /// Encodes one tick's messages for header version 1, and for version 2 if `v2` (the
 /// messages take their metadata for it: nothing, pixels least of all, is copied).
-fn encode(messages: Vec<(Message, Vec<MetaEntry>)>, v2: bool, message_id: &mut u32) -> Batch {
+fn encode(messages: Vec<Outgoing>, v2: bool, message_id: &mut u32) -> Batch {
     let mut batch = Batch {
         v1: Vec::new(),
         v2: Vec::new(),
     };
-    for (mut message, metadata) in messages {
-        if message.encode_into(&mut batch.v1).is_err() || !v2 {
+    for Outgoing {
+        mut message,
+        metadata,
+        v2_only,
+    } in messages
+    {
+        if !v2_only && message.encode_into(&mut batch.v1).is_err() {
+            continue;
+        }
+        if !v2 {
             continue;
         }
         *message_id = message_id.wrapping_add(1);
@@ -337,6 +411,7 @@ fn accept(
     counters: &Arc<Counters>,
     shutdown: &Shutdown,
     accepted: &AtomicU64,
+    max_clients: usize,
 ) {
     while !shutdown.requested() {
         let stream = match listener.accept() {
@@ -354,6 +429,16 @@ fn accept(
                 continue;
             }
         };
+        {
+            let mut list = clients.lock().expect("clients lock");
+            list.retain(|c| c.alive.load(Ordering::Relaxed));
+            if list.len() >= max_clients {
+                warn!("{max_clients} clients already served: closing the new connection");
+                counters.refused.fetch_add(1, Ordering::Relaxed);
+                let _ = stream.shutdown(SocketShutdown::Both);
+                continue;
+            }
+        }
         accepted.fetch_add(1, Ordering::Relaxed);
         match start_client(stream, counters) {
             Ok(client) => clients.lock().expect("clients lock").push(client),

@@ -368,17 +368,9 @@ impl Fusion {
                 })
                 .collect(),
             tools: (self.core.tracks.iter())
-                .map(|t| {
-                    let c = t.estimator.counters();
-                    ToolSummary {
-                        tool: t.name.as_str().map(str::to_string),
-                        fused: c.fused,
-                        markers_rejected: c.markers_rejected,
-                        em_rejected: c.em_rejected,
-                        too_old: c.too_old,
-                        replays: c.replays,
-                        resets: c.resets,
-                    }
+                .map(|t| ToolSummary {
+                    tool: t.name.as_str().map(str::to_string),
+                    counters: t.estimator.counters(),
                 })
                 .collect(),
         }
@@ -448,16 +440,7 @@ pub struct InputSummary {
 pub struct ToolSummary {
     /// The tool (`None`: a name that is not UTF-8).
     pub tool: Option<String>,
-    /// Measurements fused.
-    pub fused: u64,
-    /// Optical frames whose markers failed the gate.
-    pub markers_rejected: u64,
-    /// EM measurements that failed the gate.
-    pub em_rejected: u64,
-    /// Measurements too old to replay.
-    pub too_old: u64,
-    /// Out-of-order measurements replayed.
-    pub replays: u64,
-    /// Filter resets.
-    pub resets: u64,
+    /// What its estimator counted.
+    #[serde(flatten)]
+    pub counters: posebus_math::estimator::EstimatorCounters,
 }

@@ -122,7 +122,7 @@ impl Estimate {
 }
 
 /// What an estimator counted.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub struct EstimatorCounters {
     /// Measurements fused (optical frames and EM poses).
     pub fused: u64,

@@ -46,7 +46,7 @@ pub(crate) struct Track {
     valid: bool,
     /// How long a pose on EM data alone stays valid.
     em_only_valid_ns: u64,
-    /// The last tick whose pose came from optical markers (0: none yet).
+    /// The last tick whose pose used optical markers (0: none yet).
     optical_pose_ns: u64,
     /// The estimator was reset for an unsound estimate: the next pose says `filter_reset`.
     restarted: bool,
@@ -262,10 +262,15 @@ impl FusionCore {
                 }
                 fill_estimate(out, &e);
                 out.measurement_age_ns = t.saturating_sub(e.measurement.t_meas_ns);
-                if matches!(e.source, Source::FullOptical | Source::PartialOptical) {
+                // Markers vouch for the pose (an EM-aided pose through a partial occlusion
+                // still uses some): EM alone is only a pose that uses none.
+                if e.markers_used > 0
+                    || matches!(e.source, Source::FullOptical | Source::PartialOptical)
+                {
                     track.optical_pose_ns = t;
                 }
                 let em_only_expired = e.source == Source::EmAided
+                    && e.markers_used == 0
                     && t.saturating_sub(track.optical_pose_ns) > track.em_only_valid_ns;
                 let fresh = out.measurement_age_ns <= valid_for;
                 out.valid = (fresh && !em_only_expired) as u32;

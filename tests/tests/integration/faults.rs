@@ -289,10 +289,10 @@ fn a_stopped_optical_driver_with_em_alive_is_reported_lost_not_optical() {
             .iter()
             .find(|p| p.status & optical_bits != 0 || p.markers_used != 0)
     );
-    // The last optical pose, then EM aid within the EM-only limit, invalid after it.
+    // The last pose that used markers, then EM aid within the EM-only limit, invalid after.
     let last_optical_tick = gap
         .iter()
-        .filter(|p| p.status & optical_bits != 0)
+        .filter(|p| p.markers_used > 0)
         .map(|p| p.t_tick_ns)
         .max()
         .unwrap();

@@ -344,8 +344,11 @@ fn connect_disconnect_storms_and_a_client_that_never_reads_leave_the_others_serv
     );
     assert!(server.terminate().success(), "{}", server.stderr());
     let summary: serde_json::Value = serde_json::from_str(server.stdout().trim()).unwrap();
+    // Every connection of the storm was served, or refused beyond --max-clients (16).
     assert!(
-        summary["clients_accepted"].as_u64().unwrap() >= 250,
+        summary["clients_accepted"].as_u64().unwrap()
+            + summary["clients_refused"].as_u64().unwrap()
+            >= 250,
         "{summary}"
     );
     assert!(

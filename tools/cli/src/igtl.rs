@@ -33,7 +33,6 @@ use posebus_igtl::{
     Body, Decoder, DeviceName, HeaderVersion, Image, ImageHeader, Message, MetaEntry, PixelFormat,
     Status, StatusCode, Timestamp, Transform, V3,
 };
-use posebus_math::geometry::isometry_from_parts;
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_shm_schema::{HealthState, UsFrameHeader, pixel_format, status};
@@ -270,8 +269,7 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
                 health.counters().published += 1;
             } else if reading.pose.status & status::NOT_INITIALIZED == 0 {
                 // The last estimate, marked for what it is.
-                let p = &reading.pose.tracker_from_tool;
-                let last = isometry_from_parts(&p.position_mm, &p.orientation_wxyz);
+                let last = reading.estimated_tracker_from_tool();
                 messages.push(Outgoing {
                     message: Message::new(
                         *name,

@@ -148,16 +148,14 @@ impl StatusBoard {
             .map(|report| (report, now_ns.saturating_sub(h.last_received_ns)))
     }
 
-    /// What the supervisor did to `process`: `Some("restarting")` or `Some("hung")` until
-    /// its next health report, with its restart count.
-    pub fn supervised(&mut self, process: &str, what: Option<&'static str>, restarts: u32) {
+    /// What the supervisor did to `process` (`restarting`, `hung`), shown until the next
+    /// health report of a process started after it, with its restart count.
+    pub fn supervised(&mut self, process: &str, what: &'static str, restarts: u32) {
         if let Some(h) = self.health.iter_mut().find(|h| h.process == process) {
-            if what.is_some() {
-                // The old process's reports say nothing of the new one.
-                h.last = None;
-                h.replaced_at_ns = clock::now_ns();
-            }
-            h.supervisor = what;
+            // The old process's reports say nothing of the new one.
+            h.last = None;
+            h.replaced_at_ns = clock::now_ns();
+            h.supervisor = Some(what);
             h.restarts = restarts;
         }
     }

@@ -59,6 +59,11 @@ struct Planned {
 }
 
 impl Planned {
+    /// Whether it is the simulator, whose emulated devices the drivers open.
+    fn is_simulator(&self) -> bool {
+        self.exe == "posebus-sim"
+    }
+
     fn new(name: impl Into<String>, exe: &'static str, args: Vec<String>) -> Self {
         Self {
             name: name.into(),
@@ -220,7 +225,7 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
     let supervision = &deployment.supervision;
     let mut processes: Vec<Process> = Vec::new();
     for planned in plan {
-        match spawn(&bin_dir, &planned) {
+        match start(&bin_dir, &planned, deployment) {
             Ok(child) => processes.push(Process {
                 planned,
                 child,
@@ -233,12 +238,6 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
                 stop_all(&mut processes);
                 anyhow::bail!("cannot start {}: {e}", planned.exe);
             }
-        }
-        let started = processes.last_mut().expect("just started");
-        if started.planned.exe == "posebus-sim" {
-            // The drivers open the emulated devices' links: start them once the links exist,
-            // not while the simulator is still making them.
-            wait_for_emulated_links(deployment, &mut started.child);
         }
     }
     let started: Vec<String> = processes
@@ -296,7 +295,7 @@ fn supervise(
         let name = p.planned.name.clone();
         if let Some(at) = p.restart_at_ns {
             if now >= at {
-                match spawn(bin_dir, &p.planned) {
+                match start(bin_dir, &p.planned, deployment) {
                     Ok(child) => {
                         p.child = child;
                         p.started_ns = clock::now_ns();
@@ -306,9 +305,6 @@ fn supervise(
                             p.child.id(),
                             p.restarts
                         );
-                        if p.planned.exe == "posebus-sim" {
-                            wait_for_emulated_links(deployment, &mut p.child);
-                        }
                     }
                     Err(e) => {
                         warn!("cannot restart {name}: {e}");
@@ -343,7 +339,7 @@ fn supervise(
                     "{name} exited ({status}); restarting it in {} ms",
                     p.backoff_ns / 1_000_000
                 );
-                board.supervised(&name, Some("restarting"), p.restarts);
+                board.supervised(&name, "restarting", p.restarts);
             }
             Ok(None) => {
                 let hung = board.health_of(&name, now).is_some_and(|(report, silent)| {
@@ -356,7 +352,7 @@ fn supervise(
                         supervision.hung_after_ns / 1_000_000
                     );
                     let _ = p.child.kill();
-                    board.supervised(&name, Some("hung"), p.restarts);
+                    board.supervised(&name, "hung", p.restarts);
                 }
             }
             Err(e) => warn!("cannot check {name}: {e}"),
@@ -369,8 +365,9 @@ fn supervise(
 /// A process that ran this long before it ended gets the first backoff again.
 const RESTART_RESET_NS: u64 = 60_000_000_000;
 
-/// Starts a planned process, next to `posebus` in `bin_dir`.
-fn spawn(bin_dir: &Path, planned: &Planned) -> std::io::Result<Child> {
+/// Starts a planned process, next to `posebus` in `bin_dir`; for the simulator, returns once
+/// its emulated devices' links exist, so that the drivers started next find them.
+fn start(bin_dir: &Path, planned: &Planned, deployment: &Deployment) -> std::io::Result<Child> {
     let mut command = Command::new(bin_dir.join(planned.exe));
     command.args(&planned.args).stdin(Stdio::null());
     // SAFETY: prctl is async-signal-safe; the child gets SIGTERM if `posebus up` dies.
@@ -380,7 +377,11 @@ fn spawn(bin_dir: &Path, planned: &Planned) -> std::io::Result<Child> {
             Ok(())
         });
     }
-    command.spawn()
+    let mut child = command.spawn()?;
+    if planned.is_simulator() {
+        wait_for_emulated_links(deployment, &mut child);
+    }
+    Ok(child)
 }
 
 /// How long `posebus up` waits for the simulator to create its emulated devices' links.
@@ -412,7 +413,7 @@ fn wait_for_emulated_links(deployment: &Deployment, simulator: &mut std::process
 fn stop_all(processes: &mut [Process]) -> bool {
     let simulators = processes
         .iter()
-        .take_while(|p| p.planned.name == "sim")
+        .take_while(|p| p.planned.is_simulator())
         .count();
     let (simulator, others) = processes.split_at_mut(simulators);
     let others_clean = stop_wave(others);

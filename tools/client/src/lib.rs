@@ -137,10 +137,14 @@ impl PoseReading {
 
     /// The pose of the tool in the tracker frame, only if it may be acted on now.
     pub fn tracker_from_tool(&self) -> Option<Isometry3<f64>> {
-        self.is_valid().then(|| {
-            let p = &self.pose.tracker_from_tool;
-            posebus_math::geometry::isometry_from_parts(&p.position_mm, &p.orientation_wxyz)
-        })
+        self.is_valid().then(|| self.estimated_tracker_from_tool())
+    }
+
+    /// The pose as published, valid or not: for showing the last estimate marked as
+    /// invalid (never to act on; see [`tracker_from_tool`](Self::tracker_from_tool)).
+    pub fn estimated_tracker_from_tool(&self) -> Isometry3<f64> {
+        let p = &self.pose.tracker_from_tool;
+        posebus_math::geometry::isometry_from_parts(&p.position_mm, &p.orientation_wxyz)
     }
 
     /// Delay from the engine's publication to this process's reception, ns.

@@ -253,7 +253,7 @@ impl FusionCore {
                 if optical_lost {
                     // Whatever the last frame showed, no marker vouches for this pose now.
                     e.markers_used = 0;
-                    if matches!(e.source, Source::FullOptical | Source::PartialOptical) {
+                    if e.source.is_optical() {
                         e.source = Source::PredictedOnly;
                     }
                 }
@@ -264,9 +264,7 @@ impl FusionCore {
                 out.measurement_age_ns = t.saturating_sub(e.measurement.t_meas_ns);
                 // Markers vouch for the pose (an EM-aided pose through a partial occlusion
                 // still uses some): EM alone is only a pose that uses none.
-                if e.markers_used > 0
-                    || matches!(e.source, Source::FullOptical | Source::PartialOptical)
-                {
+                if e.markers_used > 0 || e.source.is_optical() {
                     track.optical_pose_ns = t;
                 }
                 let em_only_expired = e.source == Source::EmAided

@@ -77,6 +77,13 @@ pub enum Source {
     PredictedOnly,
 }
 
+impl Source {
+    /// Whether optical markers of the newest frame gave the estimate.
+    pub fn is_optical(self) -> bool {
+        matches!(self, Self::FullOptical | Self::PartialOptical)
+    }
+}
+
 /// An estimator's output for one instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Estimate {

@@ -117,3 +117,9 @@ pub const SCENE_ROTATION_AMPLITUDE_DEG: f64 = 15.0;
 pub const SCENE_TOOL_FROM_COIL_MM: [f64; 3] = [0.0, 20.0, -10.0];
 /// `scene.tools[].tip_mm`, tool frame.
 pub const SCENE_TIP_MM: [f64; 3] = [0.0, -100.0, 0.0];
+
+/// Milliseconds of the file as nanoseconds, rounded to the nearest (the one conversion every
+/// `_ms` key goes through).
+pub fn ns_from_ms(ms: f64) -> u64 {
+    (ms * 1e6).round() as u64
+}

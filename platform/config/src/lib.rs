@@ -669,11 +669,10 @@ pub struct Supervision {
 
 impl Default for Supervision {
     fn default() -> Self {
-        let ns = |ms: f64| (ms * 1e6) as u64;
         Self {
-            hung_after_ns: ns(defaults::HUNG_AFTER_MS),
-            restart_backoff_ns: ns(defaults::RESTART_BACKOFF_MS),
-            restart_backoff_max_ns: ns(defaults::RESTART_BACKOFF_MAX_MS),
+            hung_after_ns: defaults::ns_from_ms(defaults::HUNG_AFTER_MS),
+            restart_backoff_ns: defaults::ns_from_ms(defaults::RESTART_BACKOFF_MS),
+            restart_backoff_max_ns: defaults::ns_from_ms(defaults::RESTART_BACKOFF_MAX_MS),
             stop_on_exit: Vec::new(),
         }
     }

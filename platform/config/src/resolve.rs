@@ -332,7 +332,7 @@ fn resolve_supervision(c: &Checker, s: &raw::Supervision) -> Result<Supervision,
             key,
             Bounds::above(0.0, 3_600_000.0, "positive and at most 3600000 ms"),
         )
-        .map(|ms| (ms * 1e6).round() as u64)
+        .map(defaults::ns_from_ms)
     };
     let restart_backoff_ns = ms(
         &s.restart_backoff_ms,
@@ -461,7 +461,7 @@ fn resolve_engine(c: &Checker, engine: Option<&raw::Engine>) -> Result<Engine, C
     };
     Ok(Engine {
         period_ns: (1e9 / rate).round() as u64,
-        valid_for_ns: (valid_for_ms * 1e6).round() as u64,
+        valid_for_ns: defaults::ns_from_ms(valid_for_ms),
         estimator,
         process,
         stats_period_ns: (1e9 / stats_rate).round() as u64,
@@ -503,7 +503,7 @@ fn resolve_filter(c: &Checker, filter: Option<&raw::Filter>) -> Result<FilterTun
     Ok(FilterTuning {
         marker_gate: positive(&f.marker_gate, d::MARKER_GATE, "marker_gate", 1e6)?,
         pose_gate: positive(&f.pose_gate, d::POSE_GATE, "pose_gate", 1e6)?,
-        optical_timeout_ns: (optical_timeout_ms * 1e6).round() as u64,
+        optical_timeout_ns: defaults::ns_from_ms(optical_timeout_ms),
         initial_velocity_sigma_mm_s: positive(
             &f.initial_velocity_sigma_mm_s,
             d::INITIAL_VELOCITY_SIGMA_MM_S,
@@ -652,8 +652,8 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             name,
             kind,
             rate_hz,
-            latency_ns: (latency_ms * 1e6).round() as u64,
-            silent_after_ns: (silent_after_ms * 1e6).round() as u64,
+            latency_ns: defaults::ns_from_ms(latency_ms),
+            silent_after_ns: defaults::ns_from_ms(silent_after_ms),
             driver,
             sim,
         });
@@ -834,7 +834,7 @@ fn resolve_ndi(c: &Checker, ndi: &raw::NdiDevice, key: &str) -> Result<NdiDevice
         marker_positions: ndi
             .marker_positions
             .unwrap_or(defaults::NDI_MARKER_POSITIONS),
-        reply_timeout_ns: (reply_timeout_ms * 1e6).round() as u64,
+        reply_timeout_ns: defaults::ns_from_ms(reply_timeout_ms),
         realtime,
     })
 }
@@ -974,7 +974,7 @@ fn resolve_tools(
             em,
             rom,
             tip_mm,
-            em_only_valid_ns: (em_only_valid_ms * 1e6).round() as u64,
+            em_only_valid_ns: defaults::ns_from_ms(em_only_valid_ms),
         });
     }
     for device in devices {

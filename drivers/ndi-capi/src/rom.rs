@@ -241,9 +241,15 @@ mod tests {
         let dir =
             std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/plus");
         for name in ["8700248.rom", "8700339.rom", "8700340.rom"] {
-            let Ok(contents) = std::fs::read(dir.join(name)) else {
-                eprintln!("{name} not found beside the checkout: skipped");
-                continue;
+            let contents = match std::fs::read(dir.join(name)) {
+                Ok(contents) => contents,
+                Err(e) if std::env::var_os("CI").is_some() => {
+                    panic!("{name}: {e} (CI needs the shared data)")
+                }
+                Err(_) => {
+                    eprintln!("{name} not found beside the checkout: skipped");
+                    continue;
+                }
             };
             assert_eq!(contents.len(), 752);
             let definition = ToolDefinition::new(&contents).unwrap();

@@ -335,9 +335,12 @@ impl NdiModel {
     }
 }
 
-/// Where a deployment's run-time files live (emulator links, by default): the directory
-/// `posebus-<prefix>` in the temporary directory, `<prefix>` being `POSEBUS_IPC_PREFIX` (or
-/// `default`), so that deployments in different namespaces do not collide.
+/// Where a deployment's run-time files live (emulator links and monitor reports, by
+/// default): the directory `posebus-<prefix>`, `<prefix>` being `POSEBUS_IPC_PREFIX` (or
+/// `default`) so that deployments in different namespaces do not collide, in the first of
+/// systemd's `RUNTIME_DIRECTORY` (a unit's `RuntimeDirectory=`), the user's
+/// `XDG_RUNTIME_DIR` and the temporary directory. Whoever creates it makes it private
+/// ([`posebus_rt::files::create_private_dir`]).
 pub fn runtime_dir() -> PathBuf {
     let prefix = std::env::var("POSEBUS_IPC_PREFIX").unwrap_or_else(|_| "default".into());
     runtime_dir_for(&prefix)
@@ -345,7 +348,25 @@ pub fn runtime_dir() -> PathBuf {
 
 /// [`runtime_dir`] of the namespace `prefix`.
 pub fn runtime_dir_for(prefix: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("posebus-{prefix}"))
+    runtime_base().join(format!("posebus-{prefix}"))
+}
+
+/// The folder run-time directories are made in (see [`runtime_dir`]).
+fn runtime_base() -> PathBuf {
+    let set = |variable: &str| {
+        std::env::var_os(variable)
+            .map(PathBuf::from)
+            .filter(|p| p.is_absolute())
+    };
+    // RUNTIME_DIRECTORY may list several folders, separated by colons: the first.
+    let unit = std::env::var("RUNTIME_DIRECTORY").ok().and_then(|dirs| {
+        dirs.split(':')
+            .next()
+            .map(PathBuf::from)
+            .filter(|p| p.is_absolute())
+    });
+    unit.or_else(|| set("XDG_RUNTIME_DIR"))
+        .unwrap_or_else(std::env::temp_dir)
 }
 
 /// The simulated device model.

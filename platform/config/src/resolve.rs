@@ -298,7 +298,7 @@ pub(crate) fn resolve(
         Some(raw) => Some(LatencyMonitor {
             enabled: raw.enabled.unwrap_or(true),
             report_dir: match &raw.report_dir {
-                None => std::env::temp_dir().join("posebus-monitor"),
+                None => crate::runtime_dir().join("monitor"),
                 Some(d) if d.get_ref().trim().is_empty() => {
                     return Err(c.at(d.span(), "monitor.report_dir must not be empty"));
                 }

@@ -531,7 +531,7 @@ fn a_monitor_reports_beside_the_file_or_in_the_temporary_folder() {
         d.monitor,
         Some(LatencyMonitor {
             enabled: true,
-            report_dir: std::env::temp_dir().join("posebus-monitor"),
+            report_dir: crate::runtime_dir().join("monitor"),
         })
     );
     assert!(resolve(&minimal()).unwrap().monitor.is_none());

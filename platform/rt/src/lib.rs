@@ -1,7 +1,8 @@
 //! Process infrastructure shared by every posebus process: fixed-rate loops on absolute
 //! deadlines of the host clock (the contract's time base, `posebus_shm_schema::clock`), the
 //! real-time setup (CPU pinning, `SCHED_FIFO`, `mlockall`), clean shutdown on SIGINT/SIGTERM,
-//! retried setup steps, exit codes and logging, and the counting allocator that proves a hot
+//! retried setup steps, exit codes and logging, private directories and atomically written
+//! files ([`files`]), and the counting allocator that proves a hot
 //! path allocates nothing ([`alloc_count`]).
 //!
 //! Setup functions may allocate, log and fail; [`DeadlineLoop::wait`] and
@@ -11,6 +12,7 @@
 pub mod alloc_count;
 mod deadline;
 pub mod exit;
+pub mod files;
 pub mod logging;
 pub mod realtime;
 mod retry;

@@ -31,9 +31,11 @@
 
 mod any;
 mod frames;
+mod health;
 
 pub use any::{AnyReceived, AnySubscriber};
 pub use frames::{FrameHeader, FramePublishError, FramePublisher, FrameSubscriber, ReceivedFrame};
+pub use health::{HEALTH_PERIOD_NS, HealthReporter};
 
 use core::time::Duration;
 
@@ -580,72 +582,6 @@ impl<T: Topic> Subscriber<T> {
     /// The channel's service name.
     pub fn name(&self) -> &str {
         &self.name
-    }
-}
-
-/// Publishes a process's [`Health`](posebus_shm_schema::Health) on
-/// `posebus/health/<process>`: once per second and on every state change.
-pub struct HealthReporter {
-    publisher: Publisher<posebus_shm_schema::Health>,
-    report: posebus_shm_schema::Health,
-    next_report_ns: u64,
-}
-
-/// How often a process reports its health when nothing changes.
-pub const HEALTH_PERIOD_NS: u64 = 1_000_000_000;
-
-impl HealthReporter {
-    /// Opens the health channel of `process` and reports `Starting`.
-    ///
-    /// # Errors
-    /// [`TransportError`] if the channel cannot be opened (e.g. another process of the same
-    /// name runs).
-    pub fn open(node: &Node, process: &str) -> Result<Self, TransportError> {
-        let name =
-            posebus_shm_schema::Name::new(process).map_err(|e| TransportError::InvalidName {
-                name: process.to_string(),
-                reason: e.to_string(),
-            })?;
-        let publisher = Publisher::open(node, &posebus_shm_schema::services::health(process))?;
-        let mut report = posebus_shm_schema::Health::EMPTY;
-        report.process = name;
-        report.pid = std::process::id();
-        report.t_start_ns = clock::now_ns();
-        let mut reporter = Self {
-            publisher,
-            report,
-            next_report_ns: 0,
-        };
-        reporter.publish();
-        Ok(reporter)
-    }
-
-    /// Changes the state (and the detail text) and reports at once if the state changed.
-    pub fn set_state(&mut self, state: posebus_shm_schema::HealthState, detail: &str) {
-        let changed = self.report.state() != Some(state);
-        self.report.set_state(state);
-        self.report.set_detail(detail);
-        if changed {
-            self.publish();
-        }
-    }
-
-    /// The counters, for the process to update.
-    pub fn counters(&mut self) -> &mut posebus_shm_schema::Health {
-        &mut self.report
-    }
-
-    /// Reports if a period has passed since the last report. Cheap when not due.
-    pub fn tick(&mut self, now_ns: u64) {
-        if now_ns >= self.next_report_ns {
-            self.publish();
-        }
-    }
-
-    fn publish(&mut self) {
-        // A lost health report is superseded by the next one within a second.
-        let _ = self.publisher.publish(&mut self.report);
-        self.next_report_ns = clock::now_ns() + HEALTH_PERIOD_NS;
     }
 }
 

@@ -13,4 +13,5 @@ mod monitor;
 mod ndi;
 mod pipeline;
 mod record;
+mod systemd;
 mod us;

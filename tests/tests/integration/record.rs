@@ -445,6 +445,10 @@ with open(sys.argv[1], "rb") as f:
         .output()
         .is_ok_and(|o| o.status.success());
     if !available {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI needs python3 with the `mcap` package (./dev test installs it)"
+        );
         eprintln!(
             "SKIPPED the Python MCAP reader: python3 with the `mcap` package is not installed (pip install mcap)"
         );
@@ -481,9 +485,11 @@ fn a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk() {
     let _watchdog = Watchdog::start("killed recorder test", Duration::from_secs(120));
     let ns = Namespace::new("kill");
     let config = config(&ns);
-    let recording = out_path(&ns, "killed.mcap");
+    let requested = out_path(&ns, "killed.mcap");
+    // Until it is finalized, the recording is written beside its name, as `.partial`.
+    let recording = posebus_rt::files::partial_path(&requested);
     let mut sim = ns.spawn("posebus-sim", &["--config", config.to_str().unwrap()]);
-    let mut recorder = ns.spawn("posebus", &["record", "-o", recording.to_str().unwrap()]);
+    let mut recorder = ns.spawn("posebus", &["record", "-o", requested.to_str().unwrap()]);
     // The recorder ends a chunk every second: wait for a few.
     let start = Instant::now();
     assert!(wait_until(Duration::from_secs(30), || {
@@ -492,6 +498,10 @@ fn a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk() {
     }));
     recorder.kill9();
     sim.terminate();
+    assert!(
+        !requested.exists(),
+        "a recording cut short never takes the final name"
+    );
 
     let inspected = run(&ns, &["inspect", recording.to_str().unwrap()]);
     assert!(inspected.status.success(), "{}", text(&inspected.stderr));
@@ -528,10 +538,12 @@ fn a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk() {
     let start = Instant::now();
     assert!(wait_until(Duration::from_secs(30), || {
         start.elapsed() > Duration::from_secs(2)
-            && std::fs::metadata(&finalized).is_ok_and(|m| m.len() > 10_000)
+            && std::fs::metadata(posebus_rt::files::partial_path(&finalized))
+                .is_ok_and(|m| m.len() > 10_000)
     }));
     assert!(recorder.terminate().success(), "{}", recorder.stderr());
     sim.terminate();
+    assert!(!posebus_rt::files::partial_path(&finalized).exists());
     let bytes = std::fs::read(&finalized).unwrap();
     assert!(mcap::read::Summary::read(&bytes).unwrap().is_some());
     let report = text(&run(&ns, &["inspect", finalized.to_str().unwrap()]).stdout);
@@ -599,6 +611,11 @@ fn a_plus_sequence_file_replays_as_optical_and_ultrasound_frames() {
     let file = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../shared/data/plus/WaterTankBottomTranslationCombined.igs.mha");
     if !file.exists() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI needs the shared data: {} is not there",
+            file.display()
+        );
         eprintln!("SKIPPED: {} is not there", file.display());
         return;
     }

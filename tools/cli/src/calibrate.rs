@@ -176,8 +176,10 @@ fn matrix(values: &[f64], station: usize, what: &'static str) -> Result<Isometry
     check_rigid(&array).map_err(|why| CalibrationError::NotRigid { station, what, why }.into())
 }
 
+/// Writes a calibration file atomically: a reader never sees half of it, and a failed
+/// write leaves the previous one in place.
 fn write(path: &Path, contents: &str) -> Result<(), Failure> {
-    std::fs::write(path, contents)
+    posebus_rt::files::write_atomically(path, contents.as_bytes())
         .with_context(|| format!("cannot write {}", path.display()))
         .map_err(Failure::Runtime)
 }

@@ -20,9 +20,11 @@ mod inspect;
 mod json;
 mod list;
 mod monitor;
+mod plan;
 mod record;
 mod replay;
 mod status;
+mod systemd;
 mod temporal;
 mod up;
 
@@ -65,6 +67,8 @@ enum Command {
     FuseOffline(fuse_offline::Args),
     /// Channels, message counts, time range, rates and gaps of a recording.
     Inspect(inspect::Args),
+    /// Write systemd units for a deployment's processes and a target grouping them.
+    Systemd(systemd::Args),
     /// Check a deployment file without starting anything.
     Check {
         /// Deployment file (default: the embedded default deployment).
@@ -87,6 +91,7 @@ fn main() -> ExitCode {
         Command::Replay(args) => replay::run(&args),
         Command::FuseOffline(args) => fuse_offline::run(&args),
         Command::Inspect(args) => inspect::run(&args),
+        Command::Systemd(args) => systemd::run(&args),
         Command::Check { config } => check(config),
     }
 }

@@ -24,6 +24,7 @@ use posebus_rt::Shutdown;
 use posebus_shm_schema::{HealthState, clock};
 use tracing::{error, info, warn};
 
+use crate::plan::{Planned, plan};
 use crate::status::StatusBoard;
 
 /// Arguments of `posebus up`.
@@ -48,32 +49,6 @@ struct Process {
     restart_at_ns: Option<u64>,
 }
 
-/// A process of a deployment.
-#[derive(Debug, Clone, PartialEq)]
-struct Planned {
-    name: String,
-    exe: &'static str,
-    args: Vec<String>,
-    /// A viewer (the display, the monitor): it may end on its own (its window closed).
-    viewer: bool,
-}
-
-impl Planned {
-    /// Whether it is the simulator, whose emulated devices the drivers open.
-    fn is_simulator(&self) -> bool {
-        self.exe == "posebus-sim"
-    }
-
-    fn new(name: impl Into<String>, exe: &'static str, args: Vec<String>) -> Self {
-        Self {
-            name: name.into(),
-            exe,
-            args,
-            viewer: false,
-        }
-    }
-}
-
 /// Whether a screen is available to the display (X11 or Wayland).
 fn screen_available() -> bool {
     ["DISPLAY", "WAYLAND_DISPLAY"]
@@ -93,72 +68,6 @@ pub fn run(args: &Args) -> ExitCode {
             ExitCode::from(1)
         }
     }
-}
-
-/// The processes of a deployment; the display only when `screen` is available, and the
-/// monitor (if any) writing its report into the folder `run` of its report folder.
-fn plan(deployment: &Deployment, config: Option<&Path>, screen: bool, run: &str) -> Vec<Planned> {
-    let config_args: Vec<String> = config
-        .map(|c| vec!["--config".into(), c.display().to_string()])
-        .unwrap_or_default();
-    let mut plan = Vec::new();
-    if deployment.has_simulated_devices() || deployment.emulated_devices().next().is_some() {
-        plan.push(Planned::new("sim", "posebus-sim", config_args.clone()));
-    }
-    for device in &deployment.devices {
-        let driver = match device.driver {
-            Driver::Ndi(_) => Some(("ndi", "posebus-ndi")),
-            Driver::Us(_) => Some(("us", "posebus-us")),
-            Driver::Sim => None,
-        };
-        if let Some((prefix, exe)) = driver {
-            let mut args = config_args.clone();
-            args.extend(["--device".to_string(), device.name.clone()]);
-            plan.push(Planned::new(format!("{prefix}-{}", device.name), exe, args));
-        }
-    }
-    plan.push(Planned::new(
-        "fusion",
-        "posebus-fusion",
-        config_args.clone(),
-    ));
-    if let Some(igtl) = &deployment.igtl {
-        let mut args = vec!["igtl".to_string()];
-        args.extend(config_args.clone());
-        args.extend([
-            "--bind".to_string(),
-            igtl.bind.clone(),
-            "--port".to_string(),
-            igtl.port.to_string(),
-            "--rate-hz".to_string(),
-            igtl.rate_hz.to_string(),
-        ]);
-        plan.push(Planned::new("igtl", "posebus", args));
-    }
-    for r in &deployment.robot_loops {
-        let mut args = config_args.clone();
-        args.extend(["--name".to_string(), r.name.clone()]);
-        plan.push(Planned::new(r.name.clone(), "posebus-robot-loop", args));
-    }
-    if let Some(monitor) = deployment.monitor.as_ref().filter(|m| m.enabled) {
-        let mut args = vec!["monitor".to_string()];
-        args.extend(config_args.clone());
-        args.extend([
-            "--report".to_string(),
-            monitor.report_dir.join(run).display().to_string(),
-        ]);
-        plan.push(Planned {
-            viewer: true,
-            ..Planned::new("monitor", "posebus", args)
-        });
-    }
-    if deployment.display.as_ref().is_some_and(|d| d.enabled) && screen {
-        plan.push(Planned {
-            viewer: true,
-            ..Planned::new("display", "posebus-display", config_args)
-        });
-    }
-    plan
 }
 
 /// The name of this run's monitor report folder: unique per host and start.
@@ -370,6 +279,10 @@ const RESTART_RESET_NS: u64 = 60_000_000_000;
 fn start(bin_dir: &Path, planned: &Planned, deployment: &Deployment) -> std::io::Result<Child> {
     let mut command = Command::new(bin_dir.join(planned.exe));
     command.args(&planned.args).stdin(Stdio::null());
+    // The service manager of `posebus up` (if any) supervises `posebus up`, not its children.
+    for variable in ["NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"] {
+        command.env_remove(variable);
+    }
     // SAFETY: prctl is async-signal-safe; the child gets SIGTERM if `posebus up` dies.
     unsafe {
         command.pre_exec(|| {
@@ -464,38 +377,6 @@ fn stop_wave(processes: &mut [Process]) -> bool {
 mod tests {
     use super::*;
 
-    fn names(plan: &[Planned]) -> Vec<&str> {
-        plan.iter().map(|p| p.name.as_str()).collect()
-    }
-
-    #[test]
-    fn the_display_is_planned_only_with_a_screen_and_never_stops_the_deployment() {
-        let deployment = Deployment::embedded_default();
-        let with_screen = plan(&deployment, Some(Path::new("d.toml")), true, "r");
-        let display = with_screen.iter().find(|p| p.name == "display").unwrap();
-        assert_eq!(display.exe, "posebus-display");
-        assert_eq!(display.args, ["--config", "d.toml"]);
-        assert!(display.viewer);
-        assert!(
-            with_screen
-                .iter()
-                .filter(|p| p.name != "display" && p.name != "monitor")
-                .all(|p| !p.viewer)
-        );
-        let without = plan(&deployment, None, false, "r");
-        assert!(!names(&without).contains(&"display"));
-        assert_eq!(without.len() + 1, with_screen.len());
-    }
-
-    #[test]
-    fn a_disabled_or_absent_display_is_not_planned() {
-        let mut deployment = Deployment::embedded_default();
-        deployment.display.as_mut().unwrap().enabled = false;
-        assert!(!names(&plan(&deployment, None, true, "r")).contains(&"display"));
-        deployment.display = None;
-        assert!(!names(&plan(&deployment, None, true, "r")).contains(&"display"));
-    }
-
     #[test]
     fn the_monitor_reports_into_a_folder_of_its_own_and_never_stops_the_deployment() {
         let mut deployment = Deployment::embedded_default();
@@ -515,6 +396,7 @@ mod tests {
         assert!(monitor.viewer);
         assert_ne!(run_name(), "");
         deployment.monitor.as_mut().unwrap().enabled = false;
-        assert!(!names(&plan(&deployment, None, false, "r")).contains(&"monitor"));
+        let planned = plan(&deployment, None, false, "r");
+        assert!(planned.iter().all(|p| p.name != "monitor"));
     }
 }

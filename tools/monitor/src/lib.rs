@@ -151,6 +151,7 @@ pub fn acquire(
                 let _ = listeners[*slot].1.try_wait(|_| {});
             }
             let now = clock::now_ns();
+            monitor.tick_health(now);
             if polled {
                 monitor.drain(now);
             } else {
@@ -223,6 +224,10 @@ pub fn run_report(options: &Options, shutdown: &Shutdown) -> Result<Report, Moni
         .unwrap_or_else(|| PathBuf::from("."));
     let start = clock::now_ns();
     let mut monitor = Monitor::new(&options.deployment, settings(options), start)?;
+    if let Err(e) = monitor.report_health_as("monitor") {
+        // A second monitor beside the deployment's own: it watches without reporting.
+        tracing::warn!("the monitor's health is not reported: {e}");
+    }
     let mut log = WaitingLog {
         next_ns: 0,
         announced_end: false,

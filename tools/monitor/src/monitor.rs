@@ -5,12 +5,13 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use posebus_config::Deployment;
-use posebus_shm_schema::services::{EVENT_QOS, PREFIX};
+use posebus_shm_schema::HealthState;
+use posebus_shm_schema::services::{self, EVENT_QOS, PREFIX};
 use posebus_transport::iceoryx2::node::NodeView;
 use posebus_transport::iceoryx2::port::listener::Listener;
 use posebus_transport::iceoryx2::prelude::*;
 use posebus_transport::iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
-use posebus_transport::{Node, TransportError};
+use posebus_transport::{HealthReporter, Node, TransportError};
 
 use crate::channel::{Channel, ChannelKind, ExpectedChannel, ReceiveMode, expected_channels};
 use crate::fusion::FusionWindow;
@@ -61,6 +62,9 @@ struct Listed {
 /// Everything the monitor watches.
 pub struct Monitor {
     node: Node,
+    /// This monitor's own health, when it runs as a deployment's process, and its service
+    /// (not watched: the monitor does not judge itself).
+    health: Option<(HealthReporter, String)>,
     ipc_config: Config,
     /// The deployment's origin (file or embedded default).
     pub origin: String,
@@ -123,6 +127,7 @@ impl Monitor {
             .collect();
         Ok(Self {
             node,
+            health: None,
             namespace: std::env::var(posebus_transport::PREFIX_ENV).unwrap_or_default(),
             ipc_config,
             origin: deployment.origin.clone(),
@@ -205,6 +210,9 @@ impl Monitor {
         let listed = self.list();
         // Channels found live that the deployment does not list.
         for (name, l) in &listed {
+            if self.health.as_ref().is_some_and(|(_, own)| own == name) {
+                continue;
+            }
             let Some(kind) = l.kind else {
                 if !l.type_name.is_empty() {
                     self.unmonitored.insert(name.clone(), l.type_name.clone());
@@ -323,4 +331,27 @@ fn open_listener(node: &Node, service: &str) -> Result<Listener<ipc::Service>, S
         .listener_builder()
         .create()
         .map_err(|e| format!("{e:?}"))
+}
+
+impl Monitor {
+    /// Reports this monitor's health on `posebus/health/<process>` (and to systemd), as a
+    /// process of the deployment does; [`acquire`](crate::acquire) keeps it current.
+    ///
+    /// # Errors
+    /// [`TransportError`] if the health channel cannot be opened (another process of that
+    /// name runs).
+    pub fn report_health_as(&mut self, process: &str) -> Result<(), TransportError> {
+        let mut health = HealthReporter::open(&self.node, process)?;
+        health.set_state(HealthState::Streaming, "watching the deployment");
+        self.health = Some((health, services::health(process)));
+        Ok(())
+    }
+
+    /// Keeps the health report current (once a second) and the service manager's watchdog
+    /// fed. Cheap when not due.
+    pub fn tick_health(&mut self, now_ns: u64) {
+        if let Some((health, _)) = &mut self.health {
+            health.tick(now_ns);
+        }
+    }
 }

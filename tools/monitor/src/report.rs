@@ -299,12 +299,12 @@ pub fn write(dir: &Path, m: &Monitor, now_ns: u64) -> Result<Report, ReportWrite
         let path = path.display().to_string();
         move |source| ReportWriteError::Io { path, source }
     };
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    posebus_rt::files::create_private_dir(dir).map_err(io(dir))?;
     // Built first, so the monitor's CPU time does not include drawing the plots.
     let mut report = build(m, now_ns, Vec::new());
     report.plots = crate::plot::write_all(dir, m)?;
     let path = dir.join("latency.json");
     let text = serde_json::to_string_pretty(&report).expect("the report serializes");
-    std::fs::write(&path, text + "\n").map_err(io(&path))?;
+    posebus_rt::files::write_atomically(&path, (text + "\n").as_bytes()).map_err(io(&path))?;
     Ok(report)
 }

@@ -192,7 +192,7 @@ pub fn fuse_offline(
         summary.frames_dropped.to_string(),
     );
     writer.metadata("posebus.fuse-offline", metadata)?;
-    writer.finish()?;
+    writer.close()?;
     summary.poses = poses;
     Ok(summary)
 }

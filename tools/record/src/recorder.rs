@@ -246,7 +246,7 @@ fn spawn_writer(
                 }
             }
             let totals = (writer.messages(), writer.payload_bytes());
-            writer.finish()?;
+            writer.close()?;
             Ok(totals)
         })
         .map_err(|e| RecordError::Writer(e.to_string()))

@@ -2,11 +2,12 @@
 //! Foxglove views), chunked, with message indexes, chunk indexes and a summary section.
 
 use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
+
 use std::io::{BufWriter, Seek, Write};
 use std::path::Path;
 
 use mcap::records::MessageHeader;
+use posebus_rt::files::PendingFile;
 use posebus_shm_schema::SCHEMA_VERSION;
 
 use crate::foxglove::{self, View};
@@ -93,14 +94,31 @@ pub struct RecordingWriter<W: Write + Seek> {
     payload_bytes: u64,
 }
 
-impl RecordingWriter<BufWriter<File>> {
-    /// Creates (truncates) `path` and writes the header and the posebus metadata.
+impl RecordingWriter<BufWriter<PendingFile>> {
+    /// Starts the recording `path`: written as `<path>.partial` until [`close`](Self::close)
+    /// syncs it and renames it to `path`. A recording cut short (the process killed, the
+    /// disk full) stays in the partial file, readable up to its last complete chunk.
     ///
     /// # Errors
     /// [`WriteError`] if the file cannot be created.
     pub fn create(path: &Path, options: WriterOptions) -> Result<Self, WriteError> {
-        let file = File::create(path).map_err(|e| WriteError::Io(path.display().to_string(), e))?;
+        let file =
+            PendingFile::create(path).map_err(|e| WriteError::Io(path.display().to_string(), e))?;
         Self::new(BufWriter::with_capacity(1 << 20, file), options)
+    }
+
+    /// [`finish`](Self::finish)es the recording, syncs it to the disk and renames it to its
+    /// final path.
+    ///
+    /// # Errors
+    /// [`WriteError`]; the data written so far stays in the partial file.
+    pub fn close(self) -> Result<(), WriteError> {
+        let buffered = self.finish()?;
+        let file = buffered
+            .into_inner()
+            .map_err(|e| WriteError::Io("the recording".to_string(), e.into_error()))?;
+        let partial = file.partial_path().display().to_string();
+        file.commit().map_err(|e| WriteError::Io(partial, e))
     }
 }
 

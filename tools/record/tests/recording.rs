@@ -139,7 +139,7 @@ fn write(path: &Path, samples: &[(String, u64, Sample)], options: WriterOptions)
             .or_insert_with(|| writer.add_channel(service, sample.kind()).unwrap());
         writer.write(id, *log_time, sample).unwrap();
     }
-    writer.finish().unwrap();
+    writer.close().unwrap();
 }
 
 fn temp(name: &str) -> (tempfile::TempDir, PathBuf) {

@@ -66,7 +66,7 @@ impl Pty {
             ))?;
         }
         if let Some(folder) = link.parent().filter(|f| !f.as_os_str().is_empty()) {
-            std::fs::create_dir_all(folder)?;
+            posebus_rt::files::create_private_dir(folder)?;
         }
         let temporary = link.with_extension(format!("link-{}", std::process::id()));
         let _ = std::fs::remove_file(&temporary);

@@ -13,9 +13,23 @@ use nalgebra::Vector3;
 use super::{GrayImage, LagMetric, LagOptions, LineParams, Signal};
 use super::{detect_line, estimate_lag, principal_axis_positions};
 
+/// A file of the shared data beside the checkout; `None` (the test is skipped) where the
+/// checkout has none, but under CI (`CI` set) a missing file fails the test.
+#[expect(clippy::disallowed_macros, reason = "a test says what it skipped")]
 fn data_file(name: &str) -> Option<Vec<u8>> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/plus");
-    std::fs::read(dir.join(name)).ok()
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/plus")
+        .join(name);
+    match std::fs::read(&path) {
+        Ok(bytes) => Some(bytes),
+        Err(e) if std::env::var_os("CI").is_some() => {
+            panic!("{}: {e} (CI needs the shared data)", path.display())
+        }
+        Err(e) => {
+            eprintln!("SKIPPED: {}: {e}", path.display());
+            None
+        }
+    }
 }
 
 /// The text header (`Key = Value` lines up to `ElementDataFile = LOCAL`) and the bytes

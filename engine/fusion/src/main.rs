@@ -55,6 +55,8 @@ fn run(deployment: &Deployment, args: &Args) -> anyhow::Result<()> {
         })?;
     let logger = EventLogger::spawn(source, fusion.input_names(), fusion.tool_names())?;
     drop(sink);
+    // Spawned before the real-time setup, so it runs at ordinary priority.
+    let housekeeping = spawn_dead_node_removal(&shutdown)?;
 
     if args.deterministic {
         fusion.set_input_driven();
@@ -103,5 +105,27 @@ fn run(deployment: &Deployment, args: &Args) -> anyhow::Result<()> {
     // The logger thread ends when the loop's event sink (inside `fusion`) is gone.
     drop(fusion);
     drop(logger);
+    shutdown.request();
+    let _ = housekeeping.join();
     Ok(())
+}
+
+/// Once a second, off the loop's thread: removes the resources of nodes whose process died
+/// (a killed driver), so its channel is free for the restart and none of its shared memory
+/// stays behind. (A dead input is judged lost by its silence, in the loop, either way.)
+fn spawn_dead_node_removal(shutdown: &Shutdown) -> std::io::Result<std::thread::JoinHandle<()>> {
+    let shutdown = shutdown.clone();
+    std::thread::Builder::new()
+        .name("dead-nodes".into())
+        .spawn(move || {
+            while clock::sleep_ns(1_000_000_000, || shutdown.requested()).is_ok()
+                && !shutdown.requested()
+            {
+                match posebus_transport::remove_dead_nodes() {
+                    Ok(0) => {}
+                    Ok(n) => info!("removed the resources of {n} dead node(s)"),
+                    Err(e) => tracing::warn!("cannot remove dead nodes: {e}"),
+                }
+            }
+        })
 }

@@ -89,6 +89,9 @@ pub const IGTL_BIND: &str = "127.0.0.1";
 pub const IGTL_PORT: u16 = 18944;
 /// `igtl.rate_hz`, Hz.
 pub const IGTL_RATE_HZ: f64 = 60.0;
+/// `igtl.max_clients`: a navigation room's viewers with room to spare; each client costs a
+/// copy of every tick's messages.
+pub const IGTL_MAX_CLIENTS: u32 = 16;
 
 /// `display.rate_hz`, Hz.
 pub const DISPLAY_RATE_HZ: f64 = 60.0;

@@ -621,6 +621,8 @@ pub struct IgtlServer {
     pub port: u16,
     /// Messages per second to each client (default 60).
     pub rate_hz: f64,
+    /// Clients served at once (default 16); more are closed on connection.
+    pub max_clients: u32,
 }
 
 /// The navigation display (`posebus-display`), `[display]` in the file.

@@ -55,6 +55,7 @@ pub struct Igtl {
     pub bind: Option<Spanned<String>>,
     pub port: Option<Spanned<i64>>,
     pub rate_hz: Option<Spanned<f64>>,
+    pub max_clients: Option<Spanned<i64>>,
 }
 
 #[derive(Debug, Default, Deserialize)]

@@ -287,6 +287,13 @@ pub(crate) fn resolve(
                 "igtl.rate_hz",
                 Bounds::above(0.0, 1000.0, "positive and at most 1000 Hz"),
             )?,
+            max_clients: match &raw.max_clients {
+                None => defaults::IGTL_MAX_CLIENTS,
+                Some(n) => u32::try_from(*n.get_ref())
+                    .ok()
+                    .filter(|n| (1..=1024).contains(n))
+                    .ok_or_else(|| c.at(n.span(), "igtl.max_clients must be between 1 and 1024"))?,
+            },
         }),
     };
     let display = match &file.display {

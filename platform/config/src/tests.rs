@@ -434,10 +434,19 @@ fn an_igtl_server_resolves_with_defaults_and_bad_ports_are_refused() {
         Some(IgtlServer {
             bind: "127.0.0.1".into(),
             port: 18944,
-            rate_hz: 60.0
+            rate_hz: 60.0,
+            max_clients: 16,
         })
     );
     assert!(resolve(&minimal()).unwrap().igtl.is_none());
+    let capped = resolve(&format!("{}\n[igtl]\nmax_clients = 2\n", minimal())).unwrap();
+    assert_eq!(capped.igtl.unwrap().max_clients, 2);
+    for bad in ["0", "-3", "5000"] {
+        let err = resolve(&format!("{}\n[igtl]\nmax_clients = {bad}\n", minimal()))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("between 1 and 1024"), "{bad}: {err}");
+    }
     let err = resolve(&format!("{}\n[igtl]\nport = 70000\n", minimal()))
         .unwrap_err()
         .to_string();

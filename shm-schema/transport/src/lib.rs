@@ -171,6 +171,41 @@ fn build_node(name: &str, config: &Config) -> Result<Node, TransportError> {
         })
 }
 
+/// Removes the resources (shared memory, port registrations) of every node of the
+/// deployment's namespace whose process died, so a killed publisher's channel is free for
+/// its restart and no shared memory is left behind. Returns how many dead nodes were
+/// removed. Lists every node: for a housekeeping thread, not a real-time loop.
+///
+/// # Errors
+/// [`TransportError`] if the namespace's configuration is invalid or the nodes cannot be
+/// listed.
+pub fn remove_dead_nodes() -> Result<usize, TransportError> {
+    remove_dead_nodes_in(&ipc_config()?)
+}
+
+/// [`remove_dead_nodes`] in the namespace of `config`.
+///
+/// # Errors
+/// [`TransportError`] if the nodes cannot be listed.
+pub fn remove_dead_nodes_in(config: &Config) -> Result<usize, TransportError> {
+    let mut dead = Vec::new();
+    Node::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| TransportError::Node {
+        name: "(listing nodes)".to_string(),
+        reason: format!("{e:?}"),
+    })?;
+    // A node another process removed meanwhile is not an error.
+    Ok(dead
+        .into_iter()
+        .filter_map(|view| view.try_remove_stale_resources().ok())
+        .count())
+}
+
 pub(crate) fn service_name(name: &str) -> Result<ServiceName, TransportError> {
     ServiceName::new(name).map_err(|e| TransportError::InvalidName {
         name: name.to_string(),

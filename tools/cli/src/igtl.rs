@@ -55,7 +55,7 @@ pub struct Args {
     #[arg(long, default_value_t = 60.0)]
     rate_hz: f64,
     /// Clients served at once; more are closed on connection.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = posebus_config::defaults::IGTL_MAX_CLIENTS as usize)]
     max_clients: usize,
     /// Print a JSON summary on stdout when stopping.
     #[arg(long)]

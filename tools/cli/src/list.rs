@@ -63,13 +63,13 @@ fn list(args: &Args) -> anyhow::Result<()> {
     }
 
     println!("nodes:");
-    let mut dead = Vec::new();
+    let mut dead = 0_usize;
     Node::<ipc::Service>::list(&config, |state| {
         match &state {
             NodeState::Alive(view) => println!("  alive  {}", describe(view.details())),
             NodeState::Dead(view) => {
                 println!("  DEAD   {}", describe(view.details()));
-                dead.push(view.clone());
+                dead += 1;
             }
             NodeState::Inaccessible(id) => println!("  inaccessible {id:?} (another user?)"),
             NodeState::Undefined(id) => println!("  undefined {id:?}"),
@@ -77,14 +77,10 @@ fn list(args: &Args) -> anyhow::Result<()> {
         CallbackProgression::Continue
     })
     .map_err(|e| anyhow::anyhow!("cannot list nodes: {e:?}"))?;
-    if !dead.is_empty() {
+    if dead > 0 {
         if args.cleanup {
-            for view in dead {
-                match view.try_remove_stale_resources() {
-                    Ok(_) => println!("  removed the resources of a dead node"),
-                    Err(e) => println!("  could not remove a dead node's resources: {e:?}"),
-                }
-            }
+            let removed = posebus_transport::remove_dead_nodes_in(&config)?;
+            println!("  removed the resources of {removed} dead node(s)");
         } else {
             println!(
                 "  (dead nodes' resources are removed when the next posebus process starts, or with --cleanup)"

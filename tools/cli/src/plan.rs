@@ -76,6 +76,8 @@ pub fn plan(
             igtl.port.to_string(),
             "--rate-hz".to_string(),
             igtl.rate_hz.to_string(),
+            "--max-clients".to_string(),
+            igtl.max_clients.to_string(),
         ]);
         plan.push(Planned::new("igtl", "posebus", args));
     }

@@ -112,12 +112,7 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
             p.args.last().map_or("?", String::as_str)
         );
     }
-    // The monitor only reads: it reports no health of its own.
-    let names: Vec<String> = plan
-        .iter()
-        .filter(|p| p.name != "monitor")
-        .map(|p| p.name.clone())
-        .collect();
+    let names: Vec<String> = plan.iter().map(|p| p.name.clone()).collect();
     let mut board = StatusBoard::open(&node, deployment, &names)?;
 
     for name in &deployment.supervision.stop_on_exit {
@@ -180,6 +175,8 @@ fn up(args: &Args, deployment: &Deployment) -> anyhow::Result<ExitCode> {
         error!("{f}; stopping the deployment");
     }
     let clean = stop_all(&mut processes);
+    // A child killed at the stop (or earlier, and not restarted) leaves no shared memory.
+    remove_dead_nodes();
     match (failure, clean) {
         (None, true) => Ok(ExitCode::SUCCESS),
         (None, false) => Ok(ExitCode::from(1)),
@@ -232,6 +229,8 @@ fn supervise(
                 continue;
             }
             Ok(Some(status)) => {
+                // Its channels are freed for the restart, its shared memory released.
+                remove_dead_nodes();
                 if supervision.stop_on_exit.contains(&name) {
                     return Some(format!("{name} exited unexpectedly ({status})"));
                 }
@@ -269,6 +268,14 @@ fn supervise(
         index += 1;
     }
     None
+}
+
+fn remove_dead_nodes() {
+    match posebus_transport::remove_dead_nodes() {
+        Ok(0) => {}
+        Ok(n) => info!("removed the resources of {n} dead node(s)"),
+        Err(e) => warn!("cannot remove dead nodes: {e}"),
+    }
 }
 
 /// A process that ran this long before it ended gets the first backoff again.

@@ -685,8 +685,8 @@ pub struct Supervision {
     /// The longest wait before a restart.
     pub restart_backoff_max_ns: u64,
     /// The processes (as `posebus up` names them: `sim`, `ndi-<device>`, `us-<device>`,
-    /// `fusion`, `igtl`, the robot loops' names, `monitor`, `display`) whose end stops the
-    /// whole deployment instead.
+    /// `fusion`, `igtl`, the robot loops' names, `recorder`, `monitor`, `display`) whose end
+    /// stops the whole deployment instead.
     pub stop_on_exit: Vec<String>,
 }
 
@@ -699,6 +699,21 @@ impl Default for Supervision {
             stop_on_exit: Vec::new(),
         }
     }
+}
+
+/// The recorder `posebus up` runs (`[recorder]`): `posebus record --output-dir DIR`, one
+/// MCAP file per start of the recorder.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recorder {
+    /// Whether `posebus up` starts it (default true when the section is present).
+    pub enabled: bool,
+    /// The folder of the recordings (`recording-<unix seconds>-<pid>.mcap`); relative paths
+    /// are relative to the deployment file's folder.
+    pub dir: PathBuf,
+    /// Services to record (`*` matches anything); empty: every posebus service.
+    pub services: Vec<String>,
+    /// Chunk compression: `none`, `lz4` or `zstd` (default).
+    pub compression: String,
 }
 
 /// A checked deployment.
@@ -722,6 +737,8 @@ pub struct Deployment {
     pub display: Option<NavigationDisplay>,
     /// The headless latency monitor, if the deployment has a `[monitor]` section.
     pub monitor: Option<LatencyMonitor>,
+    /// The recorder, if the deployment has a `[recorder]` section.
+    pub recorder: Option<Recorder>,
     /// How `posebus up` supervises the processes.
     pub supervision: Supervision,
 }

@@ -19,7 +19,17 @@ pub struct File {
     pub igtl: Option<Igtl>,
     pub display: Option<Display>,
     pub monitor: Option<Monitor>,
+    pub recorder: Option<Recorder>,
     pub supervision: Option<Supervision>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Recorder {
+    pub enabled: Option<bool>,
+    pub dir: Spanned<String>,
+    pub services: Option<Vec<Spanned<String>>>,
+    pub compression: Option<Spanned<String>>,
 }
 
 #[derive(Debug, Deserialize)]

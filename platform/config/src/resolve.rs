@@ -313,6 +313,10 @@ pub(crate) fn resolve(
             },
         }),
     };
+    let recorder = match &file.recorder {
+        None => None,
+        Some(raw) => Some(resolve_recorder(&c, raw)?),
+    };
     let supervision = match &file.supervision {
         None => Supervision::default(),
         Some(raw) => resolve_supervision(&c, raw)?,
@@ -327,7 +331,39 @@ pub(crate) fn resolve(
         igtl,
         display,
         monitor,
+        recorder,
         supervision,
+    })
+}
+
+fn resolve_recorder(c: &Checker, raw: &raw::Recorder) -> Result<Recorder, ConfigError> {
+    if raw.dir.get_ref().trim().is_empty() {
+        return Err(c.at(raw.dir.span(), "recorder.dir must not be empty"));
+    }
+    let compression = match &raw.compression {
+        None => "zstd".to_string(),
+        Some(name) if ["none", "lz4", "zstd"].contains(&name.get_ref().as_str()) => {
+            name.get_ref().clone()
+        }
+        Some(name) => {
+            return Err(c.at(
+                name.span(),
+                "recorder.compression must be \"none\", \"lz4\" or \"zstd\"",
+            ));
+        }
+    };
+    let mut services = Vec::new();
+    for pattern in raw.services.iter().flatten() {
+        if pattern.get_ref().trim().is_empty() {
+            return Err(c.at(pattern.span(), "recorder.services: an empty pattern"));
+        }
+        services.push(pattern.get_ref().clone());
+    }
+    Ok(Recorder {
+        enabled: raw.enabled.unwrap_or(true),
+        dir: c.beside_file(raw.dir.get_ref()),
+        services,
+        compression,
     })
 }
 

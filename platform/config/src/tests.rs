@@ -692,3 +692,33 @@ fn liveness_and_supervision_have_documented_defaults_and_checked_values() {
         "{err}"
     );
 }
+
+#[test]
+fn a_recorder_resolves_beside_the_file_and_bad_values_are_refused() {
+    let d = resolve(&format!(
+        "{}\n[recorder]\ndir = \"recordings\"\n",
+        minimal()
+    ))
+    .unwrap();
+    let recorder = d.recorder.unwrap();
+    assert!(recorder.enabled);
+    assert!(recorder.dir.ends_with("recordings"));
+    assert_eq!(recorder.compression, "zstd");
+    assert!(recorder.services.is_empty());
+    assert!(resolve(&minimal()).unwrap().recorder.is_none());
+    for (table, expected) in [
+        ("dir = \" \"", "recorder.dir must not be empty"),
+        (
+            "dir = \"r\"\ncompression = \"gzip\"",
+            "recorder.compression must be",
+        ),
+        ("dir = \"r\"\nservices = [\"\"]", "an empty pattern"),
+        ("compression = \"lz4\"", "missing field `dir`"),
+        ("dir = \"r\"\nrate = 3", "unknown field `rate`"),
+    ] {
+        let err = resolve(&format!("{}\n[recorder]\n{table}\n", minimal()))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+    }
+}

@@ -98,6 +98,20 @@ pub fn plan(
             ..Planned::new("monitor", "posebus", args)
         });
     }
+    if let Some(recorder) = deployment.recorder.as_ref().filter(|r| r.enabled) {
+        let mut args = vec![
+            "record".to_string(),
+            "--output-dir".to_string(),
+            recorder.dir.display().to_string(),
+            "--compression".to_string(),
+            recorder.compression.clone(),
+        ];
+        if !recorder.services.is_empty() {
+            args.push("--services".to_string());
+            args.extend(recorder.services.iter().cloned());
+        }
+        plan.push(Planned::new("recorder", "posebus", args));
+    }
     if deployment.display.as_ref().is_some_and(|d| d.enabled) && screen {
         plan.push(Planned {
             viewer: true,

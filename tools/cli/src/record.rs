@@ -5,17 +5,29 @@ use std::io::{IsTerminal as _, Write as _};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::Context as _;
 use posebus_record::recorder::{self, Progress, RecordOptions};
 use posebus_record::{Compression, WriterOptions};
 use posebus_rt::Shutdown;
-use tracing::error;
+use posebus_shm_schema::{HealthState, clock};
+use posebus_transport::HealthReporter;
+use tracing::{error, warn};
 
 /// Arguments of `posebus record`.
 #[derive(clap::Args)]
 pub struct Args {
     /// The file to write (MCAP).
-    #[arg(short = 'o', long)]
-    output: PathBuf,
+    #[arg(
+        short = 'o',
+        long,
+        required_unless_present = "output_dir",
+        conflicts_with = "output_dir"
+    )]
+    output: Option<PathBuf>,
+    /// Write `DIR/recording-<unix seconds>-<pid>.mcap` instead (a new file at each start, as
+    /// under `posebus up`, so a restarted recorder never overwrites a cut-short recording).
+    #[arg(long, value_name = "DIR")]
+    output_dir: Option<PathBuf>,
     /// Services to record (`*` matches anything, e.g. `posebus/fused/*`); default: every
     /// posebus service, found again every half second.
     #[arg(long, num_args = 1..)]
@@ -64,9 +76,39 @@ fn show(progress: &Progress, tty: bool) {
     let _ = err.flush();
 }
 
+/// The file to record into: `--output`, or a new name in `--output-dir`.
+fn output_path(args: &Args) -> anyhow::Result<PathBuf> {
+    if let Some(path) = &args.output {
+        return Ok(path.clone());
+    }
+    let dir = args
+        .output_dir
+        .as_ref()
+        .expect("clap requires --output or --output-dir");
+    posebus_rt::files::create_private_dir(dir)
+        .with_context(|| format!("creating {}", dir.display()))?;
+    let unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    Ok(dir.join(format!("recording-{unix_s}-{}.mcap", std::process::id())))
+}
+
 fn record(args: &Args) -> anyhow::Result<()> {
     let shutdown = Shutdown::install()?;
     let node = posebus_transport::create_node("posebus-record")?;
+    let output = output_path(args)?;
+    // Reported like every process of a deployment; a second recorder beside the
+    // deployment's records without reporting.
+    let mut health = match HealthReporter::open(&node, "recorder") {
+        Ok(mut health) => {
+            health.set_state(HealthState::Streaming, "recording");
+            Some(health)
+        }
+        Err(e) => {
+            warn!("the recorder's health is not reported: {e}");
+            None
+        }
+    };
     let options = RecordOptions {
         patterns: args.services.clone(),
         duration_ns: args.duration.map(|d| (d * 1e9) as u64),
@@ -77,9 +119,16 @@ fn record(args: &Args) -> anyhow::Result<()> {
         },
     };
     let tty = std::io::stderr().is_terminal();
-    let summary = recorder::record(&node, &args.output, &options, shutdown.flag(), |p| {
+    let summary = recorder::record(&node, &output, &options, shutdown.flag(), |p| {
+        if let Some(health) = &mut health {
+            health.counters().published = p.messages_written;
+            health.tick(clock::now_ns());
+        }
         show(p, tty)
     })?;
+    if let Some(health) = &mut health {
+        health.set_state(HealthState::Stopping, "recording finalized");
+    }
     if tty {
         eprintln!();
     }

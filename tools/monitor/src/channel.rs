@@ -49,6 +49,9 @@ pub fn processes(d: &Deployment) -> Vec<String> {
         names.push("igtl".to_string());
     }
     names.extend(d.robot_loops.iter().map(|r| r.name.clone()));
+    if d.recorder.as_ref().is_some_and(|r| r.enabled) {
+        names.push("recorder".to_string());
+    }
     names
 }
 

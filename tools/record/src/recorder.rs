@@ -360,7 +360,9 @@ pub fn record(
                 channels: recorded.len(),
                 samples,
                 messages_written: written.load(Ordering::Relaxed),
-                file_bytes: std::fs::metadata(path).map(|m| m.len()).unwrap_or(0),
+                file_bytes: std::fs::metadata(posebus_rt::files::partial_path(path))
+                    .map(|m| m.len())
+                    .unwrap_or(0),
                 lost: recorded.iter().map(|c| c.port.counters().lost).sum(),
             });
         }

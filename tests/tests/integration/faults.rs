@@ -1,4 +1,5 @@
-//! Faults: a simulator killed mid-stream, restarted; bad samples; bad configuration.
+//! Faults: a simulator killed mid-stream, restarted; bad samples; bad configuration; the fault
+//! suite (every process kind killed and stopped under `posebus up`).
 
 use std::time::{Duration, Instant};
 
@@ -339,4 +340,66 @@ fn a_stopped_optical_driver_with_em_alive_is_reported_lost_not_optical() {
         assert!(d.terminate().success());
     }
     assert!(sim.terminate().success());
+}
+
+/// The fault suite (see `posebus_tests::faults`): every process kind of a deployment under
+/// `posebus up` killed and stopped once; every status true, every pose back, `posebus up`
+/// exits 0 and no shared memory is left. `cargo bench -p posebus-tests --bench faults`
+/// repeats it and prints the table.
+#[test]
+fn fault_suite_every_process_killed_and_stopped_under_posebus_up() {
+    use posebus_tests::faults::{Effect, Fault, Suite, TARGETS, table};
+
+    let _watchdog = Watchdog::start("fault suite", Duration::from_secs(400));
+    let ns = Namespace::new("suite");
+    let mut suite = Suite::start(&ns);
+    assert!(
+        suite.wait_steady(Duration::from_secs(60)),
+        "the deployment never became steady:\n{}",
+        suite.up.stderr()
+    );
+    let mut outcomes = Vec::new();
+    for target in TARGETS {
+        for fault in Fault::ALL {
+            let outcome = suite.inject(target, fault, Duration::from_secs(25));
+            eprintln!("{outcome:?}");
+            outcomes.push(outcome);
+            assert!(
+                suite.wait_steady(Duration::from_secs(30)),
+                "not steady again after {} {}:\n{}",
+                fault.name(),
+                target.name,
+                suite.up.stderr()
+            );
+        }
+    }
+    let (clean, output) = suite.stop();
+    let leftovers = posebus_tests::faults::leftovers(&ns);
+    eprintln!("{}", table(&outcomes, leftovers.len()));
+    assert!(clean, "posebus up did not exit 0:\n{output}");
+    for o in &outcomes {
+        let what = format!("{} {}", o.fault.name(), o.target.name);
+        assert_eq!(o.false_statuses, 0, "{what}: false statuses: {o:?}");
+        assert!(o.recovered_after_ms.is_some(), "{what}: never back: {o:?}");
+        if o.target.effect == Effect::Bystander {
+            assert_eq!(o.bystander_invalid, 0, "{what}: {o:?}");
+        } else {
+            // Judged on the engine's tick stamps (the consumer's reading, for the fusion):
+            // a stalled vCPU may delay when the consumer reads, not what the poses say.
+            let honest = o
+                .honest_after_ms
+                .unwrap_or_else(|| panic!("{what}: never an honest status: {o:?}"));
+            let slack_ms = if o.target.effect == Effect::Fusion {
+                300.0
+            } else {
+                1.0
+            };
+            assert!(
+                honest <= o.honest_bound_ms + slack_ms,
+                "{what}: honest after {honest:.1} ms, bound {:.1} ms",
+                o.honest_bound_ms
+            );
+        }
+    }
+    assert!(leftovers.is_empty(), "shared memory left: {leftovers:?}");
 }

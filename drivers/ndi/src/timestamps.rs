@@ -11,7 +11,8 @@
 //!
 //! Every sample gets a time: gaps in the frame numbers are fine (the fit is in frame
 //! numbers), a 32-bit counter that wraps is unwrapped, and a counter that jumps backwards
-//! (the device was reset) or a sample far off the line (the host was suspended) restarts
+//! (the device was reset), a sample far off the line (the host was suspended) or one that
+//! arrives well before the line says it was measured (the counter jumped forward) restarts
 //! the fit. Times are strictly increasing and never later than the arrival.
 
 /// Frames in the fitting window (about 2 s at 60 Hz).
@@ -22,6 +23,12 @@ const MIN_FIT: usize = 8;
 
 /// A sample this far off the current line (either way) restarts the fit, ns.
 const RESTART_AFTER_NS: f64 = 500e6;
+
+/// A sample that arrives this many frame periods before the line says it was measured
+/// restarts the fit (once the line rests on a few samples): delays only make samples late,
+/// so the counter jumped forward without the time passing (a device hiccup), and the old
+/// line would stamp the new frames late.
+const EARLY_RESTART_PERIODS: f64 = 3.0;
 
 /// What happened to one sample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -132,7 +139,10 @@ impl FrameClock {
             };
         }
         if let Some(predicted) = self.predict(frame)
-            && (arrival_ns as f64 - predicted).abs() > RESTART_AFTER_NS
+            && ((arrival_ns as f64 - predicted).abs() > RESTART_AFTER_NS
+                || (self.len >= MIN_FIT
+                    && predicted - arrival_ns as f64
+                        > EARLY_RESTART_PERIODS * self.nominal_period_ns))
         {
             self.restart();
             event = Event::Restarted;
@@ -339,6 +349,35 @@ mod tests {
             assert!(out.t_ns > restarted.t_ns);
         }
         assert_eq!(clock.restarts(), 1);
+    }
+
+    #[test]
+    fn a_counter_jumping_forward_never_stamps_later_than_arrival_and_follows_the_new_line() {
+        // Small (a third of a second) and large (a minute) jumps of the counter while the
+        // device's real frames go on at 60 Hz.
+        for jump in [20u32, 3600] {
+            let mut clock = FrameClock::new(PERIOD);
+            let arrival = |k: u64| 1_000_000_000 + k * 16_666_667 + 2_000_000;
+            let mut last = 0;
+            for k in 0..400u64 {
+                let frame = 500 + k as u32 + if k >= 200 { jump } else { 0 };
+                let out = clock.filter(frame, arrival(k));
+                assert!(
+                    out.t_ns <= arrival(k),
+                    "jump {jump}, frame {k}: later than arrival"
+                );
+                assert!(out.t_ns > last, "jump {jump}, frame {k}: not increasing");
+                last = out.t_ns;
+                if k >= 210 {
+                    // A few frames after the jump, back on the (shifted) line.
+                    let lag = arrival(k) - out.t_ns;
+                    assert!(
+                        lag < 5_000_000,
+                        "jump {jump}, frame {k}: {lag} ns behind arrival"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

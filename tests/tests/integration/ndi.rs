@@ -33,10 +33,19 @@ struct Seen {
     /// Frames seen per tool name.
     per_tool: std::collections::BTreeMap<String, u64>,
     max_device_frame: u64,
+    /// Per frame: its device frame number, when it arrived and how much earlier it was
+    /// measured (`t_arrival - t_meas`), ns.
+    lags: Vec<(u64, u64, u64)>,
 }
 
 impl Seen {
-    fn stamp(&mut self, frame: u64, t_meas: u64) {
+    fn stamp(&mut self, stamp: &posebus_shm_schema::Stamp) {
+        let (frame, t_meas) = (stamp.device_frame, stamp.t_meas_ns);
+        self.lags.push((
+            frame,
+            stamp.t_arrival_ns,
+            stamp.t_arrival_ns.saturating_sub(t_meas),
+        ));
         self.frames += 1;
         self.first_frame.get_or_insert(frame);
         if self.frames > 1 {
@@ -55,7 +64,7 @@ impl Seen {
     /// the rigid body (within noise), and the device's transform must map the geometry
     /// onto them.
     fn optical(&mut self, frame: &OpticalFrame) {
-        self.stamp(frame.stamp.device_frame, frame.stamp.t_meas_ns);
+        self.stamp(&frame.stamp);
         let model: Vec<Vector3<f64>> = MARKERS.iter().map(|m| Vector3::from(*m)).collect();
         for tool in frame.tools() {
             let name = tool.name.as_str().unwrap_or("?").to_string();
@@ -98,7 +107,7 @@ impl Seen {
     }
 
     fn em(&mut self, frame: &EmFrame) {
-        self.stamp(frame.stamp.device_frame, frame.stamp.t_meas_ns);
+        self.stamp(&frame.stamp);
         for sensor in frame.sensors() {
             let name = sensor.name.as_str().unwrap_or("?").to_string();
             *self.per_tool.entry(name.clone()).or_default() += 1;
@@ -487,6 +496,88 @@ fn line_faults_are_counted_never_published_and_the_driver_recovers() {
         watcher.states
     );
     println!("line faults: {summary}");
+}
+
+/// The median of `values`, ns.
+fn median(mut values: Vec<u64>) -> u64 {
+    values.sort_unstable();
+    values.get(values.len() / 2).copied().unwrap_or(0)
+}
+
+#[test]
+fn a_frame_counter_that_jumps_forward_is_followed_without_stamping_frames_late() {
+    let _watchdog = Watchdog::start("frame jump", Duration::from_secs(120));
+    let ns = Namespace::new("ndijump");
+    let config = ns.file("deployment.toml", &deployment("polaris", &Setup::default()));
+    let config = config.to_str().unwrap();
+    let link = posebus_config::runtime_dir_for(&ns.prefix).join("optical-link");
+    let node = ns.node("test");
+    let mut watcher = Watcher::open(&ns, &node);
+    // A third of a second of frames skipped at 5 s (within the line's restart bound), a
+    // minute at 9 s.
+    let mut emulator = ns.spawn(
+        "posebus-sim",
+        &[
+            "ndi",
+            "--model",
+            "polaris",
+            "--link",
+            link.to_str().unwrap(),
+            "--config",
+            config,
+            "--fault",
+            "frame-jump@5+0.333",
+            "--fault",
+            "frame-jump@9+60",
+        ],
+    );
+    let optical = driver(&ns, config, "optical");
+    watcher.watch(Duration::from_secs(13));
+    let summary = summary(optical);
+    assert!(emulator.terminate().success(), "{}", emulator.stderr());
+    let seen = &watcher.seen_optical;
+    assert_clean("frame jumps", seen);
+    assert!(
+        number(&summary, "clock_restarts") >= 2.0,
+        "each jump restarts the frame clock's line: {summary}"
+    );
+    // The two jumps, found in the published frame numbers.
+    let jumps: Vec<(usize, u64)> = seen
+        .lags
+        .windows(2)
+        .enumerate()
+        .filter(|(_, w)| w[1].0 > w[0].0 + 15)
+        .map(|(i, w)| (i + 1, w[1].0 - w[0].0))
+        .collect();
+    assert_eq!(jumps.len(), 2, "{jumps:?}");
+    assert!(
+        (18..=40).contains(&jumps[0].1) && jumps[1].1 >= 3500,
+        "{jumps:?}"
+    );
+    // Around each jump the frames are stamped as before it: the median of arrival minus
+    // measurement over the 1.5 s after a jump (from its 10th frame on) is that of the 1.5 s
+    // before, within 2 ms.
+    for (at, size) in &jumps {
+        let arrival = seen.lags[*at].1;
+        let window = |from: u64, to: u64| -> Vec<u64> {
+            seen.lags
+                .iter()
+                .filter(|(_, t, _)| (from..to).contains(t))
+                .map(|(_, _, lag)| *lag)
+                .collect()
+        };
+        let before = median(window(arrival - 1_500_000_000, arrival));
+        let after = median(window(
+            seen.lags[(*at + 10).min(seen.lags.len() - 1)].1,
+            arrival + 1_500_000_000,
+        ));
+        assert!(
+            before.abs_diff(after) < 2_000_000,
+            "jump by {size} frames: measured {:.1} ms before arrival before it, {:.1} ms after",
+            before as f64 * 1e-6,
+            after as f64 * 1e-6
+        );
+    }
 }
 
 #[test]

@@ -481,6 +481,15 @@ impl EmulatedDevice {
         (index, at)
     }
 
+    /// Jumps the frame counter forward by `seconds` of frames (no time passes); returns by
+    /// how many frames.
+    pub fn jump_frames(&mut self, seconds: f64) -> u32 {
+        let frames = (seconds * 1e9 / self.period_ns).round() as u32;
+        self.frame_start = self.frame_start.wrapping_add(frames);
+        self.cache = None;
+        frames
+    }
+
     fn frame_number(&self, index: u64) -> u32 {
         // The device's 32-bit counter wraps.
         self.frame_start.wrapping_add(index as u32)

@@ -43,6 +43,10 @@ pub enum FaultKind {
     HangUp,
     /// Random bytes sent in between replies, unasked.
     Garbage,
+    /// At the start, the frame counter jumps forward by the duration's worth of frames
+    /// while no time passes (a firmware hiccup); the duration is the size of the jump, not
+    /// how long it lasts.
+    FrameJump,
 }
 
 /// A fault and when it is active: `KIND@START_S+DURATION_S` on the command line (e.g.
@@ -77,9 +81,11 @@ impl FromStr for Fault {
             "silence" => FaultKind::Silence,
             "hang-up" => FaultKind::HangUp,
             "garbage" => FaultKind::Garbage,
+            "frame-jump" => FaultKind::FrameJump,
             other => {
                 return Err(format!(
-                    "{other:?} is not a fault (bit-flip, drop-byte, truncate, silence, hang-up, garbage)"
+                    "{other:?} is not a fault (bit-flip, drop-byte, truncate, silence, hang-up, \
+                     garbage, frame-jump)"
                 ));
             }
         };
@@ -209,6 +215,7 @@ pub fn run(
     let mut line_started_ns = 0;
     let mut buffer = [0u8; 512];
     let mut next_garbage_ns = 0;
+    let mut jumps_made = 0;
     loop {
         let now = clock::now_ns();
         if shutdown.requested() || until_ns.is_some_and(|end| now >= end) {
@@ -221,6 +228,18 @@ pub fn run(
                 .iter()
                 .any(|f| f.kind == kind && f.active(t_s))
         };
+
+        // The frame counter's jumps, each once.
+        let due_jump = options
+            .faults
+            .iter()
+            .filter(|f| f.kind == FaultKind::FrameJump && t_s >= f.start_s)
+            .nth(jumps_made);
+        if let Some(jump) = due_jump {
+            jumps_made += 1;
+            let frames = device.jump_frames(jump.duration_s);
+            info!("frame counter jumped forward by {frames} frames");
+        }
 
         // The cable.
         if active(FaultKind::HangUp) {

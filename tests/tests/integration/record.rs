@@ -481,6 +481,75 @@ with open(sys.argv[1], "rb") as f:
 }
 
 #[test]
+fn a_full_disk_stops_the_recording_readable_up_to_its_last_chunk_and_reports_the_loss() {
+    use std::os::unix::process::CommandExt as _;
+    let _watchdog = Watchdog::start("full disk test", Duration::from_secs(120));
+    let ns = Namespace::new("full");
+    let config = config(&ns);
+    let requested = out_path(&ns, "full.mcap");
+    let partial = posebus_rt::files::partial_path(&requested);
+    let mut sim = ns.spawn("posebus-sim", &["--config", config.to_str().unwrap()]);
+    // A file-size limit stands for the full disk: writes past 4 MB fail (EFBIG).
+    const LIMIT: u64 = 4_000_000;
+    let mut command = ns.command("posebus");
+    command.args([
+        "record",
+        "-o",
+        requested.to_str().unwrap(),
+        "--compression",
+        "none",
+    ]);
+    // SAFETY: setrlimit is async-signal-safe and touches only the child.
+    unsafe {
+        command.pre_exec(|| {
+            let limit = libc::rlimit {
+                rlim_cur: LIMIT,
+                rlim_max: LIMIT,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &limit) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let mut recorder = posebus_tests::Proc::spawn("posebus record", command);
+    let status = recorder
+        .wait_timeout(Duration::from_secs(60))
+        .unwrap_or_else(|| {
+            panic!(
+                "the recorder went on past the limit:\n{}",
+                recorder.stderr()
+            )
+        });
+    sim.terminate();
+    let stderr = recorder.stderr();
+    assert_eq!(status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("the recording stopped") && stderr.contains("File too large"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("the rest is lost"), "{stderr}");
+    assert!(
+        !requested.exists(),
+        "a cut recording never takes the final name"
+    );
+    let size = std::fs::metadata(&partial).unwrap().len();
+    assert!(size <= LIMIT, "{size} bytes");
+    let inspected = run(&ns, &["inspect", partial.to_str().unwrap()]);
+    assert!(inspected.status.success(), "{}", text(&inspected.stderr));
+    let report = text(&inspected.stdout);
+    assert!(report.contains("NOT FINALIZED"), "{report}");
+    let mut messages = 0;
+    let scanned = scan(&partial, Strictness::Strict, |_| {
+        messages += 1;
+        true
+    })
+    .unwrap();
+    assert!(!scanned.finalized);
+    assert!(messages > 1000, "{messages} messages readable: {report}");
+}
+
+#[test]
 fn a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk() {
     let _watchdog = Watchdog::start("killed recorder test", Duration::from_secs(120));
     let ns = Namespace::new("kill");

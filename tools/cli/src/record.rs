@@ -95,6 +95,10 @@ fn output_path(args: &Args) -> anyhow::Result<PathBuf> {
 
 fn record(args: &Args) -> anyhow::Result<()> {
     let shutdown = Shutdown::install()?;
+    // Past a file-size limit (`ulimit -f`) a write then fails (EFBIG) as on a full disk, and
+    // the recorder reports it, instead of being killed by SIGXFSZ unannounced.
+    // SAFETY: setting a signal's disposition to "ignore" has no preconditions.
+    unsafe { libc::signal(libc::SIGXFSZ, libc::SIG_IGN) };
     let node = posebus_transport::create_node("posebus-record")?;
     let output = output_path(args)?;
     // Reported like every process of a deployment; a second recorder beside the

@@ -121,6 +121,24 @@ pub enum RecordError {
     /// The writer thread could not be started or died.
     #[error("the writer thread failed: {0}")]
     Writer(String),
+    /// Writing failed mid-recording (the disk full, a file-size limit): the recording
+    /// stopped, and what was written stays readable up to its last complete chunk.
+    #[error(
+        "the recording stopped: {reason}; {received} samples received, {written} messages \
+         handed to the file; {} holds them up to its last complete chunk (posebus inspect \
+         reads it), the rest is lost",
+        partial.display()
+    )]
+    Cut {
+        /// Why writing failed.
+        reason: String,
+        /// Samples received until the stop.
+        received: u64,
+        /// Messages handed to the MCAP writer (some may be in the unwritten last chunk).
+        written: u64,
+        /// The file cut short.
+        partial: std::path::PathBuf,
+    },
 }
 
 /// Whether `name` matches `pattern` (`*` matches any run of characters, also `/`).
@@ -422,7 +440,12 @@ pub fn record(
         .join()
         .map_err(|_| RecordError::Writer("the writer thread panicked".into()))?;
     // The writer's own error first: it is why the hand-over failed, if it did.
-    let (messages_written, payload_bytes) = totals?;
+    let (messages_written, payload_bytes) = totals.map_err(|e| RecordError::Cut {
+        reason: error_chain(&e),
+        received: samples,
+        written: written.load(Ordering::Relaxed),
+        partial: posebus_rt::files::partial_path(path),
+    })?;
     if let Some(e) = failure {
         return Err(e);
     }
@@ -436,6 +459,21 @@ pub fn record(
         payload_bytes,
         file_bytes: std::fs::metadata(path).map(|m| m.len()).unwrap_or(0),
     })
+}
+
+/// An error and its sources, `: `-separated (the OS error is at the bottom).
+fn error_chain(error: &dyn std::error::Error) -> String {
+    let mut text = error.to_string();
+    let mut source = error.source();
+    while let Some(e) = source {
+        let next = e.to_string();
+        if !text.contains(&next) {
+            text.push_str(": ");
+            text.push_str(&next);
+        }
+        source = e.source();
+    }
+    text
 }
 
 fn discover(

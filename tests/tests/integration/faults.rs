@@ -403,3 +403,117 @@ fn fault_suite_every_process_killed_and_stopped_under_posebus_up() {
     }
     assert!(leftovers.is_empty(), "shared memory left: {leftovers:?}");
 }
+
+/// A CPU hog beside the fusion: a thread of higher real-time priority on the fusion's CPU,
+/// busy 30 ms of every 100 ms for 3 s. The fusion's loop is late, and says so (skipped
+/// periods, lateness), and never publishes two poses for one tick or a tick out of order.
+#[test]
+fn a_cpu_hog_beside_the_fusion_is_counted_and_never_doubles_a_tick() {
+    use posebus_rt::{RealtimeRequest, realtime};
+    let _watchdog = Watchdog::start("cpu hog", Duration::from_secs(120));
+    let ns = Namespace::new("hog");
+    let text = posebus_tests::direct_default_deployment();
+    let deployment = Deployment::from_toml(&text, "hog").unwrap();
+    let period = deployment.engine.period_ns;
+    let config = ns.file("direct.toml", &text);
+    let config = config.to_str().unwrap();
+    let node = ns.node("test");
+    let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
+    let mut stats_sub = Subscriber::<EngineStats>::open(&node, ENGINE_STATS, 16).unwrap();
+    let mut sim = ns.spawn("posebus-sim", &["--config", config]);
+    let mut fusion = ns.spawn("posebus-fusion", &["--config", config]);
+    let mut poses = Vec::new();
+    assert!(
+        wait_until(Duration::from_secs(20), || {
+            drain(&mut fused, &mut poses);
+            poses.iter().any(|p| p.valid == 1)
+        }),
+        "never valid: {}",
+        fusion.stderr()
+    );
+    let latest_stats = |sub: &mut Subscriber<EngineStats>| {
+        let mut last = None;
+        while let Some(s) = sub.receive().unwrap() {
+            last = Some(*s);
+        }
+        last
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    let before = latest_stats(&mut stats_sub).expect("engine stats");
+    poses.clear();
+
+    let fusion_cpu = deployment.engine.realtime.cpu;
+    let fusion_priority = deployment.engine.realtime.fifo_priority.unwrap_or(1);
+    let hog = std::thread::spawn(move || {
+        let setup = realtime::apply(&RealtimeRequest {
+            cpu: fusion_cpu,
+            fifo_priority: Some((fusion_priority + 10).min(99)),
+            lock_memory: false,
+            cpu_dma_latency_us: None,
+        });
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(3) {
+            let burst = Instant::now();
+            while burst.elapsed() < Duration::from_millis(30) {
+                std::hint::spin_loop();
+            }
+            std::thread::sleep(Duration::from_millis(70));
+        }
+        setup.status
+    });
+    while !hog.is_finished() {
+        drain(&mut fused, &mut poses);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let hog_status = hog.join().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    drain(&mut fused, &mut poses);
+    let after = latest_stats(&mut stats_sub).expect("engine stats");
+    sim.terminate();
+    fusion.terminate();
+
+    assert!(poses.len() > 1000, "{} poses", poses.len());
+    for pair in poses.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        assert_eq!(
+            b.seq,
+            a.seq + 1,
+            "a pose lost or repeated around tick {}",
+            a.t_tick_ns
+        );
+        assert!(
+            b.t_tick_ns > a.t_tick_ns,
+            "two poses for one tick, or out of order"
+        );
+        assert_eq!(
+            (b.t_tick_ns - a.t_tick_ns) % period,
+            0,
+            "ticks off the period grid"
+        );
+    }
+    let skipped = after.skipped_periods - before.skipped_periods;
+    let ticks = after.ticks - before.ticks;
+    let missing_ticks = poses
+        .windows(2)
+        .map(|w| (w[1].t_tick_ns - w[0].t_tick_ns) / period - 1)
+        .sum::<u64>();
+    eprintln!(
+        "hog {hog_status:?}: {ticks} ticks, {skipped} skipped periods, lateness max {:.1} ms, \
+         {missing_ticks} ticks without a pose",
+        after.lateness_max_ns as f64 * 1e-6
+    );
+    // Every tick without a pose is a period the loop counted as skipped.
+    assert!(
+        skipped >= missing_ticks,
+        "{skipped} skipped, {missing_ticks} missing"
+    );
+    if hog_status.fifo_priority.is_some() && hog_status.pinned_cpu.is_some() {
+        // A real-time hog on the loop's CPU: the loop was held off, and counted it.
+        assert!(
+            skipped > 0 && after.lateness_max_ns > 10_000_000,
+            "a hog that held the CPU 30 ms at a time went unnoticed: {skipped} skipped, \
+             lateness max {} ns",
+            after.lateness_max_ns
+        );
+    }
+}

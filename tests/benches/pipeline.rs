@@ -126,7 +126,10 @@ fn direct_config(ns: &Namespace) -> String {
 fn posebus_round(seconds: u64) -> ((u64, u64, u64, usize), u64) {
     let ns = Namespace::new("bench_posebus");
     let node = ns.node("bench");
-    let mut reader = PoseReader::open(&node, "pointer").expect("reader");
+    // The simulator's poses: accepted for the measurement.
+    let mut reader = PoseReader::open(&node, "pointer")
+        .expect("reader")
+        .accepting(posebus_shm_schema::provenance::ALL);
     let config = direct_config(&ns);
     let _sim = ns.spawn("posebus-sim", &["--config", &config]);
     let mut fusion = ns.spawn("posebus-fusion", &["--config", &config]);

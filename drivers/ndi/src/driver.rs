@@ -21,7 +21,7 @@ use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_shm_schema::{
     EmFrame, EmSensor, HealthState, MAX_MARKERS_PER_TOOL, Name, OpticalFrame, OpticalTool, Pose,
-    Stamp, em_flags, tool_flags,
+    Stamp, em_flags, provenance, tool_flags,
 };
 use posebus_transport::{HealthReporter, Node, Publisher};
 use serde::Serialize;
@@ -112,6 +112,8 @@ pub struct NdiDriver {
     latency_ns: Histogram<u64>,
     reply_bytes: Histogram<u64>,
     period_ns: f64,
+    /// `EMULATED` for a device the deployment has `posebus-sim` emulate, else `LIVE`.
+    provenance: u32,
 }
 
 /// The health channel name of the driver of `device`.
@@ -153,7 +155,13 @@ impl NdiDriver {
         };
         let health = HealthReporter::open(node, &process_name(name))?;
         let period_ns = 1e9 / device.rate_hz;
+        let emulated = device.sim.as_ref().is_some_and(|s| s.emulate.is_some());
         Ok(Self {
+            provenance: if emulated {
+                provenance::EMULATED
+            } else {
+                provenance::LIVE
+            },
             summary: Summary {
                 device: name.to_string(),
                 ..Summary::default()
@@ -402,6 +410,8 @@ impl NdiDriver {
             t_arrival_ns: arrival,
             t_publish_ns: 0,
             device_frame: filtered.frame,
+            provenance: self.provenance,
+            reserved: 0,
         };
         let published = self.publish(session, stamp);
         let done = clock::now_ns();

@@ -12,7 +12,7 @@ use posebus_math::geometry::parts_from_isometry;
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_shm_schema::{
-    EmFrame, HealthState, Name, OpticalFrame, Pose, TruthFrame, TruthTool, services,
+    EmFrame, HealthState, Name, OpticalFrame, Pose, TruthFrame, TruthTool, provenance, services,
 };
 use posebus_transport::{HealthReporter, Node, Publisher};
 use tracing::{info, warn};
@@ -202,6 +202,8 @@ impl DirectSim {
             t_arrival_ns: now,
             t_publish_ns: 0,
             device_frame: frame,
+            provenance: provenance::SIMULATED,
+            reserved: 0,
         };
         let device = &mut self.devices[index];
         let scene_index = device.scene_index;
@@ -250,6 +252,8 @@ impl DirectSim {
             t_arrival_ns: now,
             t_publish_ns: 0,
             device_frame: step,
+            provenance: provenance::SIMULATED,
+            reserved: 0,
         };
         for tool in 0..self.scene.tools.len() {
             let Some(motion) = self.scene.truth(tool, t_s) else {

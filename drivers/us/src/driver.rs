@@ -5,10 +5,10 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use hdrhistogram::Histogram;
-use posebus_config::{Deployment, Device, Driver, UsDevice};
+use posebus_config::{Deployment, Device, Driver, UsDevice, VideoSource};
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
-use posebus_shm_schema::{HealthState, Name, UsFrameHeader};
+use posebus_shm_schema::{HealthState, Name, UsFrameHeader, provenance};
 use posebus_transport::{FramePublishError, FramePublisher, HealthReporter, Node};
 use serde::Serialize;
 use tracing::{info, warn};
@@ -73,6 +73,18 @@ pub struct UsDriver {
     latency_ns: Histogram<u64>,
     /// Frames lost by earlier openings of the source, and frames grabbed but not published.
     lost_before: u64,
+}
+
+impl UsDriver {
+    /// Where its frames come from: a capture device is live, a video file a replay, the
+    /// driver's own pattern simulated.
+    fn provenance(&self) -> u32 {
+        match self.config.source {
+            VideoSource::V4l2(_) => provenance::LIVE,
+            VideoSource::File { .. } => provenance::REPLAY,
+            VideoSource::Synthetic => provenance::SIMULATED,
+        }
+    }
 }
 
 impl UsDriver {
@@ -221,6 +233,7 @@ impl UsDriver {
                     t_meas_ns: grabbed.t_capture_ns.saturating_sub(self.device.latency_ns),
                     t_arrival_ns: grabbed.t_arrival_ns,
                     device_frame: grabbed.source_frame,
+                    provenance: self.provenance(),
                     ..posebus_shm_schema::Stamp::ZERO
                 },
                 spacing_mm: self.config.spacing_mm,

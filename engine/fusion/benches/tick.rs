@@ -48,6 +48,8 @@ fn frame(tools: usize, now: u64, step: u64) -> OpticalFrame {
         t_arrival_ns: now,
         t_publish_ns: 0,
         device_frame: step,
+        provenance: posebus_shm_schema::provenance::SIMULATED,
+        reserved: 0,
     };
     frame.device = Name::new("optical").unwrap();
     for i in 0..tools {

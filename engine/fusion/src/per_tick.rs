@@ -6,7 +6,9 @@ use anyhow::Context as _;
 use nalgebra::Vector3;
 use posebus_config::{Deployment, DeviceKind};
 use posebus_math::estimator::{PoseEstimator, Source};
-use posebus_shm_schema::{EmFrame, FusedPose, MAX_INPUTS, Name, OpticalFrame, ToolStats, status};
+use posebus_shm_schema::{
+    EmFrame, FusedPose, MAX_INPUTS, Name, OpticalFrame, Stamp, ToolStats, status,
+};
 
 use crate::QUEUE_CAPACITY;
 use crate::convert::{
@@ -25,6 +27,8 @@ pub(crate) struct InputBook {
     pub(crate) last_t_meas_ns: u64,
     /// The device counts as lost when its newest frame is older than this.
     silent_after_ns: u64,
+    /// The provenance of its newest frame (0 before the first).
+    provenance: u32,
 }
 
 impl InputBook {
@@ -106,6 +110,7 @@ impl FusionCore {
                 out_of_order: 0,
                 last_t_meas_ns: 0,
                 silent_after_ns: spec.silent_after_ns,
+                provenance: 0,
             });
             input_devices.push(&spec.name);
             Ok(inputs.len() - 1)
@@ -173,7 +178,7 @@ impl FusionCore {
             .iter()
             .filter_map(|tool| optical_measurement(tracks, input, frame, tool));
         enqueue(queue, events, input, found);
-        self.note_frame(input, frame.stamp.t_meas_ns);
+        self.note_frame(input, &frame.stamp);
     }
 
     /// Queues the measurements of the deployment's coils in an EM frame of input `input`.
@@ -185,12 +190,13 @@ impl FusionCore {
             .iter()
             .filter_map(|sensor| em_measurement(tracks, input, frame, sensor));
         enqueue(queue, events, input, found);
-        self.note_frame(input, frame.stamp.t_meas_ns);
+        self.note_frame(input, &frame.stamp);
     }
 
-    fn note_frame(&mut self, input: usize, t_meas_ns: u64) {
+    fn note_frame(&mut self, input: usize, stamp: &Stamp) {
         let book = &mut self.inputs[input];
-        book.last_t_meas_ns = book.last_t_meas_ns.max(t_meas_ns);
+        book.last_t_meas_ns = book.last_t_meas_ns.max(stamp.t_meas_ns);
+        book.provenance = stamp.provenance;
     }
 
     /// Counts a frame of `input` that was dropped for being out of order.
@@ -285,6 +291,11 @@ impl FusionCore {
             }
         }
         out.markers_total = track.markers_total;
+        // Where the pose's inputs come from: a consumer that acts on it judges this too.
+        out.provenance = self.inputs[track.optical_input].provenance
+            | track
+                .em
+                .map_or(0, |(input, _)| self.inputs[input].provenance);
         let valid = out.valid == 1;
         if valid != track.valid {
             track.valid = valid;

@@ -64,6 +64,8 @@ fn fuse_and_count(prefix: &str) {
                 t_arrival_ns: now,
                 t_publish_ns: 0,
                 device_frame: step,
+                provenance: posebus_shm_schema::provenance::SIMULATED,
+                reserved: 0,
             };
             optical.device = Name::new("optical").unwrap();
             scene.measure_optical(optical_index, t_s, |m| {
@@ -81,6 +83,8 @@ fn fuse_and_count(prefix: &str) {
                 t_arrival_ns: now,
                 t_publish_ns: 0,
                 device_frame: step,
+                provenance: posebus_shm_schema::provenance::SIMULATED,
+                reserved: 0,
             };
             em.device = Name::new("em").unwrap();
             scene.measure_em(em_index, t_s, |c| {

@@ -40,6 +40,8 @@ fn the_input_driven_poll_allocates_nothing_while_fusing_and_publishing() {
         t_arrival_ns: t + 1_000_000,
         t_publish_ns: 0,
         device_frame: frame,
+        provenance: posebus_shm_schema::provenance::SIMULATED,
+        reserved: 0,
     };
     let (warm_up, measured) = (1_000u64, 8_000u64);
     let mut poses = Vec::with_capacity(20_000);

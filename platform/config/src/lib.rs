@@ -610,6 +610,10 @@ pub struct RobotLoop {
     pub phase_ns: u64,
     /// Real-time setup of its loop thread.
     pub realtime: RealtimeRequest,
+    /// The provenance it acts on (`accept` in the file: `live`, `emulated`, `simulated`,
+    /// `replay`; default `["live"]`), as `posebus_shm_schema::provenance` bits: a pose fused
+    /// from anything else is never acted on.
+    pub accept_provenance: u32,
 }
 
 /// The OpenIGTLink server (`posebus igtl`) that `posebus up` starts.

@@ -255,4 +255,5 @@ pub struct RobotLoop {
     pub rate_hz: Option<Spanned<f64>>,
     pub phase_us: Option<Spanned<f64>>,
     pub realtime: Option<Realtime>,
+    pub accept: Option<Vec<Spanned<String>>>,
 }

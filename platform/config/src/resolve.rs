@@ -265,6 +265,33 @@ pub(crate) fn resolve(
             )? * 1e3)
                 .round() as u64,
             realtime: c.realtime(&raw_loop.realtime, &format!("{key}.realtime"))?,
+            accept_provenance: match &raw_loop.accept {
+                None => posebus_shm_schema::provenance::LIVE,
+                Some(names) => {
+                    let mut bits = 0;
+                    for name in names {
+                        bits |= posebus_shm_schema::provenance::parse(name.get_ref()).ok_or_else(
+                            || {
+                                c.at(
+                                    name.span(),
+                                    format!(
+                                        "{key}.accept: {:?} is not a provenance (live, \
+                                         emulated, simulated, replay)",
+                                        name.get_ref()
+                                    ),
+                                )
+                            },
+                        )?;
+                    }
+                    if bits == 0 {
+                        return Err(c.at(
+                            raw_loop.tool.span(),
+                            format!("{key}.accept is empty: the loop would act on nothing"),
+                        ));
+                    }
+                    bits
+                }
+            },
         });
     }
     let igtl = match &file.igtl {

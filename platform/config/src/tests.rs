@@ -722,3 +722,33 @@ fn a_recorder_resolves_beside_the_file_and_bad_values_are_refused() {
         assert!(err.contains(expected), "{expected:?} not in {err}");
     }
 }
+
+#[test]
+fn a_robot_loop_acts_on_live_poses_unless_its_deployment_accepts_more() {
+    use posebus_shm_schema::provenance;
+    let text = |accept: &str| {
+        format!(
+            "{}\n[[robot_loops]]\ntool = \"pointer\"\n{accept}\n",
+            minimal()
+        )
+    };
+    let d = resolve(&text("")).unwrap();
+    assert_eq!(d.robot_loops[0].accept_provenance, provenance::LIVE);
+    let d = resolve(&text("accept = [\"live\", \"replay\"]")).unwrap();
+    assert_eq!(
+        d.robot_loops[0].accept_provenance,
+        provenance::LIVE | provenance::REPLAY
+    );
+    let embedded = Deployment::embedded_default();
+    assert_eq!(
+        embedded.robot_loops[0].accept_provenance,
+        provenance::LIVE | provenance::EMULATED | provenance::SIMULATED
+    );
+    for (accept, expected) in [
+        ("accept = [\"video\"]", "is not a provenance"),
+        ("accept = []", "accept is empty"),
+    ] {
+        let err = resolve(&text(accept)).unwrap_err().to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+    }
+}

@@ -10,9 +10,11 @@
 
 #include <stdint.h>
 
-// Version of the sample layouts. It is part of every iceoryx2 type name (`...v1`), so
-// processes built against different layouts refuse to share a service.
-#define POSEBUS_SCHEMA_VERSION 1
+// Version of the sample layouts. It is part of every iceoryx2 type name (`...v2`), so
+// processes built against different layouts refuse to share a service, and recordings of
+// another version are recognized and refused. Version 2 added the provenance of samples
+// and fused poses.
+#define POSEBUS_SCHEMA_VERSION 2
 
 // Maximum number of tools in one optical frame, and of fused tools in a deployment.
 #define POSEBUS_MAX_TOOLS 16
@@ -44,6 +46,19 @@
 
 // Largest deviation of a quaternion's norm from 1 accepted in a sample.
 #define POSEBUS_UNIT_QUATERNION_TOLERANCE 1e-3
+
+// A real device, read by its driver.
+#define PosebusLIVE (1 << 0)
+
+// An emulated device (`posebus-sim` playing it on a pseudo-terminal), read by the
+// driver as if it were real.
+#define PosebusEMULATED (1 << 1)
+
+// Made up by a simulator (the scene's frames published directly, a synthetic video).
+#define PosebusSIMULATED (1 << 2)
+
+// A recording played back (its times moved to now).
+#define PosebusREPLAY (1 << 3)
 
 // Dimension of the tangent-space state whose covariance [`FusedPose::covariance`] holds:
 // position (3), velocity (3), rotation vector (3), angular velocity (3).
@@ -126,6 +141,10 @@ typedef struct PosebusStamp {
   uint64_t t_publish_ns;
   // The device's own frame counter, unwrapped to 64 bits (0 if the device has none).
   uint64_t device_frame;
+  // Where the sample comes from: exactly one [`provenance`] bit.
+  uint32_t provenance;
+  // Zero (keeps the layout 8-byte aligned; reserved for later use).
+  uint32_t reserved;
 } PosebusStamp;
 
 // One tool as seen by an optical tracker in one frame.
@@ -292,6 +311,11 @@ typedef struct PosebusFusedPose {
   // 1 if the pose was valid when published (initialized and its newest measurement
   // younger than `valid_for_ns` at the tick), else 0.
   uint32_t valid;
+  // [`provenance`](crate::provenance) bits of the inputs the pose comes from (0 before
+  // any input). Only `LIVE` alone is data of a device watching a patient.
+  uint32_t provenance;
+  // Zero (keeps the layout 8-byte aligned; reserved for later use).
+  uint32_t reserved;
 } PosebusFusedPose;
 
 // Counts of durations in log-linear buckets (see the module documentation).
@@ -518,6 +542,10 @@ typedef struct PosebusUsFrameHeader {
 #define POSEBUS_STATUS_FILTER_RESET 0x100u
 #define POSEBUS_STATUS_OPTICAL_LOST 0x200u
 #define POSEBUS_STATUS_EM_LOST 0x400u
+#define POSEBUS_PROVENANCE_LIVE 0x1u
+#define POSEBUS_PROVENANCE_EMULATED 0x2u
+#define POSEBUS_PROVENANCE_SIMULATED 0x4u
+#define POSEBUS_PROVENANCE_REPLAY 0x8u
 #define POSEBUS_RT_FLAG_PINNED 0x1u
 #define POSEBUS_RT_FLAG_FIFO 0x2u
 #define POSEBUS_RT_FLAG_MEMORY_LOCKED 0x4u
@@ -526,21 +554,21 @@ typedef struct PosebusUsFrameHeader {
 #define POSEBUS_PIXEL_FORMAT_BGR8 0x2u
 
 /* iceoryx2 type names of the samples and their parts. */
-#define POSEBUS_TYPE_NAME_NAME "posebus.Name.v1"
-#define POSEBUS_TYPE_NAME_POSE "posebus.Pose.v1"
-#define POSEBUS_TYPE_NAME_STAMP "posebus.Stamp.v1"
-#define POSEBUS_TYPE_NAME_OPTICAL_TOOL "posebus.OpticalTool.v1"
-#define POSEBUS_TYPE_NAME_OPTICAL_FRAME "posebus.OpticalFrame.v1"
-#define POSEBUS_TYPE_NAME_EM_SENSOR "posebus.EmSensor.v1"
-#define POSEBUS_TYPE_NAME_EM_FRAME "posebus.EmFrame.v1"
-#define POSEBUS_TYPE_NAME_FUSED_POSE "posebus.FusedPose.v1"
-#define POSEBUS_TYPE_NAME_LATENCY_HISTOGRAM "posebus.LatencyHistogram.v1"
-#define POSEBUS_TYPE_NAME_INPUT_STATS "posebus.InputStats.v1"
-#define POSEBUS_TYPE_NAME_TOOL_STATS "posebus.ToolStats.v1"
-#define POSEBUS_TYPE_NAME_ENGINE_STATS "posebus.EngineStats.v1"
-#define POSEBUS_TYPE_NAME_HEALTH "posebus.Health.v1"
-#define POSEBUS_TYPE_NAME_TRUTH_TOOL "posebus.TruthTool.v1"
-#define POSEBUS_TYPE_NAME_TRUTH_FRAME "posebus.TruthFrame.v1"
-#define POSEBUS_TYPE_NAME_US_FRAME_HEADER "posebus.UsFrameHeader.v1"
+#define POSEBUS_TYPE_NAME_NAME "posebus.Name.v2"
+#define POSEBUS_TYPE_NAME_POSE "posebus.Pose.v2"
+#define POSEBUS_TYPE_NAME_STAMP "posebus.Stamp.v2"
+#define POSEBUS_TYPE_NAME_OPTICAL_TOOL "posebus.OpticalTool.v2"
+#define POSEBUS_TYPE_NAME_OPTICAL_FRAME "posebus.OpticalFrame.v2"
+#define POSEBUS_TYPE_NAME_EM_SENSOR "posebus.EmSensor.v2"
+#define POSEBUS_TYPE_NAME_EM_FRAME "posebus.EmFrame.v2"
+#define POSEBUS_TYPE_NAME_FUSED_POSE "posebus.FusedPose.v2"
+#define POSEBUS_TYPE_NAME_LATENCY_HISTOGRAM "posebus.LatencyHistogram.v2"
+#define POSEBUS_TYPE_NAME_INPUT_STATS "posebus.InputStats.v2"
+#define POSEBUS_TYPE_NAME_TOOL_STATS "posebus.ToolStats.v2"
+#define POSEBUS_TYPE_NAME_ENGINE_STATS "posebus.EngineStats.v2"
+#define POSEBUS_TYPE_NAME_HEALTH "posebus.Health.v2"
+#define POSEBUS_TYPE_NAME_TRUTH_TOOL "posebus.TruthTool.v2"
+#define POSEBUS_TYPE_NAME_TRUTH_FRAME "posebus.TruthFrame.v2"
+#define POSEBUS_TYPE_NAME_US_FRAME_HEADER "posebus.UsFrameHeader.v2"
 
 #endif  /* POSEBUS_SCHEMA_H */

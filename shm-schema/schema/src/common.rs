@@ -17,7 +17,7 @@ use crate::validate::{InvalidSample, check_pose};
 /// ```
 #[repr(C)]
 #[derive(Clone, Copy, PartialEq, Eq, Hash, ZeroCopySend, Pod, Zeroable)]
-#[type_name("posebus.Name.v1")]
+#[type_name("posebus.Name.v2")]
 pub struct Name {
     /// The UTF-8 bytes, followed by NUL bytes up to the end.
     pub bytes: [u8; NAME_LEN],
@@ -96,7 +96,7 @@ impl core::fmt::Debug for Name {
 /// `p_a = R(q) * p_b + position_mm`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("posebus.Pose.v1")]
+#[type_name("posebus.Pose.v2")]
 pub struct Pose {
     /// Translation in millimetres.
     pub position_mm: [f64; 3],
@@ -125,7 +125,7 @@ impl Pose {
 /// All times are nanoseconds of the host's `CLOCK_MONOTONIC`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("posebus.Stamp.v1")]
+#[type_name("posebus.Stamp.v2")]
 pub struct Stamp {
     /// Per-channel sequence number: 0 for the first sample a publisher sends, +1 for each
     /// next one. A gap means samples were lost; a smaller number means the publisher restarted.
@@ -139,6 +139,55 @@ pub struct Stamp {
     pub t_publish_ns: u64,
     /// The device's own frame counter, unwrapped to 64 bits (0 if the device has none).
     pub device_frame: u64,
+    /// Where the sample comes from: exactly one [`provenance`] bit.
+    pub provenance: u32,
+    /// Zero (keeps the layout 8-byte aligned; reserved for later use).
+    pub reserved: u32,
+}
+
+/// Bits saying where data comes from: one in each sample's [`Stamp::provenance`]; in a
+/// [`FusedPose::provenance`](crate::FusedPose::provenance), one for each kind of input the
+/// pose was fused from. Only [`LIVE`](provenance::LIVE) data comes from a device watching a
+/// patient: consumers that act (a robot) refuse the others unless told otherwise.
+pub mod provenance {
+    /// A real device, read by its driver.
+    pub const LIVE: u32 = 1 << 0;
+    /// An emulated device (`posebus-sim` playing it on a pseudo-terminal), read by the
+    /// driver as if it were real.
+    pub const EMULATED: u32 = 1 << 1;
+    /// Made up by a simulator (the scene's frames published directly, a synthetic video).
+    pub const SIMULATED: u32 = 1 << 2;
+    /// A recording played back (its times moved to now).
+    pub const REPLAY: u32 = 1 << 3;
+    /// Every bit defined in this version.
+    pub const ALL: u32 = (1 << 4) - 1;
+
+    /// The name of each bit, lowest first, as used in JSON, configuration and logs.
+    pub const NAMES: [(u32, &str); 4] = [
+        (LIVE, "live"),
+        (EMULATED, "emulated"),
+        (SIMULATED, "simulated"),
+        (REPLAY, "replay"),
+    ];
+
+    /// The names of the bits set in `bits`, lowest first.
+    ///
+    /// ```
+    /// use posebus_shm_schema::provenance;
+    /// let names: Vec<_> = provenance::names(provenance::LIVE | provenance::REPLAY).collect();
+    /// assert_eq!(names, ["live", "replay"]);
+    /// ```
+    pub fn names(bits: u32) -> impl Iterator<Item = &'static str> {
+        NAMES
+            .iter()
+            .filter(move |(bit, _)| bits & bit != 0)
+            .map(|(_, name)| *name)
+    }
+
+    /// The bit named `name`.
+    pub fn parse(name: &str) -> Option<u32> {
+        NAMES.iter().find(|(_, n)| *n == name).map(|(bit, _)| *bit)
+    }
 }
 
 impl Stamp {
@@ -149,14 +198,23 @@ impl Stamp {
         t_arrival_ns: 0,
         t_publish_ns: 0,
         device_frame: 0,
+        provenance: 0,
+        reserved: 0,
     };
 
-    /// Checks the time order: a measurement happens before its arrival, which happens before
-    /// its publication, and none of them is zero.
+    /// Checks the time order (a measurement happens before its arrival, which happens
+    /// before its publication, and none of them is zero) and that exactly one
+    /// [`provenance`] bit is set.
     ///
     /// # Errors
-    /// [`InvalidSample::TimeOrder`] or [`InvalidSample::MissingTime`].
+    /// [`InvalidSample::TimeOrder`], [`InvalidSample::MissingTime`] or
+    /// [`InvalidSample::UnknownValue`].
     pub fn validate(&self) -> Result<(), InvalidSample> {
+        if self.provenance & !provenance::ALL != 0 || self.provenance.count_ones() != 1 {
+            return Err(InvalidSample::UnknownValue {
+                field: "provenance",
+            });
+        }
         if self.t_meas_ns == 0 || self.t_arrival_ns == 0 || self.t_publish_ns == 0 {
             return Err(InvalidSample::MissingTime);
         }
@@ -164,5 +222,34 @@ impl Stamp {
             return Err(InvalidSample::TimeOrder);
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stamp_carries_exactly_one_known_provenance() {
+        let mut stamp = Stamp {
+            t_meas_ns: 1,
+            t_arrival_ns: 2,
+            t_publish_ns: 3,
+            ..Stamp::ZERO
+        };
+        let unknown = Err(InvalidSample::UnknownValue {
+            field: "provenance",
+        });
+        assert_eq!(stamp.validate(), unknown, "none");
+        for (bit, name) in provenance::NAMES {
+            stamp.provenance = bit;
+            assert_eq!(stamp.validate(), Ok(()), "{name}");
+            assert_eq!(provenance::parse(name), Some(bit));
+        }
+        stamp.provenance = provenance::LIVE | provenance::REPLAY;
+        assert_eq!(stamp.validate(), unknown, "two");
+        stamp.provenance = 1 << 7;
+        assert_eq!(stamp.validate(), unknown, "undefined");
+        assert_eq!(provenance::parse("video"), None);
     }
 }

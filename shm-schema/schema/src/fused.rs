@@ -102,7 +102,7 @@ const _: () = assert!(COVARIANCE_LEN == STATE_DIM * STATE_DIM);
 /// ```
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("posebus.FusedPose.v1")]
+#[type_name("posebus.FusedPose.v2")]
 pub struct FusedPose {
     /// Sequence number of this tool's output: +1 per tick, no gaps while the engine runs.
     pub seq: u64,
@@ -148,6 +148,11 @@ pub struct FusedPose {
     /// 1 if the pose was valid when published (initialized and its newest measurement
     /// younger than `valid_for_ns` at the tick), else 0.
     pub valid: u32,
+    /// [`provenance`](crate::provenance) bits of the inputs the pose comes from (0 before
+    /// any input). Only `LIVE` alone is data of a device watching a patient.
+    pub provenance: u32,
+    /// Zero (keeps the layout 8-byte aligned; reserved for later use).
+    pub reserved: u32,
 }
 
 impl FusedPose {
@@ -173,10 +178,19 @@ impl FusedPose {
         markers_used: 0,
         markers_total: 0,
         valid: 0,
+        provenance: 0,
+        reserved: 0,
     };
+
+    /// Whether every input of the pose came from a live device (no emulated, simulated or
+    /// replayed data).
+    pub fn is_live(&self) -> bool {
+        self.provenance == crate::provenance::LIVE
+    }
 
     /// Whether the pose may be acted on at time `now_ns` (host `CLOCK_MONOTONIC`): the
     /// engine marked it valid and its newest measurement is still younger than the bound.
+    /// (Whether its data is live is the consumer's question too: [`Self::is_live`].)
     pub fn is_valid_at(&self, now_ns: u64) -> bool {
         self.valid == 1 && now_ns.saturating_sub(self.t_meas_ns) <= self.valid_for_ns
     }
@@ -204,6 +218,11 @@ impl FusedPose {
         }
         if self.valid > 1 {
             return Err(InvalidSample::UnknownValue { field: "valid" });
+        }
+        if self.provenance & !crate::provenance::ALL != 0 {
+            return Err(InvalidSample::UnknownValue {
+                field: "provenance",
+            });
         }
         check_count(self.markers_total, MAX_MARKERS_PER_TOOL, "markers_total")?;
         check_count(

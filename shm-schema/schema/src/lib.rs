@@ -15,7 +15,8 @@
 //! - A pose `tracker_from_tool` maps tool coordinates into tracker coordinates:
 //!   `p_tracker = R(q) * p_tool + t`.
 //! - Every stream sample carries a [`Stamp`]: measurement, arrival and publish times, the
-//!   device frame counter and a per-channel sequence number.
+//!   device frame counter, a per-channel sequence number and its [`provenance`] (a live,
+//!   emulated or simulated device, or a replay).
 //! - Type names carry the schema version ([`SCHEMA_VERSION`]), so a process built against
 //!   another layout cannot open a service: iceoryx2 refuses the mismatch.
 //!
@@ -44,7 +45,7 @@ mod truth;
 mod us;
 mod validate;
 
-pub use common::{Name, NameError, Pose, Stamp};
+pub use common::{Name, NameError, Pose, Stamp, provenance};
 pub use em::{EmFrame, EmSensor, em_flags};
 pub use fused::{COVARIANCE_LEN, FusedPose, STATE_DIM, status};
 pub use health::{Health, HealthState};
@@ -55,9 +56,11 @@ pub use truth::{TruthFrame, TruthTool};
 pub use us::{MAX_IMAGE_SIDE, UsFrameHeader, pixel_format};
 pub use validate::InvalidSample;
 
-/// Version of the sample layouts. It is part of every iceoryx2 type name (`...v1`), so
-/// processes built against different layouts refuse to share a service.
-pub const SCHEMA_VERSION: u32 = 1;
+/// Version of the sample layouts. It is part of every iceoryx2 type name (`...v2`), so
+/// processes built against different layouts refuse to share a service, and recordings of
+/// another version are recognized and refused. Version 2 added the provenance of samples
+/// and fused poses.
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Maximum number of tools in one optical frame, and of fused tools in a deployment.
 pub const MAX_TOOLS: usize = 16;

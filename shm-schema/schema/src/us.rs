@@ -49,7 +49,7 @@ pub const MAX_IMAGE_SIDE: u32 = 8192;
 /// ```
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("posebus.UsFrameHeader.v1")]
+#[type_name("posebus.UsFrameHeader.v2")]
 pub struct UsFrameHeader {
     /// Time stamps and counters. `t_arrival_ns` is the host clock right after the grab;
     /// `t_meas_ns` is the capture time (the device's own stamp where it has one on this
@@ -153,6 +153,7 @@ mod tests {
         h.stamp.t_meas_ns = 10;
         h.stamp.t_arrival_ns = 20;
         h.stamp.t_publish_ns = 30;
+        h.stamp.provenance = crate::provenance::LIVE;
         h.device = Name::new("us").unwrap();
         h.width = 4;
         h.height = 2;

@@ -344,6 +344,11 @@ fn flag_defines() -> Vec<(&'static str, u32)> {
         ]
     ));
     all.extend(flags!(
+        provenance,
+        "POSEBUS_PROVENANCE_",
+        [LIVE, EMULATED, SIMULATED, REPLAY]
+    ));
+    all.extend(flags!(
         rt_flags,
         "POSEBUS_RT_FLAG_",
         [PINNED, FIFO, MEMORY_LOCKED, INPUT_DRIVEN]

@@ -269,6 +269,7 @@ mod tests {
         h.format = pixel_format::GRAY8;
         h.stamp.t_meas_ns = clock::now_ns() - 1000;
         h.stamp.t_arrival_ns = clock::now_ns();
+        h.stamp.provenance = posebus_shm_schema::provenance::LIVE;
         h
     }
 

@@ -226,7 +226,10 @@ fn a_display_started_first_waits_then_draws_the_tool_where_it_projects_then_show
     // 2. The pipeline starts: the tool is drawn in the tracked colour at its projected tip
     // in every view, and nowhere else.
     let node = ns.node("test");
-    let mut reader = PoseReader::open(&node, "pointer").unwrap();
+    // The test's deployment is simulated: accept its poses.
+    let mut reader = PoseReader::open(&node, "pointer")
+        .unwrap()
+        .accepting(posebus_shm_schema::provenance::ALL);
     let mut sim = ns.spawn("posebus-sim", &["--config", config]);
     let mut fusion = ns.spawn("posebus-fusion", &["--config", config]);
     let _us = ns.spawn("posebus-us", &["--config", config]);

@@ -160,6 +160,8 @@ fn nan_and_out_of_range_frames_are_rejected_and_counted_by_the_fusion() {
             t_arrival_ns: now,
             t_publish_ns: 0,
             device_frame: frame_index,
+            provenance: posebus_shm_schema::provenance::SIMULATED,
+            reserved: 0,
         };
         frame.device = Name::new("optical").unwrap();
         scene.measure_optical(device, (now - start) as f64 * 1e-9, |m| {

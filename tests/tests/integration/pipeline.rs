@@ -96,6 +96,17 @@ fn simulated_pipeline_delivers_fresh_accurate_poses_at_the_configured_rate() {
         lost_before,
         "fused poses lost in transit"
     );
+    // Emulated devices read by the real drivers: the poses say so.
+    assert!(
+        poses
+            .iter()
+            .all(|p| p.provenance == posebus_shm_schema::provenance::EMULATED),
+        "provenance {:?}",
+        poses
+            .iter()
+            .map(|p| p.provenance)
+            .collect::<std::collections::BTreeSet<_>>()
+    );
     for pair in poses.windows(2) {
         assert_eq!(
             pair[1].seq,
@@ -323,4 +334,52 @@ fn the_live_pipeline_reports_em_aided_poses_during_a_simulated_occlusion() {
     );
     assert!(fusion.terminate().success());
     assert!(sim.terminate().success());
+}
+
+/// A robot loop acts only on the provenance it accepts: the simulator's poses are refused
+/// by a loop that accepts live data alone (what a loop accepts by default), and acted on
+/// by the default deployment's loop, which accepts simulated data.
+#[test]
+fn a_robot_loop_acts_only_on_poses_of_the_provenance_it_accepts() {
+    let _watchdog = Watchdog::start("provenance test", Duration::from_secs(120));
+    let ns = Namespace::new("prov");
+    let config = ns.file("direct.toml", &posebus_tests::direct_default_deployment());
+    let config = config.to_str().unwrap();
+    let mut sim = ns.spawn("posebus-sim", &["--config", config]);
+    let mut fusion = ns.spawn("posebus-fusion", &["--config", config]);
+    let node = ns.node("test");
+    let mut fused = Subscriber::<FusedPose>::open(&node, "posebus/fused/pointer", 512).unwrap();
+    assert!(
+        wait_until(Duration::from_secs(20), || {
+            std::iter::from_fn(|| fused.receive().unwrap().map(|p| *p))
+                .any(|p| p.valid == 1 && p.provenance == posebus_shm_schema::provenance::SIMULATED)
+        }),
+        "no valid simulated pose; fusion:\n{}",
+        fusion.stderr()
+    );
+    let run_loop = |extra: &[&str]| {
+        let mut args = vec!["--config", config, "--duration", "2"];
+        args.extend_from_slice(extra);
+        let mut robot = ns.spawn("posebus-robot-loop", &args);
+        let status = robot
+            .wait_timeout(Duration::from_secs(30))
+            .expect("the robot loop ends after its duration");
+        assert!(status.success(), "{}", robot.stderr());
+        let summary: serde_json::Value = serde_json::from_str(robot.stdout().trim()).unwrap();
+        summary["reads"].clone()
+    };
+    let live_only = run_loop(&["--accept", "live"]);
+    assert_eq!(live_only["valid"], 0, "{live_only}");
+    assert!(
+        live_only["not_accepted"].as_u64().unwrap() > 1000,
+        "{live_only}"
+    );
+    let deployment_s = run_loop(&[]);
+    assert!(
+        deployment_s["valid"].as_u64().unwrap() > 1000,
+        "{deployment_s}"
+    );
+    assert_eq!(deployment_s["not_accepted"], 0, "{deployment_s}");
+    sim.terminate();
+    fusion.terminate();
 }

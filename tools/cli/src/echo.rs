@@ -128,7 +128,7 @@ fn fused_text(p: &FusedPose, received_ns: u64) -> String {
         format!("{:.1} ms", p.age_at(received_ns) as f64 * 1e-6)
     };
     format!(
-        "#{} {} pos [{x:.2} {y:.2} {z:.2}] mm q [{qw:.4} {qx:.4} {qy:.4} {qz:.4}] {} markers {}/{} age {age} {}",
+        "#{} {} pos [{x:.2} {y:.2} {z:.2}] mm q [{qw:.4} {qx:.4} {qy:.4} {qz:.4}] {} markers {}/{} age {age} {} ({})",
         p.seq,
         p.tool.as_str().unwrap_or("?"),
         names.join("+"),
@@ -138,7 +138,10 @@ fn fused_text(p: &FusedPose, received_ns: u64) -> String {
             "VALID"
         } else {
             "NOT VALID"
-        }
+        },
+        posebus_shm_schema::provenance::names(p.provenance)
+            .collect::<Vec<_>>()
+            .join("+"),
     )
 }
 

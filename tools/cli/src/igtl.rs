@@ -35,7 +35,7 @@ use posebus_igtl::{
 };
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
-use posebus_shm_schema::{HealthState, UsFrameHeader, pixel_format, status};
+use posebus_shm_schema::{HealthState, UsFrameHeader, pixel_format, provenance, status};
 use posebus_transport::{FrameSubscriber, HealthReporter};
 use serde::Serialize;
 use tracing::{info, warn};
@@ -149,7 +149,9 @@ fn serve(args: &Args, deployment: &Deployment) -> anyhow::Result<()> {
         .iter()
         .map(|t| {
             Ok((
-                PoseReader::open(&node, &t.name)?,
+                // A viewer's bridge: it shows simulated and replayed data too (a robot's
+                // loop is what refuses them).
+                PoseReader::open(&node, &t.name)?.accepting(provenance::ALL),
                 DeviceName::new(&format!("{}ToTracker", t.name))
                     .map_err(|e| anyhow::anyhow!("tool name {:?}: {e:?}", t.name))?,
                 None::<bool>,

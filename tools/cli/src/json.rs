@@ -48,6 +48,7 @@ pub fn fused(p: &FusedPose, received_ns: u64) -> Value {
         "position_sigma_mm": sigma(0..3),
         "rotation_sigma_rad": sigma(6..9),
         "status": status::names(p.status).collect::<Vec<_>>(),
+        "provenance": posebus_shm_schema::provenance::names(p.provenance).collect::<Vec<_>>(),
         "markers_used": p.markers_used,
         "markers_total": p.markers_total,
         "valid": p.is_valid_at(received_ns),

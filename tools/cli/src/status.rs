@@ -215,12 +215,23 @@ impl StatusBoard {
         for t in &mut self.tools {
             let state = match &t.last {
                 Some(p) => format!(
-                    "{} {}",
+                    "{} {}{}",
                     status_words(p, now),
                     if p.t_meas_ns == 0 {
                         "-".into()
                     } else {
                         ms(p.age_at(now))
+                    },
+                    // Said only when the data is not a live device's.
+                    if p.provenance != 0 && !p.is_live() {
+                        format!(
+                            " ({})",
+                            posebus_shm_schema::provenance::names(p.provenance)
+                                .collect::<Vec<_>>()
+                                .join("+")
+                        )
+                    } else {
+                        String::new()
                     }
                 ),
                 None => "no poses".to_string(),

@@ -7,13 +7,16 @@
 //! is now older than the engine's bound K is *not* valid. The consumer may tighten K
 //! ([`PoseReader::with_max_valid_for`]): a pose is then valid for the smaller of the two. A
 //! pose whose measurement time lies in this process's future (beyond
-//! [`FUTURE_TOLERANCE_NS`]) is never valid: its clock is not ours. Every pose is copied out
+//! [`FUTURE_TOLERANCE_NS`]) is never valid: its clock is not ours. Nor is a pose fused from
+//! anything but live devices (emulated or simulated devices, a replay: see
+//! [`provenance`]) unless the consumer accepts it ([`PoseReader::accepting`]): a
+//! simulator or a replay started by mistake never drives a robot. Every pose is copied out
 //! of shared memory before it is checked. The safe call is the short one:
 //! [`PoseReader::latest_valid`] returns a pose only if it may be acted on now.
 //!
 //! ```
 //! use posebus_client::{Freshness, PoseReader};
-//! use posebus_shm_schema::{FusedPose, Name, status};
+//! use posebus_shm_schema::{FusedPose, Name, provenance, status};
 //! use posebus_transport::{Publisher, create_node_with_prefix};
 //!
 //! let node = create_node_with_prefix("doc-client", "posebus_doc_client_").unwrap();
@@ -30,11 +33,22 @@
 //! pose.t_meas_ns = now - 5_000_000; // measured 5 ms ago
 //! pose.t_tick_ns = now;
 //! pose.valid_for_ns = 50_000_000; // K = 50 ms
+//! pose.provenance = provenance::LIVE; // fused from live devices
 //! fusion.publish(&mut pose).unwrap();
 //!
 //! let reading = reader.latest_valid().expect("fresh and valid");
 //! assert_eq!(reading.freshness(), Freshness::Valid);
 //! assert!(reading.age_ns() >= 5_000_000);
+//!
+//! // A pose from a simulator is refused, unless the consumer accepts simulated data.
+//! pose.provenance = provenance::SIMULATED;
+//! fusion.publish(&mut pose).unwrap();
+//! assert!(reader.latest_valid().is_none());
+//! let mut simulation = PoseReader::open(&node, "pointer")
+//!     .unwrap()
+//!     .accepting(provenance::LIVE | provenance::SIMULATED);
+//! fusion.publish(&mut pose).unwrap();
+//! assert!(simulation.latest_valid().is_some());
 //! ```
 #![deny(missing_docs)]
 
@@ -42,7 +56,7 @@ use core::time::Duration;
 
 use nalgebra::Isometry3;
 use posebus_shm_schema::clock;
-use posebus_shm_schema::{FusedPose, services, status};
+use posebus_shm_schema::{FusedPose, provenance, services, status};
 use posebus_transport::{Node, ReceiveCounters, Subscriber, TransportError};
 
 /// How far in this process's future a measurement time may lie (clock reading order between
@@ -84,6 +98,12 @@ pub enum Freshness {
         /// How far ahead of this process's clock, ns.
         ahead_ns: u64,
     },
+    /// Fused from data the consumer does not accept (by default anything but live
+    /// devices: an emulated or simulated device, a replay), whatever its age.
+    NotAccepted {
+        /// The pose's [`provenance`] bits.
+        provenance: u32,
+    },
 }
 
 /// A pose as read by this process, with when it was received and how old it is now.
@@ -99,6 +119,8 @@ pub struct PoseReading {
     pub is_new: bool,
     /// The consumer's own bound on K, ns (`u64::MAX`: the engine's `valid_for_ns` alone).
     pub max_valid_for_ns: u64,
+    /// The [`provenance`] bits the consumer accepts ([`provenance::LIVE`] by default).
+    pub accepted_provenance: u32,
 }
 
 impl PoseReading {
@@ -115,7 +137,11 @@ impl PoseReading {
     /// How usable the pose is at the time of reading.
     pub fn freshness(&self) -> Freshness {
         let ahead_ns = self.pose.t_meas_ns.saturating_sub(self.read_ns);
-        if self.pose.valid != 1 {
+        if self.pose.provenance & !self.accepted_provenance != 0 {
+            Freshness::NotAccepted {
+                provenance: self.pose.provenance,
+            }
+        } else if self.pose.valid != 1 {
             Freshness::Invalid {
                 status: self.pose.status,
             }
@@ -171,6 +197,7 @@ pub struct PoseReader {
     newest: Option<(FusedPose, u64)>,
     returned_seq: Option<u64>,
     max_valid_for_ns: u64,
+    accepted_provenance: u32,
 }
 
 impl PoseReader {
@@ -195,7 +222,18 @@ impl PoseReader {
             newest: None,
             returned_seq: None,
             max_valid_for_ns: u64::MAX,
+            accepted_provenance: provenance::LIVE,
         })
+    }
+
+    /// Accepts poses fused from the data `provenance` names (bits of
+    /// [`posebus_shm_schema::provenance`]; by default only `LIVE`): a test bench or a
+    /// simulated deployment accepts `LIVE | EMULATED | SIMULATED`, a replay's consumer
+    /// `REPLAY`. Anything else is [`Freshness::NotAccepted`].
+    #[must_use]
+    pub fn accepting(mut self, provenance: u32) -> Self {
+        self.accepted_provenance = provenance;
+        self
     }
 
     /// Caps K for this consumer: a pose is valid while its newest measurement is younger
@@ -231,6 +269,7 @@ impl PoseReader {
             read_ns: clock::now_ns(),
             is_new,
             max_valid_for_ns: self.max_valid_for_ns,
+            accepted_provenance: self.accepted_provenance,
         })
     }
 
@@ -307,6 +346,7 @@ mod tests {
         pose.t_meas_ns = now - meas_age_ns;
         pose.t_tick_ns = now;
         pose.valid_for_ns = 50_000_000;
+        pose.provenance = provenance::LIVE;
         pose
     }
 
@@ -371,6 +411,7 @@ mod tests {
             read_ns: now,
             is_new: true,
             max_valid_for_ns: u64::MAX,
+            accepted_provenance: provenance::LIVE,
         };
         assert_eq!(
             reading.freshness(),
@@ -388,6 +429,40 @@ mod tests {
             ..reading
         };
         assert_eq!(slightly.freshness(), Freshness::Valid);
+    }
+
+    #[test]
+    fn only_accepted_provenance_is_valid_and_live_alone_by_default() {
+        let (_namespace, node, mut reader, mut publisher) = setup("provenance");
+        let mut bench = PoseReader::open(&node, "tool")
+            .unwrap()
+            .accepting(provenance::LIVE | provenance::EMULATED | provenance::SIMULATED);
+        for (bits, by_default, on_the_bench) in [
+            (provenance::LIVE, true, true),
+            (provenance::EMULATED, false, true),
+            (provenance::SIMULATED, false, true),
+            (provenance::LIVE | provenance::EMULATED, false, true),
+            (provenance::REPLAY, false, false),
+            (provenance::LIVE | provenance::REPLAY, false, false),
+        ] {
+            let mut p = pose(clock::now_ns(), 1_000_000);
+            p.provenance = bits;
+            publisher.publish(&mut p).unwrap();
+            let reading = reader.latest().unwrap();
+            assert_eq!(reading.is_valid(), by_default, "{bits:#b} by default");
+            if !by_default {
+                assert_eq!(
+                    reading.freshness(),
+                    Freshness::NotAccepted { provenance: bits }
+                );
+                assert!(reading.tracker_from_tool().is_none());
+            }
+            assert_eq!(
+                bench.latest_valid().is_some(),
+                on_the_bench,
+                "{bits:#b} on the bench"
+            );
+        }
     }
 
     #[test]

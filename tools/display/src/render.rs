@@ -21,6 +21,19 @@ pub const AXIS_LENGTH_MM: f64 = 60.0;
 /// Radius of the tip's disc (valid) or ring (not valid), pixels.
 pub const TIP_RADIUS_PX: i32 = 6;
 
+/// `EMULATED`, `SIMULATED`, `REPLAY` (comma-separated) when the pose is fused from
+/// anything but live devices; `None` for live data (or none yet).
+pub fn non_live_source(pose: &FusedPose) -> Option<String> {
+    (pose.provenance != 0 && !pose.is_live()).then(|| {
+        posebus_shm_schema::provenance::names(
+            pose.provenance & !posebus_shm_schema::provenance::LIVE,
+        )
+        .map(str::to_uppercase)
+        .collect::<Vec<_>>()
+        .join(", ")
+    })
+}
+
 /// One tool as the display knows it.
 #[derive(Debug, Clone)]
 pub struct ToolModel {
@@ -444,6 +457,10 @@ impl Renderer {
         let mut y = panel.y + 28;
         for tool in &model.tools {
             text(img, &tool.name, x, y, 0.7, colours::TEXT, 1)?;
+            // Where its data comes from, unless it is a live device.
+            if let Some(source) = tool.newest.as_ref().and_then(non_live_source) {
+                text(img, &source, x + 150, y, 0.5, colours::PARTIAL, 1)?;
+            }
             y += 30;
             let state = tool.state;
             text(

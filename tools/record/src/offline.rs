@@ -14,7 +14,7 @@ use std::path::Path;
 
 use posebus_config::{Deployment, DeviceKind};
 use posebus_fusion::OfflineFusion;
-use posebus_shm_schema::FusedPose;
+use posebus_shm_schema::{FusedPose, provenance};
 
 use crate::reader::{Problem, Strictness, scan};
 use crate::sample::{ChannelKind, Sample};
@@ -106,8 +106,15 @@ pub fn fuse_recording(
     let mut emit = |tool: usize, pose: &FusedPose| out(tool, pose);
     let report = scan(path, Strictness::Strict, |m| {
         match frame_of(m) {
-            Some((input, Sample::Optical(f))) => fusion.push_optical(input, &f, &mut emit),
-            Some((input, Sample::Em(f))) => fusion.push_em(input, &f, &mut emit),
+            // A recording's frames are replayed, as `posebus replay` marks them.
+            Some((input, Sample::Optical(mut f))) => {
+                f.stamp.provenance = provenance::REPLAY;
+                fusion.push_optical(input, &f, &mut emit)
+            }
+            Some((input, Sample::Em(mut f))) => {
+                f.stamp.provenance = provenance::REPLAY;
+                fusion.push_em(input, &f, &mut emit)
+            }
             _ => {}
         }
         true

@@ -14,7 +14,7 @@ use posebus_math::geometry::parts_from_isometry;
 use posebus_seqfile::Sequence;
 use posebus_shm_schema::{
     MAX_TOOLS, Name, OpticalFrame, OpticalTool, Pose, Stamp, UsFrameHeader, pixel_format,
-    tool_flags,
+    provenance, tool_flags,
 };
 
 use crate::sample::Sample;
@@ -86,6 +86,8 @@ pub fn samples(path: &Path, names: &PlusNames) -> Result<Vec<(String, u64, Sampl
             t_arrival_ns: t_arrival,
             t_publish_ns: 0,
             device_frame: frame.frame_number().unwrap_or(index as u64),
+            provenance: provenance::REPLAY,
+            reserved: 0,
         };
         if !tools.is_empty() {
             let mut optical = OpticalFrame::EMPTY;

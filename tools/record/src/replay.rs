@@ -23,7 +23,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use posebus_shm_schema::clock;
 use posebus_shm_schema::services::ENGINE_STATS;
 use posebus_shm_schema::{
-    EmFrame, EngineStats, OpticalFrame, Stamp, TruthFrame, UsFrameHeader, rt_flags,
+    EmFrame, EngineStats, OpticalFrame, Stamp, TruthFrame, UsFrameHeader, provenance, rt_flags,
 };
 use posebus_transport::{FramePublisher, Node, Publisher, Subscriber, TransportError};
 
@@ -343,7 +343,10 @@ impl<'a> Player<'a> {
         shifted.clamp(1, u64::MAX as i128) as u64
     }
 
+    /// Moves a recorded stamp to now, and marks it replayed: whatever the recording's
+    /// devices were, this is not a device watching a patient now.
     fn retime_stamp(&self, stamp: &mut Stamp) {
+        stamp.provenance = provenance::REPLAY;
         stamp.t_meas_ns = self.retime(stamp.t_meas_ns);
         stamp.t_arrival_ns = self.retime(stamp.t_arrival_ns).max(stamp.t_meas_ns);
     }
@@ -685,6 +688,7 @@ pub fn replay_plus(
             let log_time = shift(*t);
             let mut sample = sample.clone();
             let set = |stamp: &mut Stamp| {
+                stamp.provenance = provenance::REPLAY;
                 stamp.t_meas_ns = shift(stamp.t_meas_ns);
                 stamp.t_arrival_ns = shift(stamp.t_arrival_ns).max(stamp.t_meas_ns);
             };

@@ -26,6 +26,8 @@ fn stamp(t: u64, seq: u64) -> Stamp {
         t_arrival_ns: t + 2_000_000,
         t_publish_ns: t + 2_100_000,
         device_frame: seq,
+        provenance: posebus_shm_schema::provenance::SIMULATED,
+        reserved: 0,
     }
 }
 
@@ -218,7 +220,7 @@ fn a_recording_reads_back_exactly_with_posebus_and_with_the_mcap_crate() {
     let schema_of = |topic: &str| topics.get(topic).map(|(s, e, _)| (s.as_str(), e.as_str()));
     assert_eq!(
         schema_of("posebus/fused/pointer"),
-        Some(("posebus.FusedPose.v1", "posebus.layout.v1+json"))
+        Some(("posebus.FusedPose.v2", "posebus.layout.v1+json"))
     );
     assert_eq!(
         schema_of("posebus/optical/frames/tf"),
@@ -378,9 +380,12 @@ fn a_corrupt_chunk_is_skipped_and_reported_with(compression: Compression) {
     );
     let (_, intact) = read_back(&path);
     let mut bytes = std::fs::read(&path).unwrap();
-    // Flip bytes in the middle of the file: inside a chunk's data, so it fails to
-    // decompress or its CRC fails.
-    let middle = bytes.len() / 2;
+    // Flip bytes in the middle of the middle chunk's records (they end the chunk record),
+    // so it fails to decompress or its CRC fails.
+    let summary = mcap::read::Summary::read(&bytes).unwrap().unwrap();
+    let chunk = &summary.chunk_indexes[summary.chunk_indexes.len() / 2];
+    let records_end = (chunk.chunk_start_offset + chunk.chunk_length) as usize;
+    let middle = records_end - chunk.compressed_size as usize / 2;
     for b in &mut bytes[middle..middle + 16] {
         *b ^= 0x5a;
     }
@@ -410,12 +415,12 @@ fn a_corrupt_chunk_is_skipped_and_reported_with(compression: Compression) {
 
 #[test]
 fn a_file_of_a_newer_schema_version_is_refused() {
-    let (_dir, path) = temp("v2.mcap");
+    let (_dir, path) = temp("v3.mcap");
     {
         let file = std::fs::File::create(&path).unwrap();
         let mut writer = mcap::Writer::new(std::io::BufWriter::new(file)).unwrap();
         let schema = writer
-            .add_schema("posebus.FusedPose.v2", "posebus.layout.v1+json", b"{}")
+            .add_schema("posebus.FusedPose.v3", "posebus.layout.v1+json", b"{}")
             .unwrap();
         let channel = writer
             .add_channel(
@@ -445,10 +450,10 @@ fn a_file_of_a_newer_schema_version_is_refused() {
     })
     .unwrap_err();
     assert_eq!(delivered, 0, "nothing of the file is used");
-    assert!(matches!(error, ReadError::SchemaVersion { version: 2, .. }));
+    assert!(matches!(error, ReadError::SchemaVersion { version: 3, .. }));
     let text = error.to_string();
     assert!(
-        text.contains("posebus.FusedPose.v2") && text.contains("newer"),
+        text.contains("posebus.FusedPose.v3") && text.contains("newer"),
         "{text}"
     );
     // Inspection still shows the file, and says it is refused.
@@ -462,7 +467,7 @@ fn kinds_are_known_by_their_type_names() {
     for kind in ChannelKind::ALL {
         assert_eq!(ChannelKind::from_type_name(kind.type_name()), Some(kind));
     }
-    assert_eq!(ChannelKind::from_type_name("posebus.FusedPose.v2"), None);
+    assert_eq!(ChannelKind::from_type_name("posebus.FusedPose.v1"), None);
 }
 
 fn fuse(path: &Path) -> Vec<FusedPose> {

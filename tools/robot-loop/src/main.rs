@@ -13,8 +13,8 @@ use nalgebra::Vector3;
 use posebus_client::{Freshness, PoseReader};
 use posebus_config::{Deployment, DeploymentArgs, RealtimeRequest};
 use posebus_rt::{DeadlineLoop, Shutdown, realtime};
-use posebus_shm_schema::HealthState;
 use posebus_shm_schema::clock;
+use posebus_shm_schema::{HealthState, provenance};
 use posebus_transport::HealthReporter;
 use serde::Serialize;
 use std::time::Duration;
@@ -35,6 +35,15 @@ struct Args {
     /// Loop rate in Hz (overrides the deployment).
     #[arg(long)]
     rate: Option<f64>,
+    /// Act on poses fused from this kind of data too: live, emulated, simulated, replay
+    /// (repeatable; replaces the deployment's `accept`, whose default is live only).
+    #[arg(long = "accept", value_name = "PROVENANCE", value_parser = parse_provenance)]
+    accept: Vec<u32>,
+}
+
+fn parse_provenance(name: &str) -> Result<u32, String> {
+    posebus_shm_schema::provenance::parse(name)
+        .ok_or_else(|| format!("{name:?}: live, emulated, simulated or replay"))
 }
 
 /// The resolved settings of this loop.
@@ -46,6 +55,8 @@ struct Settings {
     realtime: RealtimeRequest,
     /// The K this loop holds poses to: its deployment's.
     max_valid_for_ns: u64,
+    /// The provenance bits it acts on.
+    accept_provenance: u32,
 }
 
 fn settings(args: &Args) -> Result<Settings, String> {
@@ -84,6 +95,11 @@ fn settings(args: &Args) -> Result<Settings, String> {
         phase_ns: entry.map(|e| e.phase_ns).unwrap_or(250_000),
         realtime: entry.map(|e| e.realtime).unwrap_or_default(),
         max_valid_for_ns: deployment.engine.valid_for_ns,
+        accept_provenance: if args.accept.is_empty() {
+            entry.map_or(provenance::LIVE, |e| e.accept_provenance)
+        } else {
+            args.accept.iter().fold(0, |bits, b| bits | b)
+        },
     })
 }
 
@@ -108,6 +124,8 @@ struct Counts {
     stale: u64,
     invalid: u64,
     from_the_future: u64,
+    /// Reads of a pose fused from data the loop does not accept (a simulator, a replay).
+    not_accepted: u64,
     no_data: u64,
     receive_latency: Histogram<u64>,
     end_to_end: Histogram<u64>,
@@ -125,7 +143,8 @@ fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
     let mut health = HealthReporter::open(&node, &settings.name)?;
     // This loop's own K: the deployment's, whatever a publisher's poses claim.
     let mut reader = PoseReader::open(&node, &settings.tool)?
-        .with_max_valid_for(Duration::from_nanos(settings.max_valid_for_ns));
+        .with_max_valid_for(Duration::from_nanos(settings.max_valid_for_ns))
+        .accepting(settings.accept_provenance);
     let rt = realtime::apply(&settings.realtime);
     let mut counts = Counts {
         ticks: 0,
@@ -134,6 +153,7 @@ fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
         stale: 0,
         invalid: 0,
         from_the_future: 0,
+        not_accepted: 0,
         no_data: 0,
         receive_latency: histogram(),
         end_to_end: histogram(),
@@ -173,6 +193,7 @@ fn run(settings: &Settings, duration_s: Option<f64>) -> anyhow::Result<()> {
                     Freshness::Stale { .. } => counts.stale += 1,
                     Freshness::Invalid { .. } => counts.invalid += 1,
                     Freshness::FromTheFuture { .. } => counts.from_the_future += 1,
+                    Freshness::NotAccepted { .. } => counts.not_accepted += 1,
                 }
             }
         }
@@ -235,6 +256,7 @@ struct Reads {
     stale: u64,
     invalid: u64,
     from_the_future: u64,
+    not_accepted: u64,
     no_data: u64,
 }
 
@@ -267,6 +289,7 @@ fn summary(
             stale: c.stale,
             invalid: c.invalid,
             from_the_future: c.from_the_future,
+            not_accepted: c.not_accepted,
             no_data: c.no_data,
         },
         poses: PoseCounts {

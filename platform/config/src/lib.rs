@@ -683,8 +683,8 @@ pub struct LatencyMonitor {
 pub struct Supervision {
     /// A streaming process whose health has been silent this long is killed and restarted.
     pub hung_after_ns: u64,
-    /// The first wait before a restart; doubled after each restart that follows within a
-    /// minute of the previous one, up to `restart_backoff_max_ns`.
+    /// The first wait before a restart; doubled each time the restarted process ends within
+    /// 10 s of its start (it keeps failing), up to `restart_backoff_max_ns`.
     pub restart_backoff_ns: u64,
     /// The longest wait before a restart.
     pub restart_backoff_max_ns: u64,

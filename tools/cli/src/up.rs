@@ -278,8 +278,9 @@ fn remove_dead_nodes() {
     }
 }
 
-/// A process that ran this long before it ended gets the first backoff again.
-const RESTART_RESET_NS: u64 = 60_000_000_000;
+/// A process that ran this long before it ended (well past a start-up: it was working, not
+/// failing to start) gets the first backoff again.
+const RESTART_RESET_NS: u64 = 10_000_000_000;
 
 /// Starts a planned process, next to `posebus` in `bin_dir`; for the simulator, returns once
 /// its emulated devices' links exist, so that the drivers started next find them.

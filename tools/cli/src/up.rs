@@ -1,18 +1,22 @@
 //! `posebus up`: starts a deployment's processes as children and stops them all cleanly.
 //!
-//! The simulator (when it plays or emulates a device), one `posebus-ndi` per NDI device, the
-//! fusion engine and each robot loop run as separate processes, found next to the `posebus` executable. They inherit this
-//! process's environment (so `POSEBUS_IPC_PREFIX` selects the namespace), get SIGTERM when
-//! `posebus up` ends (also if it is killed), and are given 5 s to stop before SIGKILL.
+//! The simulator (when it plays or emulates a device), one driver per NDI or video device,
+//! the fusion engine, each robot loop, and the OpenIGTLink server, the recorder and the
+//! headless monitor when the deployment has them run as separate processes (see
+//! [`crate::plan`]), found next to the `posebus` executable. They inherit this process's
+//! environment (so `POSEBUS_IPC_PREFIX` selects the namespace; not a service manager's
+//! notify socket), get SIGTERM when `posebus up` ends (also if it is killed), and are
+//! given 5 s to stop before SIGKILL. The resources of children that died are removed.
 //!
 //! The navigation display (`[display]` in the deployment) is started only when a screen is
 //! available (`DISPLAY` or `WAYLAND_DISPLAY` set); without one `posebus up` says so and runs
 //! the rest (`posebus-display --headless --snapshot FILE.png` renders the view off-screen).
 //! Supervision (`[supervision]` in the deployment): a process that ends is restarted after
-//! a backoff (250 ms, doubling while it keeps failing, up to 8 s), unless it is named in
-//! `stop_on_exit`, whose end stops the deployment. A streaming process whose health reports
-//! stop (hung, e.g. stopped with SIGSTOP) is killed after `hung_after_ms` and restarted. The
-//! viewers (the display, the monitor) ending with success (a window closed) are left ended.
+//! a backoff (250 ms, doubling while it keeps ending within 10 s of its start, up to 8 s),
+//! unless it is named in `stop_on_exit`, whose end stops the deployment. A streaming
+//! process whose health reports stop (hung, e.g. stopped with SIGSTOP) is killed after
+//! `hung_after_ms` and restarted. The viewers (the display, the monitor) ending with
+//! success (a window closed) are left ended.
 
 use std::os::unix::process::CommandExt as _;
 use std::path::Path;

@@ -8,13 +8,13 @@
 
 use std::fs::{DirBuilder, File};
 use std::io::{self, Seek, SeekFrom, Write};
-use std::os::unix::fs::{DirBuilderExt as _, MetadataExt as _, PermissionsExt as _};
+use std::os::unix::fs::{DirBuilderExt as _, MetadataExt as _};
 use std::path::{Path, PathBuf};
 
 /// Creates `dir` (and its missing parents) readable and writable by this user alone
-/// (mode 0700). An existing directory is accepted when this user owns it (its mode is then
-/// narrowed to 0700), or when it is a sticky shared directory such as `/tmp`, where nobody
-/// can remove another's files.
+/// (mode 0700). An existing directory is accepted as it is when this user owns it (its
+/// owner chose its mode), or when it is a sticky shared directory such as `/tmp`, where
+/// nobody can remove another's files.
 ///
 /// # Errors
 /// The creation's error, or `PermissionDenied` for a directory another user owns and
@@ -26,9 +26,6 @@ pub fn create_private_dir(dir: &Path) -> io::Result<()> {
     let me = unsafe { libc::geteuid() };
     let mode = metadata.mode();
     if metadata.uid() == me {
-        if mode & 0o077 != 0 {
-            std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))?;
-        }
         return Ok(());
     }
     let shared_sticky = mode & libc::S_ISVTX != 0;
@@ -130,6 +127,8 @@ impl Seek for PendingFile {
 
 #[cfg(test)]
 mod tests {
+    use std::os::unix::fs::PermissionsExt as _;
+
     use super::*;
 
     fn scratch(name: &str) -> PathBuf {
@@ -140,7 +139,7 @@ mod tests {
     }
 
     #[test]
-    fn a_private_dir_is_created_0700_and_an_own_open_one_is_narrowed() {
+    fn a_private_dir_is_created_0700_and_an_existing_own_one_is_left_as_it_is() {
         let dir = scratch("private");
         let nested = dir.join("a/b");
         create_private_dir(&nested).unwrap();
@@ -152,9 +151,9 @@ mod tests {
                 d.display()
             );
         }
-        std::fs::set_permissions(&nested, std::fs::Permissions::from_mode(0o777)).unwrap();
+        std::fs::set_permissions(&nested, std::fs::Permissions::from_mode(0o750)).unwrap();
         create_private_dir(&nested).unwrap();
-        assert_eq!(std::fs::metadata(&nested).unwrap().mode() & 0o777, 0o700);
+        assert_eq!(std::fs::metadata(&nested).unwrap().mode() & 0o777, 0o750);
         // The shared sticky /tmp is accepted as a parent.
         create_private_dir(&std::env::temp_dir()).unwrap();
         std::fs::remove_dir_all(&dir).unwrap();

@@ -176,14 +176,6 @@ pub fn deployment(igtl_port: u16, recordings: &std::path::Path) -> String {
     toml::to_string(&file).expect("a deployment serializes")
 }
 
-/// A TCP port nobody listens on now.
-pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free port")
-}
-
 /// A deployment under `posebus up`, and a consumer of its tool's poses and of every
 /// process's health.
 pub struct Suite {
@@ -207,7 +199,7 @@ impl Suite {
             .join("test-files")
             .join(format!("{}recordings", ns.prefix));
         let _ = std::fs::remove_dir_all(&recordings);
-        let text = deployment(free_port(), &recordings);
+        let text = deployment(crate::free_port(), &recordings);
         let deployment =
             Deployment::from_toml(&text, "fault suite").expect("the suite's deployment");
         let config = ns.file("faults.toml", &text);

@@ -25,6 +25,11 @@ pub fn rom(name: &str) -> String {
 pub struct Setup<'a> {
     /// Line rate of the optical tracker.
     pub optical_baud: u32,
+    /// The optical tracker on Ethernet instead: its TCP port on the loopback address
+    /// (`optical_baud` is then unused).
+    pub optical_tcp_port: Option<u16>,
+    /// The optical tracker's frame rate (60 Hz; a Vega XT up to 400).
+    pub optical_rate_hz: f64,
     /// Line rate of the Aurora.
     pub em_baud: u32,
     /// `bx` or `tx`.
@@ -39,6 +44,8 @@ impl Default for Setup<'_> {
     fn default() -> Self {
         Self {
             optical_baud: 230_400,
+            optical_tcp_port: None,
+            optical_rate_hz: 60.0,
             em_baud: 115_200,
             reply: "bx",
             tools: vec![("pointer", None, true)],
@@ -47,20 +54,24 @@ impl Default for Setup<'_> {
     }
 }
 
-/// A deployment with an emulated optical tracker (`polaris` or `vega`) and an emulated
-/// Aurora at relative ports (under the namespace's runtime directory).
+/// A deployment with an emulated optical tracker (`polaris`, `vega`, `vega-xt`, `lyra`) and
+/// an emulated Aurora at relative ports (under the namespace's runtime directory), or the
+/// optical tracker on a TCP port of the loopback address.
 pub fn deployment(model: &str, setup: &Setup) -> String {
+    let optical_link = match setup.optical_tcp_port {
+        Some(port) => format!("host = \"127.0.0.1\"\ntcp_port = {port}"),
+        None => format!("port = \"optical-link\"\nbaud = {}", setup.optical_baud),
+    };
     let mut text = format!(
         r#"
 [[devices]]
 name = "optical"
 kind = "optical"
 driver = "ndi"
-rate_hz = 60
+rate_hz = {}
 latency_ms = 2
 [devices.ndi]
-port = "optical-link"
-baud = {}
+{optical_link}
 reply = "{}"
 reply_timeout_ms = 300
 [devices.sim]
@@ -83,7 +94,7 @@ model = "aurora"
 noise_mm = [0.4, 0.4, 0.4]
 noise_deg = 0.2
 "#,
-        setup.optical_baud, setup.reply, setup.em_baud, setup.reply
+        setup.optical_rate_hz, setup.reply, setup.em_baud, setup.reply
     );
     for (name, rom, _) in &setup.tools {
         text += &format!(

@@ -193,7 +193,7 @@ pub struct Version {
 pub enum Family {
     /// Polaris Spectra or Vicra.
     Polaris,
-    /// Polaris Vega.
+    /// Polaris Vega (ST, VT, XT) or Lyra.
     Vega,
     /// Aurora.
     Aurora,
@@ -219,6 +219,8 @@ pub fn parse_version(body: &[u8]) -> Result<Version, ReplyError> {
     let lower = text.to_ascii_lowercase();
     let family = [
         ("vega", Family::Vega),
+        // A Lyra speaks the Vega's API (revision G.003 and later).
+        ("lyra", Family::Vega),
         ("aurora", Family::Aurora),
         ("polaris", Family::Polaris),
     ]
@@ -419,6 +421,7 @@ mod tests {
         let cases = [
             ("Polaris Vega\nCommon Firmware Version 003\n", Family::Vega),
             ("POLARIS VEGA XT", Family::Vega),
+            ("Polaris Lyra", Family::Vega),
             (
                 "Polaris Spectra Control Firmware\nNDI S/N: P6-00000\n",
                 Family::Polaris,

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use hdrhistogram::Histogram;
-use posebus_config::{Deployment, Device, DeviceKind, Driver, NdiDevice};
+use posebus_config::{Deployment, Device, DeviceKind, Driver, NdiDevice, NdiLink};
 use posebus_ndi_capi::bx::{BxHandle, MARKER_MISSING};
 use posebus_ndi_capi::rom::ToolDefinition;
 use posebus_ndi_capi::tx::TxStatus;
@@ -28,7 +28,7 @@ use serde::Serialize;
 use tracing::{debug, info, warn};
 
 use crate::pacing::PollPhase;
-use crate::session::{Polled, Session, SessionConfig, SessionError, ToolSpec, Tracking};
+use crate::session::{Endpoint, Polled, Session, SessionConfig, SessionError, ToolSpec, Tracking};
 use crate::timestamps::{Event, FrameClock};
 
 /// Consecutive failed polls after which the device counts as silent and the session is
@@ -85,8 +85,10 @@ pub struct Summary {
     pub receive_to_publish_us_p99: f64,
     /// Median reply length, bytes.
     pub reply_bytes_p50: u64,
-    /// The line rate of the last session.
+    /// The line rate of the last session (0 over TCP).
     pub baud: u32,
+    /// What the last session was connected to (the port, or `tcp HOST:PORT (ADDRESS)`).
+    pub link: String,
 }
 
 enum Output {
@@ -206,10 +208,8 @@ impl NdiDriver {
             } else {
                 HealthState::Reconnecting
             };
-            self.health.set_state(
-                state,
-                &format!("opening {}", self.session_config.port.display()),
-            );
+            self.health
+                .set_state(state, &format!("opening {}", self.session_config.endpoint));
             let mut session = match self.connect() {
                 Ok(session) => session,
                 Err(e) => {
@@ -233,11 +233,15 @@ impl NdiDriver {
             }
             sessions += 1;
             backoff = BACKOFF_MIN;
-            self.summary.baud = session.link().baud();
+            self.summary.baud = session.link().baud().unwrap_or(0);
+            self.summary.link = session.link().describe();
+            let line = match session.link().baud() {
+                Some(baud) => format!("{baud} baud"),
+                None => session.link().describe(),
+            };
             let detail = format!(
-                "{} handles at {} baud, BX:{:04X}",
+                "{} handles on {line}, BX:{:04X}",
                 session.handles.len(),
-                session.link().baud(),
                 session.options()
             );
             self.health.set_state(HealthState::Streaming, &detail);
@@ -564,12 +568,20 @@ fn session_config(
     ndi: &NdiDevice,
     tools: Vec<ToolSpec>,
 ) -> anyhow::Result<SessionConfig> {
-    let baud = Baud::from_bits_per_second(ndi.baud)
-        .filter(|b| b.host_settable())
-        .with_context(|| format!("{} baud is not a rate the device and host share", ndi.baud))?;
+    let endpoint = match &ndi.link {
+        NdiLink::Serial { port, baud } => Endpoint::Serial {
+            port: port.clone(),
+            baud: Baud::from_bits_per_second(*baud)
+                .filter(|b| b.host_settable())
+                .with_context(|| format!("{baud} baud is not a rate the device and host share"))?,
+        },
+        NdiLink::Tcp { host, port } => Endpoint::Tcp {
+            host: host.clone(),
+            port: *port,
+        },
+    };
     Ok(SessionConfig {
-        port: ndi.port.clone(),
-        baud,
+        endpoint,
         kind: device.kind,
         reply: ndi.reply,
         marker_positions: ndi.marker_positions,

@@ -1,7 +1,8 @@
 //! `posebus-ndi`: the driver for NDI Combined API trackers (Polaris Spectra/Vicra/Vega optical,
-//! Aurora electromagnetic) on a serial line.
+//! Aurora electromagnetic) on a serial line or over TCP (Vega, Lyra).
 //!
-//! [`session`] runs the CAPI session (probe, line rate, tools, tracking) over a [`link`];
+//! [`session`] runs the CAPI session (probe, line rate, tools, tracking) over a [`link`],
+//! which frames replies over a [`wire`] (a serial port or a TCP connection);
 //! [`timestamps`] turns the device's frame counter into measurement times; [`driver`] is the
 //! acquisition loop that publishes each new device frame into shared memory and recovers
 //! from every failure by a full re-initialization. The wire format itself is in
@@ -13,3 +14,4 @@ pub mod link;
 pub mod pacing;
 pub mod session;
 pub mod timestamps;
+pub mod wire;

@@ -1,15 +1,16 @@
-//! The serial line to the device: one write per command, replies read until their end (`\r`
-//! for text, the length in the header for BX), every read bounded by a deadline.
+//! The line to the device, over a serial port or a TCP connection ([`crate::wire`]): one
+//! write per command, replies read until their end (`\r` for text, the length in the header
+//! for BX), every read bounded by a deadline.
 
-use std::io::{Read, Write};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use posebus_ndi_capi::bx;
 use posebus_ndi_capi::command::Command;
 use posebus_shm_schema::clock;
-use serialport::{ClearBuffer, SerialPort, TTYPort};
 use thiserror::Error;
+
+use crate::wire::Wire;
 
 /// Longest text reply accepted (a TX reply with many handles is about 4 KiB).
 const MAX_TEXT_REPLY: usize = 8192;
@@ -25,7 +26,25 @@ pub enum LinkError {
         /// Why.
         source: serialport::Error,
     },
-    /// The port went away (cable pulled, device powered off).
+    /// The device's host name has no address.
+    #[error("cannot resolve {host}: {source}{hint}")]
+    Resolve {
+        /// The name.
+        host: String,
+        /// What may help.
+        hint: &'static str,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// No address of the device accepts a connection.
+    #[error("cannot connect to {endpoint}: {source}")]
+    Connect {
+        /// `host:port`.
+        endpoint: String,
+        /// The last address's error.
+        source: std::io::Error,
+    },
+    /// The port went away (cable pulled, device powered off, connection closed).
     #[error("the line was lost: {0}")]
     Lost(std::io::Error),
     /// No complete reply before the deadline.
@@ -54,11 +73,9 @@ pub struct RawReply<'a> {
     pub t_last_byte_ns: u64,
 }
 
-/// An open serial line.
+/// An open line to a device.
 pub struct Link {
-    port: TTYPort,
-    path: PathBuf,
-    baud: u32,
+    wire: Box<dyn Wire>,
     /// Bytes received and not yet taken as a reply.
     pending: Vec<u8>,
     /// The reply [`read_reply`](Self::read_reply) returned last.
@@ -69,50 +86,40 @@ pub struct Link {
 }
 
 impl Link {
-    /// Opens `path` at `baud`, 8N1, no flow control, exclusive.
-    ///
-    /// # Errors
-    /// [`LinkError::Open`].
-    pub fn open(path: &Path, baud: u32) -> Result<Self, LinkError> {
-        let port = serialport::new(path.to_string_lossy(), baud)
-            .data_bits(serialport::DataBits::Eight)
-            .parity(serialport::Parity::None)
-            .stop_bits(serialport::StopBits::One)
-            .flow_control(serialport::FlowControl::None)
-            .timeout(Duration::from_millis(100))
-            .open_native()
-            .map_err(|source| LinkError::Open {
-                path: path.to_path_buf(),
-                source,
-            })?;
-        Ok(Self {
-            port,
-            path: path.to_path_buf(),
-            baud,
+    /// A link over `wire`.
+    pub fn new(wire: Box<dyn Wire>) -> Self {
+        Self {
+            wire,
             pending: Vec::with_capacity(2 * MAX_TEXT_REPLY),
             reply: Vec::with_capacity(MAX_TEXT_REPLY),
             unanswered_command_bytes: 0,
-        })
+        }
     }
 
-    /// The line rate, bits per second.
-    pub fn baud(&self) -> u32 {
-        self.baud
+    /// The line rate, bits per second; `None` over TCP.
+    pub fn baud(&self) -> Option<u32> {
+        self.wire.baud()
     }
 
-    /// Time one byte takes on the line (start bit, 8 data bits, stop bit), ns.
+    /// What the link is connected to.
+    pub fn describe(&self) -> String {
+        self.wire.describe()
+    }
+
+    /// Time one byte takes on the line (start bit, 8 data bits, stop bit), ns; 0 over TCP,
+    /// where a reply arrives in one segment.
     pub fn byte_time_ns(&self) -> f64 {
-        10.0 * 1e9 / f64::from(self.baud)
+        self.wire
+            .baud()
+            .map_or(0.0, |baud| 10.0 * 1e9 / f64::from(baud))
     }
 
-    /// Changes the line rate.
+    /// Changes the line rate (serial lines; nothing over TCP).
     ///
     /// # Errors
     /// [`LinkError::Settings`].
     pub fn set_baud(&mut self, baud: u32) -> Result<(), LinkError> {
-        self.port.set_baud_rate(baud).map_err(LinkError::Settings)?;
-        self.baud = baud;
-        Ok(())
+        self.wire.set_baud(baud)
     }
 
     /// Sends one command in a single write.
@@ -122,7 +129,7 @@ impl Link {
     pub fn send(&mut self, command: &Command, scratch: &mut Vec<u8>) -> Result<(), LinkError> {
         scratch.clear();
         command.encode(scratch);
-        self.port.write_all(scratch).map_err(LinkError::Lost)?;
+        self.wire.write_all(scratch).map_err(LinkError::Lost)?;
         self.unanswered_command_bytes = scratch.len();
         Ok(())
     }
@@ -130,7 +137,7 @@ impl Link {
     /// Forgets everything received and not yet read, and what the terminal buffers.
     pub fn discard_input(&mut self) {
         self.pending.clear();
-        let _ = self.port.clear(ClearBuffer::Input);
+        self.wire.clear_input();
     }
 
     /// Reads and drops bytes until the line has been quiet for `quiet_ns` (or `max_ns`
@@ -157,16 +164,10 @@ impl Link {
     }
 
     /// Sends a serial break of `duration` (the device resets and answers `RESET` at 9600).
-    /// Returns false if the port cannot carry one: a pseudo-terminal (an emulator) accepts
-    /// the request and drops it.
+    /// Returns false if the line cannot carry one: a TCP connection, or a pseudo-terminal
+    /// (an emulator), which accepts the request and drops it.
     pub fn send_break(&mut self, duration: Duration) -> bool {
-        let pseudo_terminal =
-            std::fs::canonicalize(&self.path).is_ok_and(|p| p.starts_with("/dev/pts"));
-        if pseudo_terminal || self.port.set_break().is_err() {
-            return false;
-        }
-        std::thread::sleep(duration);
-        self.port.clear_break().is_ok()
+        self.wire.send_break(duration)
     }
 
     /// Reads one reply: binary if it starts with the BX magic, text up to `\r` otherwise.
@@ -236,19 +237,10 @@ impl Link {
         Some(binary)
     }
 
-    /// Reads what is there, waiting at most `wait_ns`; 0 when nothing came.
+    /// Reads what is there, waiting at most `wait_ns` (at least a millisecond); 0 when
+    /// nothing came.
     fn read_some(&mut self, buffer: &mut [u8], wait_ns: u64) -> Result<usize, LinkError> {
         let wait = Duration::from_nanos(wait_ns.max(1_000_000));
-        let _ = self.port.set_timeout(wait);
-        match self.port.read(buffer) {
-            Ok(0) => Err(LinkError::Lost(std::io::Error::new(
-                std::io::ErrorKind::UnexpectedEof,
-                "end of file on the port",
-            ))),
-            Ok(n) => Ok(n),
-            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => Ok(0),
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => Ok(0),
-            Err(e) => Err(LinkError::Lost(e)),
-        }
+        self.wire.read_some(buffer, wait).map_err(LinkError::Lost)
     }
 }

@@ -2,8 +2,9 @@
 //! the polling round trip.
 //!
 //! ```text
-//! open at 9600 -> INIT (also at the configured rate, then after a serial break)
+//! serial: open at 9600 -> INIT (also at the configured rate, then after a serial break)
 //!   -> COMM to the configured rate (OKAY at the old rate; switch 100 ms later) -> VER:0
+//! TCP:    connect -> INIT (no COMM: the connection has no line rate) -> VER:0
 //!   -> passive tools: PHRQ, PVWR x 16 -> every occupied handle: PINIT, PENA:hhD -> TSTART
 //!   -> BX:080B (TX:0801) ... ; TSTOP at the end
 //! ```
@@ -25,6 +26,7 @@ use thiserror::Error;
 use tracing::{info, warn};
 
 use crate::link::{Link, LinkError, RawReply};
+use crate::wire::{SerialWire, TcpWire};
 
 /// How long a device may take to answer `INIT`.
 const INIT_TIMEOUT_NS: u64 = 300_000_000;
@@ -48,13 +50,39 @@ pub struct ToolSpec {
     pub definition: Option<ToolDefinition>,
 }
 
+/// Where the device is.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Endpoint {
+    /// On a serial port, at a line rate the session negotiates with `COMM`.
+    Serial {
+        /// The port.
+        port: PathBuf,
+        /// The rate to negotiate.
+        baud: Baud,
+    },
+    /// Behind a TCP port (Vega, Lyra; a serial-to-Ethernet adapter).
+    Tcp {
+        /// Host name or address.
+        host: String,
+        /// TCP port.
+        port: u16,
+    },
+}
+
+impl std::fmt::Display for Endpoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Endpoint::Serial { port, .. } => write!(f, "{}", port.display()),
+            Endpoint::Tcp { host, port } => write!(f, "tcp {host}:{port}"),
+        }
+    }
+}
+
 /// What the session needs to know.
 #[derive(Debug, Clone)]
 pub struct SessionConfig {
-    /// The serial port.
-    pub port: PathBuf,
-    /// The rate to negotiate.
-    pub baud: Baud,
+    /// Where the device is.
+    pub endpoint: Endpoint,
     /// What the device must be.
     pub kind: DeviceKind,
     /// Poll with BX or TX.
@@ -78,6 +106,9 @@ pub enum SessionError {
     /// serial break).
     #[error("the device does not answer INIT (tried 9600 and {0} baud, and a serial break)")]
     Silent(u32),
+    /// The device accepts the TCP connection but does not answer `INIT`.
+    #[error("the device accepts the connection but does not answer INIT")]
+    SilentConnection,
     /// A reply was corrupt or not what the command expects.
     #[error("{command}: {error}")]
     Reply {
@@ -178,7 +209,13 @@ impl Session {
     /// [`SessionError`]: the port cannot be opened, the device is silent or not the
     /// expected kind, or a tool cannot be set up.
     pub fn connect(config: &SessionConfig) -> Result<Self, SessionError> {
-        let link = Link::open(&config.port, Baud::B9600.bits_per_second())?;
+        let link = match &config.endpoint {
+            Endpoint::Serial { port, .. } => Link::new(Box::new(SerialWire::open(
+                port,
+                Baud::B9600.bits_per_second(),
+            )?)),
+            Endpoint::Tcp { host, port } => Link::new(Box::new(TcpWire::connect(host, *port)?)),
+        };
         let mut session = Self {
             link,
             config: config.clone(),
@@ -205,7 +242,7 @@ impl Session {
         )?;
         info!(
             family = ?session.family,
-            baud = session.link.baud(),
+            link = session.link.describe(),
             handles = session.handles.len(),
             options = format_args!("{:04X}", session.options),
             "tracking"
@@ -266,9 +303,18 @@ impl Session {
     }
 
     /// `INIT` at 9600; at the configured rate (a device left there by an earlier session);
-    /// after a serial break.
+    /// after a serial break. Over TCP: `INIT`, twice.
     fn probe(&mut self) -> Result<(), SessionError> {
-        let configured = self.config.baud.bits_per_second();
+        let Endpoint::Serial { baud, .. } = &self.config.endpoint else {
+            self.link.discard_input();
+            for _ in 0..2 {
+                if self.try_init(INIT_TIMEOUT_NS)? {
+                    return Ok(());
+                }
+            }
+            return Err(SessionError::SilentConnection);
+        };
+        let configured = baud.bits_per_second();
         for rate in [9600, configured] {
             self.link.set_baud(rate)?;
             self.link.discard_input();
@@ -319,8 +365,12 @@ impl Session {
         }
     }
 
+    /// `COMM` to the configured rate (serial lines only: a TCP connection has none, and a
+    /// device behind a serial-to-Ethernet adapter must stay at the adapter's rate).
     fn negotiate_rate(&mut self) -> Result<(), SessionError> {
-        let target = self.config.baud;
+        let Endpoint::Serial { baud: target, .. } = self.config.endpoint else {
+            return Ok(());
+        };
         // The configuration only allows rates the host can set; never ask for another.
         debug_assert!(target.host_settable());
         self.expect_okay(&Command::Comm(CommSettings::eight_n_one(target)), "COMM")?;

@@ -1,6 +1,7 @@
 //! `posebus-sim`: plays the simulated devices of a deployment, live: publishes the frames of
 //! every `driver = "sim"` device and the ground truth, and emulates every NDI device that
-//! has a `[devices.sim]` model on a pseudo-terminal at its `port`; or (`posebus-sim ndi`)
+//! has a `[devices.sim]` model on a pseudo-terminal at its `port` (or on its `host` and
+//! `tcp_port`); or (`posebus-sim ndi`)
 //! emulates one NDI device alone, with faults on request.
 
 use std::path::PathBuf;
@@ -12,7 +13,7 @@ use posebus_config::{Deployment, DeploymentArgs, Driver, NdiModel};
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_sim::direct::{DirectSim, PROCESS};
-use posebus_sim::ndi::{self, EmulatorOptions, Fault};
+use posebus_sim::ndi::{self, EmulatorOptions, Endpoint, Fault};
 use posebus_sim::watertank::WaterTank;
 use posebus_sim::watertank_files::write_session;
 use tracing::error;
@@ -29,7 +30,8 @@ struct Args {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Emulate one NDI device (Polaris, Vega, Aurora) on a pseudo-terminal.
+    /// Emulate one NDI device (Polaris, Vega, Vega XT, Lyra, Aurora) on a pseudo-terminal
+    /// or a TCP port.
     Ndi(NdiArgs),
     /// Write a simulated water-tank ultrasound session (tracker and video with a known
     /// video latency) as PLUS sequence files and an FFV1 video, then print what it wrote
@@ -81,8 +83,12 @@ struct NdiArgs {
     #[arg(long, value_parser = parse_model)]
     model: NdiModel,
     /// Make this path a link to the terminal (the driver's `port`).
-    #[arg(long)]
-    link: PathBuf,
+    #[arg(long, required_unless_present = "listen", conflicts_with = "listen")]
+    link: Option<PathBuf>,
+    /// Serve the device on this TCP address instead, HOST:PORT (the driver's `host` and
+    /// `tcp_port`; a Vega listens on 8765).
+    #[arg(long, value_parser = parse_listen)]
+    listen: Option<(String, u16)>,
     /// The deployment device it plays (default: the first device the model can be).
     #[arg(long)]
     device: Option<String>,
@@ -93,7 +99,7 @@ struct NdiArgs {
     #[arg(long, default_value_t = 0)]
     frame_start: u32,
     /// Inject a fault: KIND@START_S+DURATION_S, KIND one of bit-flip, drop-byte, truncate,
-    /// silence, hang-up, garbage (repeatable).
+    /// silence, hang-up, garbage, frame-jump, half-open (TCP) (repeatable).
     #[arg(long = "fault")]
     faults: Vec<Fault>,
     /// Plug a wired tool in late: TOOL@SECONDS (repeatable).
@@ -102,7 +108,21 @@ struct NdiArgs {
 }
 
 fn parse_model(name: &str) -> Result<NdiModel, String> {
-    NdiModel::parse(name).ok_or_else(|| format!("{name:?}: polaris, vega or aurora"))
+    NdiModel::parse(name).ok_or_else(|| format!("{name:?}: polaris, vega, vega-xt, lyra or aurora"))
+}
+
+fn parse_listen(text: &str) -> Result<(String, u16), String> {
+    let (host, port) = text
+        .rsplit_once(':')
+        .ok_or_else(|| format!("{text:?}: expected HOST:PORT, e.g. 127.0.0.1:8765"))?;
+    let port = port
+        .parse::<u16>()
+        .map_err(|_| format!("{text:?}: the port is a number up to 65535"))?;
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    if host.is_empty() {
+        return Err(format!("{text:?}: expected HOST:PORT, e.g. 127.0.0.1:8765"));
+    }
+    Ok((host.to_string(), port))
 }
 
 fn parse_plug(text: &str) -> Result<(String, f64), String> {
@@ -157,7 +177,7 @@ fn run(deployment: &Deployment, until: Option<u64>) -> anyhow::Result<()> {
             let options = EmulatorOptions {
                 model,
                 device: device.name.clone(),
-                link: ndi.port.clone(),
+                endpoint: Endpoint::of(&ndi.link),
                 frame_start: 0,
                 faults: Vec::new(),
                 late_plugs: Vec::new(),
@@ -207,7 +227,11 @@ fn emulate_one(deployment: &Deployment, args: NdiArgs, until: Option<u64>) -> an
     let options = EmulatorOptions {
         model: args.model,
         device,
-        link: args.link,
+        endpoint: match (args.link, args.listen) {
+            (Some(link), _) => Endpoint::Terminal(link),
+            (None, Some((host, port))) => Endpoint::Listen { host, port },
+            (None, None) => unreachable!("clap requires --link or --listen"),
+        },
         frame_start: args.frame_start,
         faults: args.faults,
         late_plugs: args.plugs,

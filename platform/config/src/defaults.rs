@@ -58,6 +58,8 @@ pub const VIDEO_FIFO_PRIORITY: i32 = 50;
 
 /// `devices[].ndi.baud`: the line rate negotiated with `COMM`, bit/s.
 pub const NDI_BAUD: u32 = 115_200;
+/// `devices[].ndi.tcp_port`: the CAPI port of a Polaris Vega or Lyra.
+pub const NDI_TCP_PORT: u16 = 8765;
 /// `devices[].ndi.reply_timeout_ms`: how long a reply may keep the driver waiting beyond its
 /// wire time, ms.
 pub const NDI_REPLY_TIMEOUT_MS: f64 = 500.0;

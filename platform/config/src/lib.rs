@@ -264,14 +264,11 @@ impl PixelFormat {
     }
 }
 
-/// An NDI Combined API device (Polaris, Vega, Aurora) on a serial line.
+/// An NDI Combined API device (Polaris, Vega, Lyra, Aurora) on a serial line or over TCP.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NdiDevice {
-    /// The serial device (`/dev/ttyUSB0`, or the link an emulator makes). A relative path is
-    /// relative to [`runtime_dir`].
-    pub port: PathBuf,
-    /// The line rate the driver negotiates with `COMM`, bits per second.
-    pub baud: u32,
+    /// Where the device is.
+    pub link: NdiLink,
     /// How the driver polls.
     pub reply: NdiReply,
     /// Ask for each tool's marker positions (BX option 0x0008) where the device has them.
@@ -282,6 +279,37 @@ pub struct NdiDevice {
     /// The driver's scheduling (default: `SCHED_FIFO` 60 and locked memory when
     /// permitted, so that polling keeps up with the device's frames on a loaded host).
     pub realtime: RealtimeRequest,
+}
+
+/// How the NDI driver reaches its device.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum NdiLink {
+    /// A serial line (`port`, `baud` in the file).
+    Serial {
+        /// The serial device (`/dev/ttyUSB0`, or the link an emulator makes). A relative
+        /// path is relative to [`runtime_dir`].
+        port: PathBuf,
+        /// The line rate the driver negotiates with `COMM`, bits per second.
+        baud: u32,
+    },
+    /// A TCP connection (`host`, `tcp_port` in the file): a Polaris Vega or Lyra on
+    /// Ethernet, or a serial device behind a serial-to-Ethernet adapter (no `COMM` is sent:
+    /// the adapter sets the line rate).
+    Tcp {
+        /// A host name (`P9-12345.local`) or an address, resolved at each connection.
+        host: String,
+        /// The device's CAPI port (8765 on a Vega).
+        port: u16,
+    },
+}
+
+impl std::fmt::Display for NdiLink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NdiLink::Serial { port, .. } => write!(f, "{}", port.display()),
+            NdiLink::Tcp { host, port } => write!(f, "tcp {host}:{port}"),
+        }
+    }
 }
 
 /// The tracking command the NDI driver polls with.
@@ -300,8 +328,12 @@ pub enum NdiReply {
 pub enum NdiModel {
     /// Polaris Spectra/Vicra: optical, 60 Hz.
     Polaris,
-    /// Polaris Vega: optical, 60 Hz.
+    /// Polaris Vega (ST, VT): optical, 60 Hz, serial or Ethernet.
     Vega,
+    /// Polaris Vega XT: optical, up to 400 Hz, Ethernet.
+    VegaXt,
+    /// Polaris Lyra: optical, 60 Hz, Ethernet.
+    Lyra,
     /// Aurora: electromagnetic, 40 Hz.
     Aurora,
 }
@@ -312,6 +344,8 @@ impl NdiModel {
         match self {
             NdiModel::Polaris => "polaris",
             NdiModel::Vega => "vega",
+            NdiModel::VegaXt => "vega-xt",
+            NdiModel::Lyra => "lyra",
             NdiModel::Aurora => "aurora",
         }
     }
@@ -321,6 +355,8 @@ impl NdiModel {
         match name {
             "polaris" => Some(NdiModel::Polaris),
             "vega" => Some(NdiModel::Vega),
+            "vega-xt" => Some(NdiModel::VegaXt),
+            "lyra" => Some(NdiModel::Lyra),
             "aurora" => Some(NdiModel::Aurora),
             _ => None,
         }
@@ -329,8 +365,19 @@ impl NdiModel {
     /// What the model measures.
     pub fn kind(self) -> DeviceKind {
         match self {
-            NdiModel::Polaris | NdiModel::Vega => DeviceKind::Optical,
+            NdiModel::Polaris | NdiModel::Vega | NdiModel::VegaXt | NdiModel::Lyra => {
+                DeviceKind::Optical
+            }
             NdiModel::Aurora => DeviceKind::Em,
+        }
+    }
+
+    /// The highest frame rate the model tracks at, Hz.
+    pub fn max_rate_hz(self) -> f64 {
+        match self {
+            NdiModel::VegaXt => 400.0,
+            NdiModel::Polaris | NdiModel::Vega | NdiModel::Lyra => 60.0,
+            NdiModel::Aurora => 40.0,
         }
     }
 }

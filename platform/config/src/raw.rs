@@ -144,8 +144,10 @@ pub struct UsDevice {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NdiDevice {
-    pub port: Spanned<String>,
+    pub port: Option<Spanned<String>>,
     pub baud: Option<Spanned<i64>>,
+    pub host: Option<Spanned<String>>,
+    pub tcp_port: Option<Spanned<i64>>,
     pub reply: Option<NdiReply>,
     pub marker_positions: Option<bool>,
     pub reply_timeout_ms: Option<Spanned<f64>>,

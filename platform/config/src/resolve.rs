@@ -656,6 +656,16 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                     ),
                 ));
             }
+            Some(model) if rate_hz > model.get_ref().max_rate_hz() => {
+                return Err(c.at(
+                    model.span(),
+                    format!(
+                        "{key}.sim.model {:?} tracks at up to {} Hz, the device says rate_hz = {rate_hz}",
+                        model.get_ref().as_str(),
+                        model.get_ref().max_rate_hz()
+                    ),
+                ));
+            }
             Some(model) => Some(*model.get_ref()),
             None => None,
         };
@@ -688,9 +698,9 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                 Driver::Us(resolve_us(c, us, &key)?)
             }
             raw::DriverName::Sim => {
-                if let Some(ndi) = &d.ndi {
+                if d.ndi.is_some() {
                     return Err(c.at(
-                        ndi.port.span(),
+                        d.driver.span(),
                         format!("{key}.ndi is for driver = \"ndi\""),
                     ));
                 }
@@ -707,11 +717,11 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                     return Err(c.at(
                         d.driver.span(),
                         format!(
-                            "{key} has driver = \"ndi\" but no [devices.ndi] table with its port"
+                            "{key} has driver = \"ndi\" but no [devices.ndi] table with its port or host"
                         ),
                     ));
                 };
-                Driver::Ndi(resolve_ndi(c, ndi, &key)?)
+                Driver::Ndi(resolve_ndi(c, ndi, &key, d.driver.span())?)
             }
         };
         let sim = match (&d.sim, &driver) {
@@ -851,17 +861,92 @@ fn resolve_us(c: &Checker, us: &raw::UsDevice, key: &str) -> Result<UsDevice, Co
 /// Line rates an NDI device can be switched to that Linux can set on a serial port.
 const NDI_HOST_RATES: [u32; 7] = [9600, 19200, 38400, 57600, 115200, 230400, 921600];
 
-fn resolve_ndi(c: &Checker, ndi: &raw::NdiDevice, key: &str) -> Result<NdiDevice, ConfigError> {
-    let port = PathBuf::from(ndi.port.get_ref());
-    if port.as_os_str().is_empty() {
-        return Err(c.at(ndi.port.span(), format!("{key}.ndi.port must not be empty")));
-    }
-    let port = if port.is_relative() {
-        runtime_dir().join(port)
-    } else {
-        port
+fn resolve_ndi(
+    c: &Checker,
+    ndi: &raw::NdiDevice,
+    key: &str,
+    table: Range<usize>,
+) -> Result<NdiDevice, ConfigError> {
+    let link = match (&ndi.port, &ndi.host) {
+        (Some(port), None) => {
+            if let Some(tcp_port) = &ndi.tcp_port {
+                return Err(c.at(
+                    tcp_port.span(),
+                    format!("{key}.ndi.tcp_port is for a device with a host, not a serial port"),
+                ));
+            }
+            resolve_serial(c, port, ndi.baud.as_ref(), key)?
+        }
+        (None, Some(host)) => {
+            if let Some(baud) = &ndi.baud {
+                return Err(c.at(
+                    baud.span(),
+                    format!(
+                        "{key}.ndi.baud is for a serial port: over TCP there is no line rate to negotiate (an adapter's serial side is set on the adapter)"
+                    ),
+                ));
+            }
+            resolve_tcp(c, host, ndi.tcp_port.as_ref(), key)?
+        }
+        (Some(port), Some(_)) => {
+            return Err(c.at(
+                port.span(),
+                format!(
+                    "{key}.ndi has both port (a serial line) and host (a TCP connection): give one"
+                ),
+            ));
+        }
+        (None, None) => {
+            return Err(c.at(
+                table,
+                format!(
+                    "{key}.ndi needs port = \"/dev/ttyUSB0\" (a serial line) or host = \"NAME-OR-ADDRESS\" (a Vega or Lyra on Ethernet)"
+                ),
+            ));
+        }
     };
-    let baud = match &ndi.baud {
+    let reply = ndi.reply.unwrap_or(NdiReply::Bx);
+    let reply_timeout_ms = c.optional(
+        &ndi.reply_timeout_ms,
+        defaults::NDI_REPLY_TIMEOUT_MS,
+        &format!("{key}.ndi.reply_timeout_ms"),
+        Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
+    )?;
+    let realtime = match &ndi.realtime {
+        Some(_) => c.realtime(&ndi.realtime, &format!("{key}.ndi.realtime"))?,
+        None => RealtimeRequest {
+            fifo_priority: Some(defaults::NDI_FIFO_PRIORITY),
+            lock_memory: true,
+            ..RealtimeRequest::default()
+        },
+    };
+    Ok(NdiDevice {
+        link,
+        reply,
+        marker_positions: ndi
+            .marker_positions
+            .unwrap_or(defaults::NDI_MARKER_POSITIONS),
+        reply_timeout_ns: defaults::ns_from_ms(reply_timeout_ms),
+        realtime,
+    })
+}
+
+fn resolve_serial(
+    c: &Checker,
+    port: &Spanned<String>,
+    baud: Option<&Spanned<i64>>,
+    key: &str,
+) -> Result<NdiLink, ConfigError> {
+    let path = PathBuf::from(port.get_ref());
+    if path.as_os_str().is_empty() {
+        return Err(c.at(port.span(), format!("{key}.ndi.port must not be empty")));
+    }
+    let path = if path.is_relative() {
+        runtime_dir().join(path)
+    } else {
+        path
+    };
+    let baud = match baud {
         None => defaults::NDI_BAUD,
         Some(b) => match u32::try_from(*b.get_ref()) {
             Ok(rate) if NDI_HOST_RATES.contains(&rate) => rate,
@@ -882,30 +967,54 @@ fn resolve_ndi(c: &Checker, ndi: &raw::NdiDevice, key: &str) -> Result<NdiDevice
             }
         },
     };
-    let reply = ndi.reply.unwrap_or(NdiReply::Bx);
-    let reply_timeout_ms = c.optional(
-        &ndi.reply_timeout_ms,
-        defaults::NDI_REPLY_TIMEOUT_MS,
-        &format!("{key}.ndi.reply_timeout_ms"),
-        Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
-    )?;
-    let realtime = match &ndi.realtime {
-        Some(_) => c.realtime(&ndi.realtime, &format!("{key}.ndi.realtime"))?,
-        None => RealtimeRequest {
-            fifo_priority: Some(defaults::NDI_FIFO_PRIORITY),
-            lock_memory: true,
-            ..RealtimeRequest::default()
+    Ok(NdiLink::Serial { port: path, baud })
+}
+
+fn resolve_tcp(
+    c: &Checker,
+    host: &Spanned<String>,
+    tcp_port: Option<&Spanned<i64>>,
+    key: &str,
+) -> Result<NdiLink, ConfigError> {
+    let name = host.get_ref().trim();
+    // A name or an address, resolved when the driver connects (a .local name only
+    // resolves while the device is on the network): here only its form is checked.
+    let is_address = name.parse::<std::net::IpAddr>().is_ok();
+    let is_name = !name.is_empty()
+        && name.len() <= 253
+        && name.trim_end_matches('.').split('.').all(|label| {
+            !label.is_empty()
+                && label.len() <= 63
+                && label
+                    .bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b == b'-')
+                && !label.starts_with('-')
+                && !label.ends_with('-')
+        });
+    if name != host.get_ref() || !(is_address || is_name) {
+        return Err(c.at(
+            host.span(),
+            format!(
+                "{key}.ndi.host {:?} is neither an address nor a host name (such as \"P9-12345.local\" or \"192.168.1.20\")",
+                host.get_ref()
+            ),
+        ));
+    }
+    let port = match tcp_port {
+        None => defaults::NDI_TCP_PORT,
+        Some(p) => match u16::try_from(*p.get_ref()) {
+            Ok(port) if port > 0 => port,
+            _ => {
+                return Err(c.at(
+                    p.span(),
+                    format!("{key}.ndi.tcp_port must be between 1 and 65535"),
+                ));
+            }
         },
     };
-    Ok(NdiDevice {
+    Ok(NdiLink::Tcp {
+        host: name.to_string(),
         port,
-        baud,
-        reply,
-        marker_positions: ndi
-            .marker_positions
-            .unwrap_or(defaults::NDI_MARKER_POSITIONS),
-        reply_timeout_ns: defaults::ns_from_ms(reply_timeout_ms),
-        realtime,
     })
 }
 

@@ -265,11 +265,14 @@ fn an_ndi_device_resolves_with_defaults_and_an_emulation_model() {
     let Driver::Ndi(ndi) = &device.driver else {
         panic!("{:?}", device.driver)
     };
-    assert_eq!(ndi.port, PathBuf::from("/dev/ttyUSB0"));
     assert_eq!(
-        (ndi.baud, ndi.reply, ndi.marker_positions),
-        (115_200, NdiReply::Bx, true)
+        ndi.link,
+        NdiLink::Serial {
+            port: PathBuf::from("/dev/ttyUSB0"),
+            baud: 115_200
+        }
     );
+    assert_eq!((ndi.reply, ndi.marker_positions), (NdiReply::Bx, true));
     assert_eq!(ndi.realtime.fifo_priority, Some(60));
     assert_eq!(device.sim.as_ref().unwrap().emulate, Some(NdiModel::Vega));
     assert_eq!(d.emulated_devices().count(), 1);
@@ -279,8 +282,45 @@ fn an_ndi_device_resolves_with_defaults_and_an_emulation_model() {
     let Driver::Ndi(ndi) = &d.devices[0].driver else {
         unreachable!()
     };
-    assert_eq!(ndi.port, runtime_dir().join("polaris"));
+    assert_eq!(
+        ndi.link,
+        NdiLink::Serial {
+            port: runtime_dir().join("polaris"),
+            baud: 115_200
+        }
+    );
     assert!(d.devices[0].sim.is_none());
+}
+
+#[test]
+fn an_ndi_device_on_ethernet_names_a_host_and_the_capi_port_defaults_to_8765() {
+    for (table, host, port) in [
+        ("host = \"P9-12345.local\"", "P9-12345.local", 8765),
+        (
+            "host = \"192.168.1.20\"\ntcp_port = 9000",
+            "192.168.1.20",
+            9000,
+        ),
+        ("host = \"::1\"", "::1", 8765),
+        (
+            "host = \"moxa-nport.example.org.\"",
+            "moxa-nport.example.org.",
+            8765,
+        ),
+    ] {
+        let d = resolve(&ndi_device(table, "")).unwrap();
+        let Driver::Ndi(ndi) = &d.devices[0].driver else {
+            unreachable!()
+        };
+        assert_eq!(
+            ndi.link,
+            NdiLink::Tcp {
+                host: host.into(),
+                port
+            },
+            "{table}"
+        );
+    }
 }
 
 #[test]
@@ -300,6 +340,46 @@ fn bad_ndi_settings_are_refused_with_what_to_use_instead() {
         ),
         (ndi_device("port = \"\"", ""), "must not be empty"),
         (
+            ndi_device(
+                "port = \"/dev/ttyS0\"",
+                "[devices.sim]\nmodel = \"vega-xt\"",
+            )
+            .replace("driver = \"ndi\"", "driver = \"ndi\"\nrate_hz = 500"),
+            "\"vega-xt\" tracks at up to 400 Hz, the device says rate_hz = 500",
+        ),
+        (
+            ndi_device("port = \"/dev/ttyS0\"\nhost = \"P9-1.local\"", ""),
+            "has both port (a serial line) and host (a TCP connection): give one",
+        ),
+        (
+            ndi_device("reply = \"bx\"", ""),
+            "needs port = \"/dev/ttyUSB0\" (a serial line) or host",
+        ),
+        (
+            ndi_device("host = \"P9-1.local\"\nbaud = 115200", ""),
+            "baud is for a serial port",
+        ),
+        (
+            ndi_device("port = \"/dev/ttyS0\"\ntcp_port = 8765", ""),
+            "tcp_port is for a device with a host",
+        ),
+        (
+            ndi_device("host = \"P9-1.local\"\ntcp_port = 70000", ""),
+            "tcp_port must be between 1 and 65535",
+        ),
+        (
+            ndi_device("host = \"P9 12345.local\"", ""),
+            "is neither an address nor a host name",
+        ),
+        (
+            ndi_device("host = \"\"", ""),
+            "is neither an address nor a host name",
+        ),
+        (
+            ndi_device("host = \"tcp://10.0.0.2:8765\"", ""),
+            "is neither an address nor a host name",
+        ),
+        (
             ndi_device("port = \"/dev/ttyS0\"", "[devices.sim]\nmodel = \"aurora\""),
             "does not measure what kind says",
         ),
@@ -308,7 +388,7 @@ fn bad_ndi_settings_are_refused_with_what_to_use_instead() {
                 "port = \"/dev/ttyS0\"",
                 "[devices.sim]\nmodel = \"spectra\"",
             ),
-            "unknown variant `spectra`, expected one of `polaris`, `vega`, `aurora`",
+            "unknown variant `spectra`, expected one of `polaris`, `vega`, `vega-xt`, `lyra`, `aurora`",
         ),
         (
             ndi_device("port = \"/dev/ttyS0\"\nbauds = 9600", ""),

@@ -8,16 +8,8 @@ use std::time::{Duration, Instant};
 
 use posebus_igtl::{Body, Decoder, DeviceName, Message, Timestamp, V3};
 use posebus_shm_schema::FusedPose;
-use posebus_tests::{Namespace, ReferenceLoop, Watchdog, wait_until};
+use posebus_tests::{Namespace, ReferenceLoop, Watchdog, free_port, wait_until};
 use posebus_transport::Subscriber;
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 fn connect(port: u16) -> TcpStream {
     let mut stream = None;

@@ -1,7 +1,7 @@
 //! The NDI driver (`posebus-ndi`) against the device emulator (`posebus-sim`, `posebus-sim
-//! ndi`) over pseudo-terminals: whole CAPI sessions for every model, the frame rate the line
-//! allows, passive tool definitions, late-plugged wired tools, the frame counter's wrap,
-//! every injected line fault, and an emulator killed and restarted.
+//! ndi`) over pseudo-terminals and TCP: whole CAPI sessions for every model, the frame rate
+//! the line allows, passive tool definitions, late-plugged wired tools, the frame counter's
+//! wrap, every injected line and network fault, and an emulator killed and restarted.
 
 use std::time::{Duration, Instant};
 
@@ -11,7 +11,7 @@ use posebus_shm_schema::{
     EmFrame, Health, HealthState, OpticalFrame, em_flags, services, tool_flags,
 };
 use posebus_tests::ndi::{MARKERS, Setup, deployment, rom};
-use posebus_tests::{Namespace, Proc, ReferenceLoop, Watchdog, wait_until};
+use posebus_tests::{Namespace, Proc, ReferenceLoop, Watchdog, free_port, wait_until};
 use posebus_transport::Subscriber;
 use serde_json::Value;
 
@@ -168,7 +168,12 @@ impl Watcher {
     /// Watches for `duration`; returns the share of its periods a bare 60 Hz loop of an
     /// ordinary process ran meanwhile, what this machine allowed the emulator and the driver.
     fn watch(&mut self, duration: Duration) -> f64 {
-        let reference = ReferenceLoop::ordinary(60.0);
+        self.watch_beside(duration, 60.0)
+    }
+
+    /// [`Watcher::watch`] beside a bare loop at `rate_hz` (the device's frame rate).
+    fn watch_beside(&mut self, duration: Duration, rate_hz: f64) -> f64 {
+        let reference = ReferenceLoop::ordinary(rate_hz);
         let end = Instant::now() + duration;
         while Instant::now() < end {
             self.drain();
@@ -214,13 +219,13 @@ fn assert_full_rate(what: &str, seen: &Seen, rate_hz: f64, summary: &Value, shar
     let spanned = seen.last_frame as f64 - first + 1.0;
     let fraction = seen.frames as f64 / spanned;
     eprintln!(
-        "{what}: {:.1} % of the device frames published; a 60 Hz loop ran {:.1} % of its periods",
+        "{what}: {:.1} % of the device frames published; a bare loop at that rate ran {:.1} % of its periods",
         100.0 * fraction,
         100.0 * share
     );
     assert!(
         fraction >= 0.8 * share,
-        "{what}: {} of {spanned} device frames published, a 60 Hz loop ran {:.0} % of its \
+        "{what}: {} of {spanned} device frames published, a bare loop at that rate ran {:.0} % of its \
          periods; {summary}",
         seen.frames,
         100.0 * share
@@ -228,7 +233,7 @@ fn assert_full_rate(what: &str, seen: &Seen, rate_hz: f64, summary: &Value, shar
     let streaming = number(summary, "streaming_s");
     assert!(
         number(summary, "rate_hz") >= 0.8 * share * rate_hz,
-        "{what}: {:.1} Hz over {streaming:.1} s, the device makes {rate_hz} Hz, a 60 Hz loop \
+        "{what}: {:.1} Hz over {streaming:.1} s, the device makes {rate_hz} Hz, a bare loop at that rate \
          ran {:.0} % of its periods; {summary}",
         number(summary, "rate_hz"),
         100.0 * share
@@ -631,4 +636,155 @@ fn a_killed_emulator_is_reconnected_when_it_comes_back() {
     assert_eq!(seen.counter_resets, 1, "the restarted device's counter");
     seen.counter_resets = 0;
     assert_clean("restart", seen);
+}
+
+/// The optical tracker of [`deployment`] on a TCP port of the loopback address.
+fn on_ethernet(model: &str, rate_hz: f64) -> (String, u16) {
+    let port = free_port();
+    let setup = Setup {
+        optical_tcp_port: Some(port),
+        optical_rate_hz: rate_hz,
+        ..Setup::default()
+    };
+    (deployment(model, &setup), port)
+}
+
+#[test]
+fn a_vega_and_a_vega_xt_on_ethernet_stream_every_frame() {
+    let _watchdog = Watchdog::start("ndi over tcp", Duration::from_secs(120));
+    for (model, rate_hz) in [("vega", 60.0), ("lyra", 60.0), ("vega-xt", 400.0)] {
+        let ns = Namespace::new("nditcp");
+        let (text, port) = on_ethernet(model, rate_hz);
+        let config = ns.file("deployment.toml", &text);
+        let config = config.to_str().unwrap();
+        let node = ns.node("test");
+        let mut watcher = Watcher::open(&ns, &node);
+        let mut sim = ns.spawn("posebus-sim", &["--config", config]);
+        let optical = driver(&ns, config, "optical");
+        let what = format!("{model} on tcp at {rate_hz} Hz");
+        assert!(
+            wait_until(Duration::from_secs(20), || {
+                watcher.drain();
+                watcher.seen_optical.frames > 10
+            }),
+            "{what}: no frames; driver:\n{}\nemulator:\n{}",
+            optical.stderr(),
+            sim.stderr()
+        );
+        watcher.seen_optical = Seen::default();
+        let share = watcher.watch_beside(Duration::from_secs(3), rate_hz);
+        let summary = summary(optical);
+        assert!(sim.terminate().success(), "{}", sim.stderr());
+        assert_clean(&what, &watcher.seen_optical);
+        assert_full_rate(&what, &watcher.seen_optical, rate_hz, &summary, share);
+        assert!(watcher.seen_optical.tracked.contains("pointer"), "{what}");
+        assert_eq!(
+            summary["link"].as_str(),
+            Some(format!("tcp 127.0.0.1:{port}").as_str()),
+            "{summary}"
+        );
+        assert_eq!(number(&summary, "baud"), 0.0, "{summary}");
+        for counter in ["rejected_replies", "timeouts", "reconnects"] {
+            assert_eq!(number(&summary, counter), 0.0, "{what}: {summary}");
+        }
+        println!("{what}: {summary}");
+    }
+}
+
+#[test]
+fn network_faults_are_counted_never_published_and_the_driver_reconnects() {
+    let _watchdog = Watchdog::start("network faults", Duration::from_secs(150));
+    let ns = Namespace::new("nditcpfault");
+    let (text, port) = on_ethernet("vega", 60.0);
+    let config = ns.file("deployment.toml", &text);
+    let config = config.to_str().unwrap();
+    let listen = format!("127.0.0.1:{port}");
+    let node = ns.node("test");
+    let mut watcher = Watcher::open(&ns, &node);
+    let faults = [
+        "bit-flip@3+1",
+        "garbage@5+1",
+        "hang-up@7+1",
+        "half-open@10+1.5",
+        "silence@13+1.5",
+    ];
+    let mut args = vec![
+        "ndi", "--model", "vega", "--listen", &listen, "--config", config,
+    ];
+    for fault in &faults {
+        args.extend(["--fault", fault]);
+    }
+    let mut emulator = ns.spawn("posebus-sim", &args);
+    let started = Instant::now();
+    let optical = driver(&ns, config, "optical");
+    watcher.watch(Duration::from_secs(17));
+    let frames_at_end = watcher.seen_optical.frames;
+    let share = watcher.watch(Duration::from_secs(2));
+    let summary = summary(optical);
+    assert!(emulator.terminate().success(), "{}", emulator.stderr());
+    let seen = &watcher.seen_optical;
+    assert_clean("network faults", seen);
+    assert!(number(&summary, "rejected_replies") >= 10.0, "{summary}");
+    assert!(
+        number(&summary, "reconnects") >= 3.0,
+        "the closed, the half-open and the silent connection each restart the session: {summary}"
+    );
+    assert!(
+        (seen.frames - frames_at_end) as f64 >= 0.5 * share * 120.0,
+        "{} frames in the 2 s after the faults, a 60 Hz loop ran {:.0} % of its periods: {summary}",
+        seen.frames - frames_at_end,
+        100.0 * share
+    );
+    // The half-open connection was reported within 2 s, and streaming resumed after it.
+    let half_open = started + Duration::from_secs(10);
+    let faulted = watcher
+        .states
+        .iter()
+        .find(|(at, state, _)| *at > half_open && *state == HealthState::Faulted)
+        .unwrap_or_else(|| panic!("never faulted: {:?}", watcher.states));
+    assert!(
+        faulted.0 - half_open < Duration::from_secs(2),
+        "faulted {:?} after the connection went half-open",
+        faulted.0 - half_open
+    );
+    assert!(
+        watcher
+            .states
+            .iter()
+            .any(|(at, state, _)| *at > faulted.0 && *state == HealthState::Streaming),
+        "{:?}",
+        watcher.states
+    );
+    println!("network faults: {summary}");
+}
+
+#[test]
+fn an_unresolvable_host_and_a_refused_connection_are_reported_by_name() {
+    let _watchdog = Watchdog::start("tcp errors", Duration::from_secs(60));
+    for (host, expected) in [
+        ("P9-00000.local", "cannot resolve P9-00000.local"),
+        ("127.0.0.1", "cannot connect to 127.0.0.1:"),
+    ] {
+        let ns = Namespace::new("nditcperr");
+        let (text, _) = on_ethernet("vega", 60.0);
+        let text = text.replace("host = \"127.0.0.1\"", &format!("host = \"{host}\""));
+        let config = ns.file("deployment.toml", &text);
+        let node = ns.node("test");
+        let mut health: Subscriber<Health> =
+            Subscriber::open(&node, &services::health("ndi-optical"), 16).unwrap();
+        let mut optical = driver(&ns, config.to_str().unwrap(), "optical");
+        let mut detail = String::new();
+        assert!(
+            wait_until(Duration::from_secs(20), || {
+                while let Some(report) = health.receive().unwrap() {
+                    detail = report.detail().to_string();
+                }
+                detail.contains(expected)
+            }),
+            "{host}: the health never said {expected:?} (last: {detail:?}):\n{}",
+            optical.stderr()
+        );
+        assert!(optical.terminate().success());
+        assert!(optical.stderr().contains(expected), "{}", optical.stderr());
+    }
 }

@@ -18,12 +18,13 @@
 //! `hung_after_ms` and restarted. The viewers (the display, the monitor) ending with
 //! success (a window closed) are left ended.
 
+use std::net::ToSocketAddrs as _;
 use std::os::unix::process::CommandExt as _;
 use std::path::Path;
 use std::process::{Child, Command, ExitCode, Stdio};
 
 use anyhow::Context as _;
-use posebus_config::{Deployment, DeploymentArgs, Driver};
+use posebus_config::{Deployment, DeploymentArgs, Driver, NdiLink};
 use posebus_rt::Shutdown;
 use posebus_shm_schema::{HealthState, clock};
 use tracing::{error, info, warn};
@@ -312,18 +313,34 @@ fn start(bin_dir: &Path, planned: &Planned, deployment: &Deployment) -> std::io:
 /// How long `posebus up` waits for the simulator to create its emulated devices' links.
 const EMULATOR_START_NS: u64 = 10_000_000_000;
 
-/// Waits until every emulated device's link exists, the simulator exits or
-/// [`EMULATOR_START_NS`] passes (then the drivers start anyway and report what they find).
+/// Waits until every emulated device can be reached (its terminal's link exists, its TCP
+/// port accepts a connection), the simulator exits or [`EMULATOR_START_NS`] passes (then
+/// the drivers start anyway and report what they find).
 fn wait_for_emulated_links(deployment: &Deployment, simulator: &mut std::process::Child) {
-    let links: Vec<&Path> = deployment
+    let links: Vec<&NdiLink> = deployment
         .emulated_devices()
         .filter_map(|(device, _)| match &device.driver {
-            Driver::Ndi(ndi) => Some(ndi.port.as_path()),
+            Driver::Ndi(ndi) => Some(&ndi.link),
             _ => None,
         })
         .collect();
+    let reachable = |link: &NdiLink| match link {
+        NdiLink::Serial { port, .. } => port.exists(),
+        // The emulator serves one connection at a time: this one closes at once.
+        NdiLink::Tcp { host, port } => (host.as_str(), *port)
+            .to_socket_addrs()
+            .ok()
+            .and_then(|mut addresses| addresses.next())
+            .is_some_and(|address| {
+                std::net::TcpStream::connect_timeout(
+                    &address,
+                    std::time::Duration::from_millis(100),
+                )
+                .is_ok()
+            }),
+    };
     let deadline = clock::now_ns() + EMULATOR_START_NS;
-    while !links.iter().all(|link| link.exists())
+    while !links.iter().all(|link| reachable(link))
         && clock::now_ns() < deadline
         && simulator.try_wait().ok().flatten().is_none()
     {

@@ -150,7 +150,9 @@ impl EmulatedDevice {
         for (index, tool) in scene.tools.iter().enumerate() {
             let seen = match model {
                 NdiModel::Aurora => tool.em.as_ref().is_some_and(|(d, _)| *d == device.name),
-                NdiModel::Polaris | NdiModel::Vega => tool.optical_device == device.name,
+                NdiModel::Polaris | NdiModel::Vega | NdiModel::VegaXt | NdiModel::Lyra => {
+                    tool.optical_device == device.name
+                }
             };
             if !seen {
                 continue;
@@ -209,7 +211,7 @@ impl EmulatedDevice {
     fn first_handle(&self) -> u8 {
         match self.model {
             NdiModel::Aurora => 0x0A,
-            NdiModel::Polaris | NdiModel::Vega => 0x01,
+            NdiModel::Polaris | NdiModel::Vega | NdiModel::VegaXt | NdiModel::Lyra => 0x01,
         }
     }
 
@@ -400,6 +402,8 @@ impl EmulatedDevice {
         let name = match self.model {
             NdiModel::Polaris => "Polaris Spectra",
             NdiModel::Vega => "Polaris Vega",
+            NdiModel::VegaXt => "Polaris Vega XT",
+            NdiModel::Lyra => "Polaris Lyra",
             NdiModel::Aurora => "Aurora",
         };
         format!(
@@ -514,7 +518,7 @@ impl EmulatedDevice {
                 let (position, orientation) = parts_from_isometry(&c.tracker_from_sensor);
                 coils.push((c.tool, to_transform(position, orientation, c.error_rms_mm)));
             }),
-            NdiModel::Polaris | NdiModel::Vega => {
+            NdiModel::Polaris | NdiModel::Vega | NdiModel::VegaXt | NdiModel::Lyra => {
                 scene.measure_optical(self.scene_device, t_s, |m| optical.push(m));
             }
         }
@@ -559,7 +563,7 @@ impl EmulatedDevice {
                         handle.port_status |= port_status::OUT_OF_VOLUME;
                     }
                 }
-                NdiModel::Polaris | NdiModel::Vega => {
+                NdiModel::Polaris | NdiModel::Vega | NdiModel::VegaXt | NdiModel::Lyra => {
                     let seen = optical.iter().find(|m| Some(m.tool) == port.tool);
                     fill_optical(&mut handle, seen, options);
                 }

@@ -1,21 +1,23 @@
-//! NDI device emulation: the simulator plays a Polaris, Vega or Aurora on a pseudo-terminal,
-//! speaking the Combined API byte for byte, so the real driver (`posebus-ndi`) runs
-//! unchanged against it.
+//! NDI device emulation: the simulator plays a Polaris, Vega, Lyra or Aurora on a
+//! pseudo-terminal, or a Vega or Lyra on a TCP port, speaking the Combined API byte for
+//! byte, so the real driver (`posebus-ndi`) runs unchanged against it.
 //!
-//! The runner moves bytes between the terminal and the [`device::EmulatedDevice`]: it paces
-//! every reply at the line's rate (10 bits per byte), switches the rate after the `OKAY` of a
-//! `COMM`, garbles what crosses the line while the driver's rate differs from the device's,
-//! and injects the faults it was asked for.
+//! The terminal runner moves bytes between the terminal and the [`device::EmulatedDevice`]:
+//! it paces every reply at the line's rate (10 bits per byte), switches the rate after the
+//! `OKAY` of a `COMM`, garbles what crosses the line while the driver's rate differs from
+//! the device's, and injects the faults it was asked for. The TCP runner ([`tcp`]) serves
+//! one connection at a time, replies at once, and injects the network's faults.
 
 pub mod device;
 pub mod pty;
+pub mod tcp;
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::str::FromStr;
 
 use anyhow::Context as _;
-use posebus_config::{Deployment, NdiModel};
+use posebus_config::{Deployment, NdiLink, NdiModel};
 use posebus_ndi_capi::Baud;
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
@@ -43,6 +45,10 @@ pub enum FaultKind {
     HangUp,
     /// Random bytes sent in between replies, unasked.
     Garbage,
+    /// TCP: the connection stays open but the device neither reads nor answers (a peer that
+    /// vanished without closing: a switch lost power, a cable pulled at the device). New
+    /// connections are not served while it lasts; when it ends, the stale one is closed.
+    HalfOpen,
     /// At the start, the frame counter jumps forward by the duration's worth of frames
     /// while no time passes (a firmware hiccup); the duration is the size of the jump, not
     /// how long it lasts.
@@ -82,10 +88,11 @@ impl FromStr for Fault {
             "hang-up" => FaultKind::HangUp,
             "garbage" => FaultKind::Garbage,
             "frame-jump" => FaultKind::FrameJump,
+            "half-open" => FaultKind::HalfOpen,
             other => {
                 return Err(format!(
                     "{other:?} is not a fault (bit-flip, drop-byte, truncate, silence, hang-up, \
-                     garbage, frame-jump)"
+                     garbage, frame-jump, half-open)"
                 ));
             }
         };
@@ -110,8 +117,8 @@ pub struct EmulatorOptions {
     pub model: NdiModel,
     /// The deployment device it plays (its tools and noise model).
     pub device: String,
-    /// Where to put the link to the terminal.
-    pub link: PathBuf,
+    /// Where the device is reached.
+    pub endpoint: Endpoint,
     /// The frame counter's value at start (to exercise the 32-bit wrap).
     pub frame_start: u32,
     /// Faults to inject.
@@ -120,6 +127,33 @@ pub struct EmulatorOptions {
     pub late_plugs: Vec<(String, f64)>,
     /// Scene time zero, host clock ns (shared with the other simulator threads).
     pub scene_t0_ns: u64,
+}
+
+/// Where an emulated device is reached.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Endpoint {
+    /// A pseudo-terminal, through a link at this path (the driver's `port`).
+    Terminal(PathBuf),
+    /// A TCP port on this host (the driver's `host` and `tcp_port`).
+    Listen {
+        /// The address or name to bind.
+        host: String,
+        /// The port.
+        port: u16,
+    },
+}
+
+impl Endpoint {
+    /// Where the deployment's driver looks for `ndi`'s device.
+    pub fn of(link: &NdiLink) -> Self {
+        match link {
+            NdiLink::Serial { port, .. } => Endpoint::Terminal(port.clone()),
+            NdiLink::Tcp { host, port } => Endpoint::Listen {
+                host: host.clone(),
+                port: *port,
+            },
+        }
+    }
 }
 
 /// The per-run counters the emulator logs when it stops.
@@ -199,48 +233,130 @@ pub fn run(
     let start_ns = clock::now_ns();
     let mut device =
         EmulatedDevice::new(options, deployment, &scene, scene_device, start_ns, late)?;
-    let mut pty = Some(Pty::open(&options.link).context("opening a pseudo-terminal")?);
+    let mut schedule = Schedule {
+        faults: &options.faults,
+        start_ns,
+        jumps_made: 0,
+    };
+    let mut rng = StdRng::seed_from_u64(u64::from(options.frame_start) ^ 0x5eed);
+    let mut emulation = Emulation {
+        device: &mut device,
+        scene: &mut scene,
+        rng: &mut rng,
+        counters: EmulatorCounters::default(),
+    };
+    match &options.endpoint {
+        Endpoint::Terminal(link) => {
+            serve_terminal(
+                link,
+                &mut emulation,
+                &mut schedule,
+                options,
+                shutdown,
+                until_ns,
+            )?;
+        }
+        Endpoint::Listen { host, port } => {
+            tcp::serve(
+                host,
+                *port,
+                &mut emulation,
+                &mut schedule,
+                options,
+                shutdown,
+                until_ns,
+            )?;
+        }
+    }
+    let counters = emulation.counters;
+    let d = device.counters;
+    info!(
+        commands = d.commands,
+        errors = d.errors,
+        tracking_replies = d.tracking_replies,
+        garbled_bytes = counters.garbled_bytes,
+        faulted_replies = counters.faulted_replies,
+        hang_ups = counters.hang_ups,
+        "emulator stopped"
+    );
+    Ok(counters)
+}
+
+/// The device, its scene and what a runner counts.
+struct Emulation<'a> {
+    device: &'a mut EmulatedDevice,
+    scene: &'a mut Scene,
+    rng: &'a mut StdRng,
+    counters: EmulatorCounters,
+}
+
+/// The faults of a run, by time since the emulator started.
+struct Schedule<'a> {
+    faults: &'a [Fault],
+    start_ns: u64,
+    jumps_made: usize,
+}
+
+impl Schedule<'_> {
+    /// Whether a fault of `kind` is active at `now_ns`.
+    fn active(&self, kind: FaultKind, now_ns: u64) -> bool {
+        let t_s = now_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
+        self.faults.iter().any(|f| f.kind == kind && f.active(t_s))
+    }
+
+    /// Makes the frame counter jumps whose time has come, each once.
+    fn jump_due(&mut self, device: &mut EmulatedDevice, now_ns: u64) {
+        let t_s = now_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
+        let due = self
+            .faults
+            .iter()
+            .filter(|f| f.kind == FaultKind::FrameJump && t_s >= f.start_s)
+            .nth(self.jumps_made);
+        if let Some(jump) = due {
+            self.jumps_made += 1;
+            let frames = device.jump_frames(jump.duration_s);
+            info!("frame counter jumped forward by {frames} frames");
+        }
+    }
+}
+
+/// Serves the device on a pseudo-terminal whose slave side `link` points to, at the
+/// device's line rate.
+fn serve_terminal(
+    link: &std::path::Path,
+    emulation: &mut Emulation<'_>,
+    schedule: &mut Schedule<'_>,
+    options: &EmulatorOptions,
+    shutdown: &Shutdown,
+    until_ns: Option<u64>,
+) -> anyhow::Result<()> {
+    let Emulation {
+        device,
+        scene,
+        rng,
+        counters,
+    } = emulation;
+    let mut pty = Some(Pty::open(link).context("opening a pseudo-terminal")?);
     info!(
         model = options.model.as_str(),
         device = options.device,
-        link = %options.link.display(),
+        link = %link.display(),
         terminal = %pty.as_ref().map(|p| p.slave_path().display().to_string()).unwrap_or_default(),
         "emulating"
     );
-    let mut rng = StdRng::seed_from_u64(u64::from(options.frame_start) ^ 0x5eed);
-    let mut counters = EmulatorCounters::default();
     let mut line = Vec::with_capacity(1200);
     let mut transmission: Option<Transmission> = None;
     // When the first byte of the command being received was read, ns.
     let mut line_started_ns = 0;
     let mut buffer = [0u8; 512];
     let mut next_garbage_ns = 0;
-    let mut jumps_made = 0;
     loop {
         let now = clock::now_ns();
         if shutdown.requested() || until_ns.is_some_and(|end| now >= end) {
             break;
         }
-        let t_s = now.saturating_sub(start_ns) as f64 * 1e-9;
-        let active = |kind: FaultKind| {
-            options
-                .faults
-                .iter()
-                .any(|f| f.kind == kind && f.active(t_s))
-        };
-
-        // The frame counter's jumps, each once.
-        let due_jump = options
-            .faults
-            .iter()
-            .filter(|f| f.kind == FaultKind::FrameJump && t_s >= f.start_s)
-            .nth(jumps_made);
-        if let Some(jump) = due_jump {
-            jumps_made += 1;
-            let frames = device.jump_frames(jump.duration_s);
-            info!("frame counter jumped forward by {frames} frames");
-        }
-
+        schedule.jump_due(device, now);
+        let active = |kind: FaultKind| schedule.active(kind, now);
         // The cable.
         if active(FaultKind::HangUp) {
             if pty.take().is_some() {
@@ -253,7 +369,7 @@ pub fn run(
             continue;
         }
         let Some(terminal) = pty.as_ref() else {
-            pty = Some(Pty::open(&options.link).context("reopening the pseudo-terminal")?);
+            pty = Some(Pty::open(link).context("reopening the pseudo-terminal")?);
             info!("line back");
             continue;
         };
@@ -279,13 +395,13 @@ pub fn run(
                         let whole_ns = line_started_ns
                             + (line.len() as f64 * byte_time_ns(device.line)) as u64;
                         let _ = clock::sleep_until_ns(whole_ns, || shutdown.requested());
-                        let mut response = device.respond(&mut scene, &line, clock::now_ns());
+                        let mut response = device.respond(scene, &line, clock::now_ns());
                         line.clear();
                         if active(FaultKind::Silence) {
                             counters.faulted_replies += 1;
                             continue;
                         }
-                        corrupt(&mut response.bytes, &active, &mut rng, &mut counters);
+                        corrupt(&mut response.bytes, &active, rng, counters);
                         // The first byte is whole on the host's side a byte time after
                         // it started.
                         let queue = transmission.get_or_insert(Transmission {
@@ -366,17 +482,7 @@ pub fn run(
             None => terminal.wait_readable(2),
         }
     }
-    let d = device.counters;
-    info!(
-        commands = d.commands,
-        errors = d.errors,
-        tracking_replies = d.tracking_replies,
-        garbled_bytes = counters.garbled_bytes,
-        faulted_replies = counters.faulted_replies,
-        hang_ups = counters.hang_ups,
-        "emulator stopped"
-    );
-    Ok(counters)
+    Ok(())
 }
 
 /// Applies the line faults active now to one reply.

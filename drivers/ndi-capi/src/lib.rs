@@ -1,5 +1,5 @@
-//! The NDI Combined API (CAPI) wire format, as spoken by Polaris (Spectra, Vicra, Vega) optical
-//! trackers and Aurora electromagnetic trackers over a serial line.
+//! The NDI Combined API (CAPI) wire format, as spoken by Polaris (Spectra, Vicra, Vega, Lyra)
+//! optical trackers and Aurora electromagnetic trackers over a serial line or TCP.
 //!
 //! Pure encoding and decoding, no I/O: the driver (`posebus-ndi`) and the device emulator
 //! (`posebus-sim ndi`) share these types, so every reply format round-trips between the
@@ -8,7 +8,8 @@
 //!
 //! Framing: a command is `NAME:params` followed by the CRC-16/ARC of everything before it as
 //! four uppercase hex digits and `\r` (or `NAME params\r` without a CRC). A text reply is its
-//! body, the body's CRC as four hex digits, and `\r`. A BX reply is binary ([`bx`]).
+//! body, the body's CRC as four hex digits, and `\r`. BX and BX2 replies are binary ([`bx`],
+//! [`bx2`]: NDI's General Binary Format).
 //!
 //! ```
 //! use posebus_ndi_capi::{Command, bx, reply};
@@ -31,6 +32,7 @@
 #![warn(missing_docs)]
 
 pub mod bx;
+pub mod bx2;
 pub mod command;
 pub mod crc;
 mod hex;

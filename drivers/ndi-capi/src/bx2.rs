@@ -299,6 +299,85 @@ impl Frame {
     }
 }
 
+/// System alert condition: an event (code 1: an active tool was connected, 5: the hardware
+/// configuration changed).
+pub const ALERT_EVENT: u8 = 2;
+/// Event codes after which wired tools need setting up ([`Frame::as_bx`] reports them as
+/// [`crate::system_status::PORT_OCCUPIED`]).
+pub const EVENTS_NEW_TOOL: [u16; 2] = [1, 5];
+
+impl Frame {
+    /// The frame as a BX reply says it, for code written against BX: each 6-D item a
+    /// handle (valid with its transform, or missing) with this frame's number and a port
+    /// status from its error code; the 3-D item of the handle, if any, as marker
+    /// information and the positions of the markers that have one, in index order (markers
+    /// beyond the 20 a BX handle holds are left out); a tool-connected event as
+    /// [`crate::system_status::PORT_OCCUPIED`]. Allocation-free when `out` has room
+    /// ([`crate::BxReply::with_capacity`]).
+    pub fn as_bx(&self, out: &mut crate::BxReply) {
+        use crate::bx::{MarkerInfo, MarkerPositions};
+        use crate::{BxHandle, HandleStatus, MAX_TOOL_MARKERS, port_status, system_status};
+        out.handles.clear();
+        out.strays.clear();
+        out.system_status = 0;
+        if self
+            .alerts
+            .iter()
+            .any(|a| a.condition == ALERT_EVENT && EVENTS_NEW_TOOL.contains(&a.code))
+        {
+            out.system_status |= system_status::PORT_OCCUPIED;
+        }
+        for tool in self.tools.iter().take(crate::MAX_HANDLES) {
+            let mut handle = BxHandle::new(
+                tool.handle as u8,
+                if tool.transform.is_some() {
+                    HandleStatus::Valid
+                } else {
+                    HandleStatus::Missing
+                },
+            );
+            handle.transform = tool.transform;
+            handle.frame_number = self.frame_number;
+            handle.port_status =
+                port_status::OCCUPIED | port_status::INITIALIZED | port_status::ENABLED;
+            handle.port_status |= match tool.error_code() {
+                3 => port_status::PARTIALLY_IN_VOLUME,
+                9 | 31 => port_status::OUT_OF_VOLUME,
+                _ => 0,
+            };
+            if let Some(item) = self.markers_of(tool.handle) {
+                let mut info = MarkerInfo::default();
+                let mut positions = MarkerPositions::default();
+                let mut listed: [Option<([f32; 3], bool)>; MAX_TOOL_MARKERS] =
+                    [None; MAX_TOOL_MARKERS];
+                for marker in item.markers() {
+                    let i = usize::from(marker.index);
+                    let (Some(p), Some(slot)) = (marker.position_mm, listed.get_mut(i)) else {
+                        continue;
+                    };
+                    let out_of_volume = matches!(marker.status, 4 | 5 | 8);
+                    info.status[i] = match marker.status {
+                        MARKER_OK => crate::bx::MARKER_USED,
+                        2 => crate::bx::MARKER_EXCEEDED_ANGLE,
+                        4 | 5 | 8 => crate::bx::MARKER_USED_OUT_OF_VOLUME,
+                        _ => crate::bx::MARKER_EXCEEDED_3D_ERROR,
+                    };
+                    *slot = Some((p, out_of_volume));
+                }
+                for (p, out_of_volume) in listed.into_iter().flatten() {
+                    let k = usize::from(positions.count);
+                    positions.positions_mm[k] = p;
+                    positions.out_of_volume |= u32::from(out_of_volume) << k;
+                    positions.count += 1;
+                }
+                handle.marker_info = Some(info);
+                handle.markers = Some(positions);
+            }
+            out.handles.push(handle);
+        }
+    }
+}
+
 /// Which header a reply has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Header {
@@ -906,6 +985,63 @@ mod tests {
         let mut again = Vec::new();
         encode(&reply, &mut again);
         assert_eq!(again, bytes);
+    }
+
+    #[test]
+    fn a_frame_reads_as_a_bx_reply_of_its_tools() {
+        let mut frame = decode(&guide_example()).unwrap().frames()[0].clone();
+        let mut markers = Markers3d {
+            handle: 3,
+            count: 3,
+            ..Markers3d::default()
+        };
+        markers.markers[0] = Marker3d {
+            status: MARKER_OK,
+            index: 2,
+            position_mm: Some([1.0, 2.0, 3.0]),
+        };
+        markers.markers[1] = Marker3d {
+            status: MARKER_MISSING,
+            index: 1,
+            position_mm: None,
+        };
+        markers.markers[2] = Marker3d {
+            status: 5,
+            index: 0,
+            position_mm: Some([4.0, 5.0, 6.0]),
+        };
+        frame.markers.push(markers);
+        frame.alerts.push(SystemAlert {
+            condition: ALERT_EVENT,
+            code: 1,
+        });
+        let mut bx = crate::BxReply::with_capacity();
+        frame.as_bx(&mut bx);
+        assert_eq!(bx.system_status, crate::system_status::PORT_OCCUPIED);
+        let [tracked, missing] = bx.handles.as_slice() else {
+            panic!("{bx:?}")
+        };
+        assert_eq!(tracked.handle, 3);
+        assert_eq!(tracked.status, crate::HandleStatus::Valid);
+        assert_eq!(tracked.frame_number, 0x382E_05BF);
+        assert_eq!(tracked.transform, frame.tools[0].transform);
+        // Markers 0 (out of volume) and 2 seen, listed in index order.
+        let positions = tracked.markers.unwrap();
+        assert_eq!(positions.count, 2);
+        assert_eq!(positions.positions_mm[0], [4.0, 5.0, 6.0]);
+        assert_eq!(positions.positions_mm[1], [1.0, 2.0, 3.0]);
+        assert_eq!(positions.out_of_volume, 0b01);
+        let info = tracked.marker_info.unwrap();
+        assert_eq!(
+            info.status[..3],
+            [
+                crate::bx::MARKER_USED_OUT_OF_VOLUME,
+                crate::bx::MARKER_MISSING,
+                crate::bx::MARKER_USED
+            ]
+        );
+        assert_eq!(missing.status, crate::HandleStatus::Missing);
+        assert!(missing.markers.is_none());
     }
 
     #[test]

@@ -196,6 +196,158 @@ pub mod phsr_option {
     pub const ENABLED: u8 = 0x04;
 }
 
+/// How much `BX2` reports in one of its marker components (`--3d=`, `--2d=`,
+/// `--sensor=`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bx2Scope {
+    /// Nothing.
+    None,
+    /// The markers of the enabled tools.
+    Tools,
+    /// Stray markers.
+    Strays,
+    /// Both.
+    All,
+}
+
+impl Bx2Scope {
+    /// The value on the wire.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Bx2Scope::None => "none",
+            Bx2Scope::Tools => "tools",
+            Bx2Scope::Strays => "strays",
+            Bx2Scope::All => "all",
+        }
+    }
+
+    fn parse(value: &str) -> Option<Self> {
+        match value {
+            "none" => Some(Bx2Scope::None),
+            "tools" => Some(Bx2Scope::Tools),
+            "strays" => Some(Bx2Scope::Strays),
+            "all" => Some(Bx2Scope::All),
+            _ => None,
+        }
+    }
+
+    /// Whether the tools' markers are reported.
+    pub fn tools(self) -> bool {
+        matches!(self, Bx2Scope::Tools | Bx2Scope::All)
+    }
+
+    /// Whether the stray markers are reported.
+    pub fn strays(self) -> bool {
+        matches!(self, Bx2Scope::Strays | Bx2Scope::All)
+    }
+}
+
+/// The options of `BX2`, POSIX style on the wire (`BX2 --6d=tools --3d=tools --1d=none`);
+/// an option left out takes the device's default ([`Bx2Options::default`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Bx2Options {
+    /// `--6d=tools` (default) or `none`: the tools' transforms.
+    pub transforms: bool,
+    /// `--3d=`: marker positions (default none).
+    pub markers: Bx2Scope,
+    /// `--2d=`: lines of sight (default none).
+    pub lines_of_sight: Bx2Scope,
+    /// `--sensor=`: scaled sensor U,V data (default none).
+    pub sensor: Bx2Scope,
+    /// `--1d=buttons` (default) or `none`.
+    pub buttons: bool,
+}
+
+impl Default for Bx2Options {
+    /// The device's defaults: transforms and buttons.
+    fn default() -> Self {
+        Self {
+            transforms: true,
+            markers: Bx2Scope::None,
+            lines_of_sight: Bx2Scope::None,
+            sensor: Bx2Scope::None,
+            buttons: true,
+        }
+    }
+}
+
+impl Bx2Options {
+    fn push(&self, out: &mut Vec<u8>) {
+        let mut text = format!(
+            "--6d={} --3d={}",
+            if self.transforms { "tools" } else { "none" },
+            self.markers.as_str()
+        );
+        if self.lines_of_sight != Bx2Scope::None {
+            text += &format!(" --2d={}", self.lines_of_sight.as_str());
+        }
+        if self.sensor != Bx2Scope::None {
+            text += &format!(" --sensor={}", self.sensor.as_str());
+        }
+        text += if self.buttons {
+            " --1d=buttons"
+        } else {
+            " --1d=none"
+        };
+        out.extend_from_slice(text.as_bytes());
+    }
+
+    fn parse(text: &str) -> Result<Self, CommandError> {
+        use CommandError::InvalidParameters as Invalid;
+        let mut options = Bx2Options::default();
+        for word in text.split_ascii_whitespace() {
+            let (key, value) = word
+                .split_once('=')
+                .ok_or(Invalid("BX2 takes --key=value options"))?;
+            let scope =
+                || Bx2Scope::parse(value).ok_or(Invalid("BX2 scope is none, tools, strays or all"));
+            match key {
+                "--6d" => {
+                    options.transforms = match value {
+                        "tools" => true,
+                        "none" => false,
+                        _ => return Err(Invalid("BX2 --6d is tools or none")),
+                    }
+                }
+                "--3d" => options.markers = scope()?,
+                "--2d" => options.lines_of_sight = scope()?,
+                "--sensor" => options.sensor = scope()?,
+                "--1d" => {
+                    options.buttons = match value {
+                        "buttons" => true,
+                        "none" => false,
+                        _ => return Err(Invalid("BX2 --1d is buttons or none")),
+                    }
+                }
+                _ => return Err(Invalid("BX2 options are --6d, --3d, --2d, --sensor, --1d")),
+            }
+        }
+        Ok(options)
+    }
+}
+
+/// `PHINF` reply option bits (the fields come back in increasing bit order).
+pub mod phinf_option {
+    /// Tool information: type, manufacturer, revision, serial number, port status.
+    pub const TOOL_INFO: u16 = 0x0001;
+    /// Wired tool electrical status.
+    pub const ELECTRICAL: u16 = 0x0002;
+    /// Part number.
+    pub const PART_NUMBER: u16 = 0x0004;
+    /// Switch and LED information.
+    pub const SWITCHES: u16 = 0x0008;
+    /// Marker type and wavelength.
+    pub const MARKER_TYPE: u16 = 0x0010;
+    /// Physical port location.
+    pub const PORT_LOCATION: u16 = 0x0020;
+    /// Every option this implementation reads.
+    pub const SUPPORTED: u16 =
+        TOOL_INFO | ELECTRICAL | PART_NUMBER | SWITCHES | MARKER_TYPE | PORT_LOCATION;
+}
+
+/// Longest stream id accepted.
+pub const MAX_STREAM_ID: usize = 64;
+
 /// Bytes of tool definition one `PVWR` carries.
 pub const PVWR_CHUNK: usize = 64;
 
@@ -240,6 +392,25 @@ pub enum Command {
     Tx(u16),
     /// `BEEP:n`: beep `n` times (1-9; the encoder clamps other values into that range).
     Beep(u8),
+    /// `APIREV:`: the API revision (`G.003.001`: family, major, minor).
+    Apirev,
+    /// `PHINF:hhoooo`: information on a port handle's tool ([`phinf_option`]).
+    Phinf(u8, u16),
+    /// `BX2 options`: a General Binary Format tracking reply (sent without a CRC, as the
+    /// POSIX-style options are).
+    Bx2(Bx2Options),
+    /// `STREAM --id=ID [--interval=N] COMMAND`: the device sends the command's reply every
+    /// `interval` frames, unasked, each wrapped with the id (sent without a CRC).
+    Stream {
+        /// The stream's id (without `--id=` on the wire: the command text itself).
+        id: String,
+        /// Every this many frames (1: every frame).
+        interval: u32,
+        /// The command streamed (`BX`, `TX` or `BX2`).
+        command: Box<Command>,
+    },
+    /// `USTREAM --id=ID`: stops a stream (sent without a CRC).
+    Ustream(String),
 }
 
 /// Why bytes received by a device are not a valid command.
@@ -298,13 +469,34 @@ impl Command {
             Command::Bx(_) => "BX",
             Command::Tx(_) => "TX",
             Command::Beep(_) => "BEEP",
+            Command::Apirev => "APIREV",
+            Command::Phinf(..) => "PHINF",
+            Command::Bx2(_) => "BX2",
+            Command::Stream { .. } => "STREAM",
+            Command::Ustream(_) => "USTREAM",
         }
     }
 
-    /// Appends the command as the driver sends it: `NAME:params`, CRC, `\r`.
+    /// Whether the command is sent in the space form without a CRC (`NAME params\r`):
+    /// those with POSIX-style options, as NDI documents them.
+    pub fn without_crc(&self) -> bool {
+        matches!(
+            self,
+            Command::Bx2(_) | Command::Stream { .. } | Command::Ustream(_)
+        )
+    }
+
+    /// Appends the command as the driver sends it: `NAME:params`, CRC, `\r` (or
+    /// `NAME params\r` for [`Command::without_crc`]).
     pub fn encode(&self, out: &mut Vec<u8>) {
         let start = out.len();
         out.extend_from_slice(self.name().as_bytes());
+        if self.without_crc() {
+            out.push(b' ');
+            self.push_params(out);
+            out.push(b'\r');
+            return;
+        }
         out.push(b':');
         self.push_params(out);
         let crc = crc16(&out[start..]);
@@ -355,6 +547,27 @@ impl Command {
             }
             Command::Bx(options) | Command::Tx(options) => hex::push(out, options.into(), 4),
             Command::Beep(count) => out.push(b'0' + count.clamp(1, 9)),
+            Command::Apirev => {}
+            Command::Phinf(handle, options) => {
+                hex::push(out, handle.into(), 2);
+                hex::push(out, options.into(), 4);
+            }
+            Command::Bx2(ref options) => options.push(out),
+            Command::Stream {
+                ref id,
+                interval,
+                ref command,
+            } => {
+                push_id(out, id);
+                if interval > 1 {
+                    out.extend_from_slice(format!(" --interval={interval}").as_bytes());
+                }
+                out.push(b' ');
+                out.extend_from_slice(command.name().as_bytes());
+                out.push(b' ');
+                command.push_params(out);
+            }
+            Command::Ustream(ref id) => push_id(out, id),
         }
     }
 
@@ -393,6 +606,87 @@ impl Command {
         };
         parse_params(name, params)
     }
+}
+
+/// `--id=ID`, quoted when the id holds a space.
+fn push_id(out: &mut Vec<u8>, id: &str) {
+    if id.contains(' ') {
+        out.extend_from_slice(format!("--id=\"{id}\"").as_bytes());
+    } else {
+        out.extend_from_slice(format!("--id={id}").as_bytes());
+    }
+}
+
+/// A stream id: printable, no quote, at most [`MAX_STREAM_ID`] bytes.
+fn stream_id(text: &str) -> Result<String, CommandError> {
+    if text.is_empty() || text.len() > MAX_STREAM_ID || text.contains('"') {
+        return Err(CommandError::InvalidParameters(
+            "a stream id is 1 to 64 characters, no quote",
+        ));
+    }
+    Ok(text.to_string())
+}
+
+/// Reads an option value: up to the next space, or between quotes; returns it and the rest.
+fn option_value(text: &str) -> Result<(&str, &str), CommandError> {
+    match text.strip_prefix('"') {
+        Some(quoted) => quoted
+            .split_once('"')
+            .ok_or(CommandError::InvalidParameters("unterminated quote")),
+        None => Ok(text.split_once(' ').unwrap_or((text, ""))),
+    }
+}
+
+fn parse_stream(text: &str) -> Result<Command, CommandError> {
+    use CommandError::InvalidParameters as Invalid;
+    let mut rest = text.trim_start();
+    let mut id = None;
+    let mut interval = 1;
+    let command_text = loop {
+        if let Some(after) = rest.strip_prefix("--id=") {
+            let (value, after) = option_value(after)?;
+            id = Some(stream_id(value)?);
+            rest = after.trim_start();
+        } else if let Some(after) = rest.strip_prefix("--interval=") {
+            let (value, after) = option_value(after)?;
+            interval = value
+                .parse::<u32>()
+                .ok()
+                .filter(|n| *n >= 1)
+                .ok_or(Invalid("STREAM --interval is a frame count of at least 1"))?;
+            rest = after.trim_start();
+        } else if rest.starts_with("--diff=") {
+            return Err(Invalid("STREAM --diff is not supported"));
+        } else if let Some(after) = rest.strip_prefix("--cmd=") {
+            break option_value(after)?.0;
+        } else {
+            break rest;
+        }
+    };
+    let command_text = command_text.trim();
+    let mut line = command_text.as_bytes().to_vec();
+    line.push(b'\r');
+    let command = Command::parse(&line)?;
+    if !matches!(command, Command::Bx(_) | Command::Tx(_) | Command::Bx2(_)) {
+        return Err(Invalid("STREAM streams BX, TX or BX2"));
+    }
+    Ok(Command::Stream {
+        id: match id {
+            Some(id) => id,
+            None => stream_id(command_text)?,
+        },
+        interval,
+        command: Box::new(command),
+    })
+}
+
+fn parse_ustream(text: &str) -> Result<Command, CommandError> {
+    let text = text.trim();
+    let id = match text.strip_prefix("--id=") {
+        Some(after) => option_value(after)?.0,
+        None => text,
+    };
+    Ok(Command::Ustream(stream_id(id)?))
 }
 
 /// The `PHRQ` parameters of a wireless tool: any hardware device (8), any system type (1),
@@ -452,6 +746,21 @@ fn parse_params(name: &[u8], params: &[u8]) -> Result<Command, CommandError> {
             [count @ b'1'..=b'9'] => Command::Beep(count - b'0'),
             _ => return Err(Invalid("BEEP takes 1 to 9")),
         },
+        b"APIREV" => no_params(params, Command::Apirev)?,
+        b"PHINF" => {
+            let (handle, options) = params
+                .split_at_checked(2)
+                .ok_or(Invalid("PHINF takes hh and 4 hex"))?;
+            let options = match options {
+                [] => phinf_option::TOOL_INFO,
+                hex4 => hex::parse_u16(hex4).ok_or(Invalid("PHINF takes hh and 4 hex"))?,
+            };
+            Command::Phinf(handle_param(handle)?, options)
+        }
+        // The line is printable ASCII (checked before): valid UTF-8.
+        b"BX2" => Command::Bx2(Bx2Options::parse(&String::from_utf8_lossy(params))?),
+        b"STREAM" => parse_stream(&String::from_utf8_lossy(params))?,
+        b"USTREAM" => parse_ustream(&String::from_utf8_lossy(params))?,
         _ => return Err(CommandError::Unknown),
     };
     Ok(command)
@@ -889,7 +1198,136 @@ mod tests {
             any::<u16>().prop_map(Command::Bx),
             any::<u16>().prop_map(Command::Tx),
             (1u8..=9).prop_map(Command::Beep),
+            Just(Command::Apirev),
+            (any::<u8>(), any::<u16>()).prop_map(|(h, o)| Command::Phinf(h, o)),
         ]
+    }
+
+    fn arb_bx2() -> impl Strategy<Value = Bx2Options> {
+        let scope = || {
+            prop_oneof![
+                Just(Bx2Scope::None),
+                Just(Bx2Scope::Tools),
+                Just(Bx2Scope::Strays),
+                Just(Bx2Scope::All)
+            ]
+        };
+        (any::<bool>(), scope(), scope(), scope(), any::<bool>()).prop_map(
+            |(transforms, markers, lines_of_sight, sensor, buttons)| Bx2Options {
+                transforms,
+                markers,
+                lines_of_sight,
+                sensor,
+                buttons,
+            },
+        )
+    }
+
+    #[test]
+    fn bx2_stream_and_ustream_go_in_the_space_form_as_ndi_documents_them() {
+        let options = Bx2Options {
+            markers: Bx2Scope::Tools,
+            buttons: false,
+            ..Bx2Options::default()
+        };
+        assert_eq!(
+            Command::Bx2(options).to_bytes(),
+            b"BX2 --6d=tools --3d=tools --1d=none\r"
+        );
+        let stream = Command::Stream {
+            id: "posebus".into(),
+            interval: 2,
+            command: Box::new(Command::Bx2(options)),
+        };
+        assert_eq!(
+            stream.to_bytes(),
+            b"STREAM --id=posebus --interval=2 BX2 --6d=tools --3d=tools --1d=none\r"
+        );
+        assert_eq!(Command::parse(&stream.to_bytes()), Ok(stream));
+        assert_eq!(
+            Command::Ustream("posebus".into()).to_bytes(),
+            b"USTREAM --id=posebus\r"
+        );
+        assert_eq!(Command::Apirev.to_bytes(), with_crc("APIREV:"));
+        assert_eq!(
+            Command::Phinf(0x0A, 0x0025).to_bytes(),
+            with_crc("PHINF:0A0025")
+        );
+    }
+
+    #[test]
+    fn the_documented_forms_of_bx2_stream_and_ustream_parse() {
+        // The guide's and NDI's samples' forms.
+        assert_eq!(
+            Command::parse(b"BX2 --6d=tools --1d=none\r"),
+            Ok(Command::Bx2(Bx2Options {
+                buttons: false,
+                ..Bx2Options::default()
+            }))
+        );
+        assert_eq!(
+            Command::parse(b"BX2\r"),
+            Ok(Command::Bx2(Bx2Options::default()))
+        );
+        let bx2 = Bx2Options {
+            markers: Bx2Scope::All,
+            ..Bx2Options::default()
+        };
+        // Without an id, the command text is the id.
+        assert_eq!(
+            Command::parse(b"STREAM BX2 --6d=tools --3d=all\r"),
+            Ok(Command::Stream {
+                id: "BX2 --6d=tools --3d=all".into(),
+                interval: 1,
+                command: Box::new(Command::Bx2(bx2)),
+            })
+        );
+        assert_eq!(
+            Command::parse(b"STREAM --id=\"my stream\" --cmd=\"BX 0803\"\r"),
+            Ok(Command::Stream {
+                id: "my stream".into(),
+                interval: 1,
+                command: Box::new(Command::Bx(0x0803)),
+            })
+        );
+        assert_eq!(
+            Command::parse(b"USTREAM BX 0803\r"),
+            Ok(Command::Ustream("BX 0803".into()))
+        );
+        assert_eq!(
+            Command::parse(b"USTREAM --id=BX2\r"),
+            Ok(Command::Ustream("BX2".into()))
+        );
+        assert_eq!(Command::parse(b"APIREV \r"), Ok(Command::Apirev));
+        assert_eq!(
+            Command::parse(b"PHINF 040001\r"),
+            Ok(Command::Phinf(4, 0x0001))
+        );
+        assert_eq!(Command::parse(b"PHINF 04\r"), Ok(Command::Phinf(4, 0x0001)));
+        for (line, error) in [
+            (&b"BX2 --6d=all\r"[..], "BX2 --6d is tools or none"),
+            (
+                b"BX2 --4d=tools\r",
+                "BX2 options are --6d, --3d, --2d, --sensor, --1d",
+            ),
+            (
+                b"STREAM --interval=0 BX2\r",
+                "STREAM --interval is a frame count of at least 1",
+            ),
+            (b"STREAM INIT\r", "STREAM streams BX, TX or BX2"),
+            (
+                b"STREAM --diff=true GET *\r",
+                "STREAM --diff is not supported",
+            ),
+            (b"USTREAM\r", "a stream id is 1 to 64 characters, no quote"),
+        ] {
+            assert_eq!(
+                Command::parse(line),
+                Err(CommandError::InvalidParameters(error)),
+                "{}",
+                String::from_utf8_lossy(line)
+            );
+        }
     }
 
     /// The space form of a command: `NAME params\r`, no CRC.
@@ -940,6 +1378,16 @@ mod tests {
             let bytes = command.to_bytes();
             let cut = cut.index(bytes.len());
             prop_assert!(Command::parse(&bytes[..cut]).is_err());
+        }
+
+        #[test]
+        fn bx2_and_streams_round_trip(options in arb_bx2(), interval in 1u32..100, id in "[A-Za-z0-9_.-]{1,20}( [a-z]{1,5})?") {
+            let bx2 = Command::Bx2(options);
+            prop_assert_eq!(Command::parse(&bx2.to_bytes()), Ok(bx2.clone()));
+            let stream = Command::Stream { id: id.clone(), interval, command: Box::new(bx2) };
+            prop_assert_eq!(Command::parse(&stream.to_bytes()), Ok(stream));
+            let ustream = Command::Ustream(id);
+            prop_assert_eq!(Command::parse(&ustream.to_bytes()), Ok(ustream));
         }
 
         #[test]

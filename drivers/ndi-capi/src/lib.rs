@@ -38,12 +38,13 @@ pub mod crc;
 mod hex;
 pub mod reply;
 pub mod rom;
+pub mod stream;
 pub mod tx;
 
 pub use bx::{BxHandle, BxReply};
 pub use command::{Baud, CommSettings, Command};
 pub use crc::crc16;
-pub use reply::ReplyError;
+pub use reply::{ApiRevision, ReplyError, ToolInfo};
 pub use tx::TxReply;
 
 /// Most markers a tool definition can hold (the marker-information field has 20 slots).

@@ -179,6 +179,190 @@ pub fn encode_phsr(entries: &[PhsrEntry]) -> Vec<u8> {
     body
 }
 
+/// An `APIREV` reply: `G.003.001` (family letter, major, minor).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ApiRevision {
+    /// `G`: Polaris (Spectra and Vicra G.001, Vega and Lyra G.003); `D`: Aurora.
+    pub family: u8,
+    /// Incremented on incompatible changes.
+    pub major: u16,
+    /// Incremented on compatible additions.
+    pub minor: u16,
+}
+
+impl ApiRevision {
+    /// Whether the device answers `BX2` and `STREAM` (Polaris API G.003 and later).
+    pub fn has_bx2(&self) -> bool {
+        self.family == b'G' && self.major >= 3
+    }
+
+    /// The reply body a device sends.
+    pub fn encode(&self) -> Vec<u8> {
+        format!(
+            "{}.{:03}.{:03}",
+            self.family as char, self.major, self.minor
+        )
+        .into_bytes()
+    }
+}
+
+/// Parses an `APIREV` body.
+///
+/// # Errors
+/// [`ReplyError::Malformed`] for anything but `L.DDD.DDD`.
+pub fn parse_api_revision(body: &[u8]) -> Result<ApiRevision, ReplyError> {
+    let malformed = ReplyError::Malformed("an API revision is a letter, 3 digits, 3 digits");
+    let [family, b'.', m0, m1, m2, b'.', n0, n1, n2] = *body else {
+        return Err(malformed);
+    };
+    let number = |digits: [u8; 3]| {
+        digits.iter().all(u8::is_ascii_digit).then(|| {
+            digits
+                .iter()
+                .fold(0u16, |acc, d| acc * 10 + u16::from(d - b'0'))
+        })
+    };
+    match (
+        family.is_ascii_uppercase(),
+        number([m0, m1, m2]),
+        number([n0, n1, n2]),
+    ) {
+        (true, Some(major), Some(minor)) => Ok(ApiRevision {
+            family,
+            major,
+            minor,
+        }),
+        _ => Err(malformed),
+    }
+}
+
+/// What `PHINF` says of a port handle's tool (the fields asked for; the others empty).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ToolInfo {
+    /// Option 0x0001: tool type (8 characters: main type 2 hex, switches, LEDs, reserved 2,
+    /// subtype 2).
+    pub tool_type: String,
+    /// Option 0x0001: manufacturer (12 characters, blanks trimmed).
+    pub manufacturer: String,
+    /// Option 0x0001: tool revision (3 characters).
+    pub revision: String,
+    /// Option 0x0001: serial number (8 hex digits).
+    pub serial: String,
+    /// Option 0x0001: port status (2 hex digits).
+    pub port_status: u8,
+    /// Option 0x0002: wired electrical status (8 hex digits).
+    pub electrical: u32,
+    /// Option 0x0004: part number (20 characters, blanks trimmed).
+    pub part_number: String,
+    /// Option 0x0008: switch and LED bits (2 hex digits).
+    pub switches: u8,
+    /// Option 0x0010: marker type and wavelength (2 hex digits).
+    pub marker_type: u8,
+    /// Option 0x0020: physical port location (14 characters; a Vega: device 8, system type
+    /// 1, tool type 1 (0 wired, 1 wireless), port 2, reserved 2).
+    pub port_location: String,
+}
+
+/// Characters of each `PHINF` field, by option bit, in reply order.
+const PHINF_FIELDS: [(u16, usize); 6] = [
+    (crate::command::phinf_option::TOOL_INFO, 33),
+    (crate::command::phinf_option::ELECTRICAL, 8),
+    (crate::command::phinf_option::PART_NUMBER, 20),
+    (crate::command::phinf_option::SWITCHES, 2),
+    (crate::command::phinf_option::MARKER_TYPE, 2),
+    (crate::command::phinf_option::PORT_LOCATION, 14),
+];
+
+/// Parses a `PHINF` body for a command with `options`: the fields of the set bits,
+/// concatenated in increasing bit order. `Ok(None)`: the handle has no tool
+/// (`UNOCCUPIED`).
+///
+/// # Errors
+/// [`ReplyError::Malformed`] for options this implementation does not read, a body of
+/// another length, or fields that are not what they should be.
+pub fn parse_phinf(body: &[u8], options: u16) -> Result<Option<ToolInfo>, ReplyError> {
+    use crate::command::phinf_option as option;
+    if body == b"UNOCCUPIED" {
+        return Ok(None);
+    }
+    if options & !option::SUPPORTED != 0 {
+        return Err(ReplyError::Malformed(
+            "PHINF option not read by this implementation",
+        ));
+    }
+    if !body.iter().all(|b| (0x20..=0x7E).contains(b)) {
+        return Err(ReplyError::Malformed("PHINF reply is not printable text"));
+    }
+    let declared: usize = PHINF_FIELDS
+        .iter()
+        .filter(|(bit, _)| options & bit != 0)
+        .map(|(_, len)| len)
+        .sum();
+    if body.len() != declared {
+        return Err(ReplyError::LengthMismatch {
+            declared,
+            actual: body.len(),
+        });
+    }
+    let text = |bytes: &[u8]| String::from_utf8_lossy(bytes).trim_end().to_string();
+    let hex_field =
+        |bytes: &[u8]| hex::parse(bytes).ok_or(ReplyError::Malformed("a PHINF field is not hex"));
+    let mut info = ToolInfo::default();
+    let mut rest = body;
+    for (bit, len) in PHINF_FIELDS {
+        if options & bit == 0 {
+            continue;
+        }
+        let (field, after) = rest.split_at(len);
+        rest = after;
+        match bit {
+            option::TOOL_INFO => {
+                info.tool_type = text(&field[..8]);
+                info.manufacturer = text(&field[8..20]);
+                info.revision = text(&field[20..23]);
+                hex_field(&field[23..31])?;
+                info.serial = text(&field[23..31]);
+                info.port_status = hex_field(&field[31..33])? as u8;
+            }
+            option::ELECTRICAL => info.electrical = hex_field(field)?,
+            option::PART_NUMBER => info.part_number = text(field),
+            option::SWITCHES => info.switches = hex_field(field)? as u8,
+            option::MARKER_TYPE => info.marker_type = hex_field(field)? as u8,
+            _ => info.port_location = text(field),
+        }
+    }
+    Ok(Some(info))
+}
+
+/// The `PHINF` body a device sends for `info` and `options` (the fields of the options
+/// this implementation knows, padded or cut to their widths).
+pub fn encode_phinf(info: &ToolInfo, options: u16) -> Vec<u8> {
+    use crate::command::phinf_option as option;
+    let fit = |text: &str, len: usize| format!("{text:<len$.len$}");
+    let mut body = String::new();
+    for (bit, _) in PHINF_FIELDS {
+        if options & bit == 0 {
+            continue;
+        }
+        body += &match bit {
+            option::TOOL_INFO => format!(
+                "{}{}{}{}{:02X}",
+                fit(&info.tool_type, 8),
+                fit(&info.manufacturer, 12),
+                fit(&info.revision, 3),
+                fit(&info.serial, 8),
+                info.port_status
+            ),
+            option::ELECTRICAL => format!("{:08X}", info.electrical),
+            option::PART_NUMBER => fit(&info.part_number, 20),
+            option::SWITCHES => format!("{:02X}", info.switches),
+            option::MARKER_TYPE => format!("{:02X}", info.marker_type),
+            _ => fit(&info.port_location, 14),
+        };
+    }
+    body.into_bytes()
+}
+
 /// What a `VER:0` reply says of the system.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Version {
@@ -239,6 +423,48 @@ mod tests {
         let mut out = Vec::new();
         encode_text(body, &mut out);
         out
+    }
+
+    #[test]
+    fn api_revisions_of_the_guides_parse_and_say_whether_bx2_is_there() {
+        // The Vega guide's and the Aurora guide's examples, CRCs included.
+        assert_eq!(framed(b"G.003.001"), b"G.003.0016379\r");
+        assert_eq!(framed(b"D.001.008"), b"D.001.00855D4\r");
+        let vega = parse_api_revision(b"G.003.001").unwrap();
+        assert!(vega.has_bx2());
+        assert_eq!(vega.encode(), b"G.003.001");
+        assert!(!parse_api_revision(b"G.001.012").unwrap().has_bx2());
+        assert!(!parse_api_revision(b"D.001.008").unwrap().has_bx2());
+        for bad in [&b"G.3.1"[..], b"g.003.001", b"G.00A.001", b"", b"G-003-001"] {
+            assert!(parse_api_revision(bad).is_err(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn phinf_fields_come_in_option_order_at_their_widths() {
+        use crate::command::phinf_option as option;
+        // The shape of the guide's example (tool type 08000000, NDI, revision 001,
+        // serial 32C3D301, port status 11), with a part number and a port location.
+        let body = b"08000000NDI         00132C3D30111PN-8700339          P9-0123401030 ";
+        let options = option::TOOL_INFO | option::PART_NUMBER | option::PORT_LOCATION;
+        let info = parse_phinf(body, options).unwrap().unwrap();
+        assert_eq!(info.tool_type, "08000000");
+        assert_eq!(info.manufacturer, "NDI");
+        assert_eq!(info.revision, "001");
+        assert_eq!(info.serial, "32C3D301");
+        assert_eq!(info.port_status, 0x11);
+        assert_eq!(info.part_number, "PN-8700339");
+        assert_eq!(info.port_location, "P9-0123401030");
+        assert_eq!(encode_phinf(&info, options), body);
+        assert_eq!(parse_phinf(b"UNOCCUPIED", options), Ok(None));
+        assert!(matches!(
+            parse_phinf(&body[..60], options),
+            Err(ReplyError::LengthMismatch { .. })
+        ));
+        assert!(parse_phinf(body, 0x0080).is_err());
+        let mut bad_serial = body.to_vec();
+        bad_serial[25] = b'Z';
+        assert!(parse_phinf(&bad_serial, options).is_err());
     }
 
     #[test]

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use hdrhistogram::Histogram;
-use posebus_config::{Deployment, Device, DeviceKind, Driver, NdiDevice, NdiLink};
+use posebus_config::{Deployment, Device, DeviceKind, Driver, NdiDevice, NdiLink, NdiReply};
 use posebus_ndi_capi::bx::{BxHandle, MARKER_MISSING};
 use posebus_ndi_capi::rom::ToolDefinition;
 use posebus_ndi_capi::tx::TxStatus;
@@ -79,6 +79,9 @@ pub struct Summary {
     pub redetections: u64,
     /// Frame clock restarts (counter reset, time jump).
     pub clock_restarts: u64,
+    /// Of those, restarts because the device's own clock (BX2 frame times) and its frame
+    /// counter disagreed.
+    pub clock_disagreements: u64,
     /// Median time from a reply's last byte to its frame being published, us.
     pub receive_to_publish_us_p50: f64,
     /// 99th percentile of the same, us.
@@ -297,7 +300,16 @@ impl NdiDriver {
         }
         let polled = result?;
         self.summary.polls += 1;
-        Ok(self.handle(session, &polled, byte_time_ns, reached_ns, took))
+        if session.frame_count() == 0 {
+            // BX2 with no frame the device had not reported yet: asked a little early.
+            self.summary.repeated_frames += 1;
+            return Ok(polled.t_last_byte_ns + (self.period_ns / 4.0) as u64);
+        }
+        let mut next = 0;
+        for frame in 0..session.frame_count() {
+            next = self.handle(session, frame, &polled, byte_time_ns, reached_ns, took);
+        }
+        Ok(next)
     }
 
     /// Polls until stopped (`None`) or until the session must be restarted (`Some(why)`).
@@ -350,16 +362,20 @@ impl NdiDriver {
         result
     }
 
-    /// Publishes a new frame; returns when to send the next poll.
+    /// Publishes frame `index` of the newest reply if it is new; returns when to send the
+    /// next poll (0 while the device streams: the next frame is read at once).
     fn handle(
         &mut self,
         session: &Session,
+        index: usize,
         polled: &Polled,
         byte_time_ns: f64,
         reached_ns: u64,
         took_ns: u64,
     ) -> u64 {
-        let Some(raw_frame) = frame_number(session.tracking()) else {
+        let streamed = session.mode() == NdiReply::Stream;
+        let tracking = session.frame(index);
+        let Some(raw_frame) = frame_number(tracking) else {
             // Nothing enabled reports a frame number: poll again a frame later.
             return polled.t_last_byte_ns + self.period_ns as u64;
         };
@@ -367,7 +383,10 @@ impl NdiDriver {
         let transfer_ns = (polled.len as f64 * byte_time_ns) as u64;
         let arrival = polled.t_last_byte_ns;
         let sent = arrival.saturating_sub(transfer_ns);
-        let filtered = self.clock.filter(raw_frame, sent);
+        let filtered = match session.frame_device_time_ns(index) {
+            Some(device_ns) => self.clock.filter_timed(raw_frame, device_ns, sent),
+            None => self.clock.filter(raw_frame, sent),
+        };
         if matches!(filtered.event, Event::Started | Event::Restarted) {
             self.pacing.reset();
         }
@@ -380,6 +399,9 @@ impl NdiDriver {
         if self.last_frame == Some(filtered.frame) {
             // Asked a little early: the next frame did not exist yet.
             self.summary.repeated_frames += 1;
+            if streamed {
+                return 0;
+            }
             self.pacing.repeated(filtered.frame, reached_ns);
             return next_poll(&self.pacing, filtered.frame + 1);
         }
@@ -392,7 +414,9 @@ impl NdiDriver {
             (took_ns as f64 - (COMMAND_BYTES + polled.len as f64) * byte_time_ns).max(0.0);
         let quickest_ns = self.quickest_overhead_ns.min(overhead_ns);
         self.quickest_overhead_ns = quickest_ns;
-        if overhead_ns < quickest_ns + POLL_SLACK_NS {
+        if streamed {
+            // No poll: nothing says when the frame was taken but its arrival.
+        } else if overhead_ns < quickest_ns + POLL_SLACK_NS {
             self.pacing.fetched(filtered.frame, reached_ns);
         } else {
             self.summary.stalled_bounds += 1;
@@ -417,7 +441,7 @@ impl NdiDriver {
             provenance: self.provenance,
             reserved: 0,
         };
-        let published = self.publish(session, stamp);
+        let published = self.publish(session, tracking, stamp);
         let done = clock::now_ns();
         if published {
             self.summary.frames_published += 1;
@@ -425,14 +449,18 @@ impl NdiDriver {
             let _ = self.latency_ns.record((done - arrival).max(1));
             let _ = self.reply_bytes.record(polled.len as u64);
         }
+        if streamed {
+            return 0;
+        }
         // The next poll reaches the device just after the next frame exists (at once if
         // that is already past: a long reply). Aimed with the nominal period: the fitted
         // one follows the polls' own timing while the aim converges.
         next_poll(&self.pacing, filtered.frame + 1)
     }
 
-    /// Fills the frame of the session's newest reply and publishes it. Allocation-free.
-    fn publish(&mut self, session: &Session, stamp: Stamp) -> bool {
+    /// Fills the frame of `tracking` (a frame of the session's newest reply) and publishes
+    /// it. Allocation-free.
+    fn publish(&mut self, session: &Session, tracking: Tracking<'_>, stamp: Stamp) -> bool {
         let device_name = self.device_name;
         let names = &self.names;
         let tools = &self.session_config.tools;
@@ -443,7 +471,6 @@ impl NdiDriver {
                 .find(|a| a.handle == handle)
                 .and_then(|a| a.tool)
         };
-        let tracking = session.tracking();
         let mut rejected = 0;
         let result = match &mut self.output {
             Output::Optical(publisher, frame) => {
@@ -500,6 +527,7 @@ impl NdiDriver {
     fn finish_summary(&mut self) -> Summary {
         let mut summary = self.summary.clone();
         summary.clock_restarts = self.clock.restarts();
+        summary.clock_disagreements = self.clock.disagreements();
         if summary.streaming_s > 0.0 {
             summary.rate_hz = summary.frames_published as f64 / summary.streaming_s;
         }

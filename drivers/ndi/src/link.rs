@@ -1,12 +1,13 @@
 //! The line to the device, over a serial port or a TCP connection ([`crate::wire`]): one
 //! write per command, replies read until their end (`\r` for text, the length in the header
-//! for BX), every read bounded by a deadline.
+//! for BX and BX2, the wrapper of a streamed reply taken off), every read bounded by a
+//! deadline.
 
 use std::path::PathBuf;
 use std::time::Duration;
 
-use posebus_ndi_capi::bx;
 use posebus_ndi_capi::command::Command;
+use posebus_ndi_capi::{bx2, stream};
 use posebus_shm_schema::clock;
 use thiserror::Error;
 
@@ -65,10 +66,12 @@ pub enum LinkError {
 /// The bytes of one reply and when they arrived, borrowed from the link until the next read.
 #[derive(Debug, Clone, Copy)]
 pub struct RawReply<'a> {
-    /// The reply: a text reply up to and including `\r`, or a whole BX reply.
+    /// The reply: a text reply up to and including `\r`, or a whole BX or BX2 reply.
     pub bytes: &'a [u8],
-    /// Whether it is a binary (BX) reply.
+    /// Whether it is a binary (BX, BX2) reply.
     pub binary: bool,
+    /// The id of the stream that sent it, when the device sent it unasked (`STREAM`).
+    pub stream_id: Option<&'a [u8]>,
     /// Host time the last byte was read, ns.
     pub t_last_byte_ns: u64,
 }
@@ -80,6 +83,9 @@ pub struct Link {
     pending: Vec<u8>,
     /// The reply [`read_reply`](Self::read_reply) returned last.
     reply: Vec<u8>,
+    /// The stream id of the last reply, when `streamed`.
+    stream_id: Vec<u8>,
+    streamed: bool,
     /// Bytes of the last command sent whose wire time the next reply's deadline has not
     /// yet allowed for.
     unanswered_command_bytes: usize,
@@ -92,6 +98,8 @@ impl Link {
             wire,
             pending: Vec::with_capacity(2 * MAX_TEXT_REPLY),
             reply: Vec::with_capacity(MAX_TEXT_REPLY),
+            stream_id: Vec::with_capacity(posebus_ndi_capi::command::MAX_STREAM_ID),
+            streamed: false,
             unanswered_command_bytes: 0,
         }
     }
@@ -170,7 +178,8 @@ impl Link {
         self.wire.send_break(duration)
     }
 
-    /// Reads one reply: binary if it starts with the BX magic, text up to `\r` otherwise.
+    /// Reads one reply: binary if it starts with 0xA5C4 or 0xA5C8 (BX, BX2), text up to `\r`
+    /// otherwise; a streamed reply without its wrapper (see [`RawReply::stream_id`]).
     ///
     /// The reply has `timeout_ns` beyond the wire time of the command just sent, plus twice
     /// the wire time of the bytes it brought: a long reply on a slow line (three tools with
@@ -180,7 +189,7 @@ impl Link {
     ///
     /// # Errors
     /// [`LinkError::Timeout`] when the reply is not whole by then;
-    /// [`LinkError::Lost`]. A BX header with a bad CRC is returned as a reply of its 6 bytes
+    /// [`LinkError::Lost`]. A binary header with a bad CRC is returned as a reply of its 6 bytes
     /// (the caller's decoder rejects it).
     /// Allocation-free once the link's buffers have grown to the longest reply (they start at
     /// the longest text reply).
@@ -195,6 +204,7 @@ impl Link {
                 return Ok(RawReply {
                     bytes: &self.reply,
                     binary,
+                    stream_id: self.streamed.then_some(self.stream_id.as_slice()),
                     t_last_byte_ns: clock::now_ns(),
                 });
             }
@@ -212,29 +222,56 @@ impl Link {
     }
 
     /// Moves a whole reply at the start of the pending bytes into `reply`, if there is one;
-    /// whether it is binary.
+    /// whether it is binary. A streamed reply's wrapper is taken off (its id goes to
+    /// `stream_id`); a corrupt wrapper is returned whole as a binary reply, for the
+    /// caller's decoder to refuse.
     fn take_reply(&mut self) -> Option<bool> {
-        let binary = self.pending.starts_with(&[0xC4, 0xA5]);
-        let end = if binary {
-            let header: &[u8; bx::HEADER_LEN] =
-                self.pending.get(..bx::HEADER_LEN)?.try_into().ok()?;
-            match bx::reply_len(header) {
-                Ok(len) if self.pending.len() >= len => len,
+        self.streamed = false;
+        let mut start = 0;
+        if self.pending.starts_with(&stream::MAGIC) {
+            let prefix: &[u8; stream::PREFIX_LEN] =
+                self.pending.get(..stream::PREFIX_LEN)?.try_into().ok()?;
+            let wrapper_len = stream::header_len(prefix).unwrap_or(stream::PREFIX_LEN);
+            let wrapper = self.pending.get(..wrapper_len)?;
+            match stream::decode_header(wrapper) {
+                Ok(id) => {
+                    self.stream_id.clear();
+                    self.stream_id.extend_from_slice(id);
+                    self.streamed = true;
+                    start = wrapper_len;
+                }
+                Err(_) => {
+                    self.take(0, wrapper_len);
+                    return Some(true);
+                }
+            }
+        }
+        let inner = &self.pending[start..];
+        let binary = bx2::is_binary_start(inner);
+        let len = if binary {
+            let header: &[u8; bx2::HEADER_LEN] = inner.get(..bx2::HEADER_LEN)?.try_into().ok()?;
+            match bx2::reply_len(header) {
+                Ok(len) if inner.len() >= len => len,
                 Ok(_) => return None,
                 // A corrupt header: its length cannot be trusted.
-                Err(_) => bx::HEADER_LEN,
+                Err(_) => bx2::HEADER_LEN,
             }
         } else {
-            match self.pending.iter().position(|&b| b == b'\r') {
+            match inner.iter().position(|&b| b == b'\r') {
                 Some(i) => i + 1,
-                None if self.pending.len() > MAX_TEXT_REPLY => self.pending.len(),
+                None if inner.len() > MAX_TEXT_REPLY => inner.len(),
                 None => return None,
             }
         };
-        self.reply.clear();
-        self.reply.extend_from_slice(&self.pending[..end]);
-        self.pending.drain(..end);
+        self.take(start, start + len);
         Some(binary)
+    }
+
+    /// Makes pending bytes `from..to` the reply and drops the pending bytes before `to`.
+    fn take(&mut self, from: usize, to: usize) {
+        self.reply.clear();
+        self.reply.extend_from_slice(&self.pending[from..to]);
+        self.pending.drain(..to);
     }
 
     /// Reads what is there, waiting at most `wait_ns` (at least a millisecond); 0 when

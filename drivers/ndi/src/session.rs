@@ -17,8 +17,11 @@ use std::time::Duration;
 
 use posebus_config::{DeviceKind, NdiReply};
 use posebus_ndi_capi::bx::{self, BxHandle, BxReply};
-use posebus_ndi_capi::command::{CommSettings, Command, TrackingPriority, phsr_option};
-use posebus_ndi_capi::reply::{self, Family, ReplyError};
+use posebus_ndi_capi::bx2::{self, Bx2Reply};
+use posebus_ndi_capi::command::{
+    Bx2Options, Bx2Scope, CommSettings, Command, TrackingPriority, phsr_option,
+};
+use posebus_ndi_capi::reply::{self, ApiRevision, Family, ReplyError};
 use posebus_ndi_capi::rom::ToolDefinition;
 use posebus_ndi_capi::tx::{self, TxReply};
 use posebus_ndi_capi::{Baud, system_status};
@@ -38,6 +41,8 @@ const COMM_SETTLE: Duration = Duration::from_millis(100);
 const MARKER_OPTIONS: u16 = bx::options::TOOL_AND_MARKER_INFO | bx::options::MARKER_POSITIONS;
 /// Retries of a setup command whose reply was corrupted.
 const SETUP_RETRIES: usize = 3;
+/// Streamed replies skipped while waiting for a command's answer before giving up.
+const MAX_STREAMED_BETWEEN: usize = 64;
 
 /// A tool the driver expects on the device.
 #[derive(Debug, Clone)]
@@ -85,7 +90,7 @@ pub struct SessionConfig {
     pub endpoint: Endpoint,
     /// What the device must be.
     pub kind: DeviceKind,
-    /// Poll with BX or TX.
+    /// Poll with BX, TX or BX2, or stream BX2.
     pub reply: NdiReply,
     /// Ask for marker positions (optical devices, BX).
     pub marker_positions: bool,
@@ -184,6 +189,17 @@ pub struct Polled {
     pub len: usize,
 }
 
+/// The stream id the driver starts.
+const STREAM_ID: &str = "posebus";
+
+/// Which kind of reply the newest poll brought.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Last {
+    Bx,
+    Tx,
+    Bx2,
+}
+
 /// A live session: the device is tracking.
 pub struct Session {
     link: Link,
@@ -194,10 +210,15 @@ pub struct Session {
     pub handles: Vec<Assigned>,
     options: u16,
     scratch: Vec<u8>,
-    /// The newest tracking reply: BX or TX (whichever `last_tx` says), decoded in place.
+    /// How it gets frames: the configured reply, or BX where the firmware has no BX2.
+    mode: NdiReply,
+    /// The newest tracking reply, decoded in place: BX, TX or BX2 (whichever `last` says);
+    /// a BX2 reply's frames each as a BX reply in `frames`.
     bx: BxReply,
     tx: TxReply,
-    last_tx: bool,
+    bx2: Bx2Reply,
+    frames: Vec<BxReply>,
+    last: Last,
     /// Handles added after a port became occupied.
     pub redetections: u64,
 }
@@ -223,9 +244,14 @@ impl Session {
             handles: Vec::new(),
             options: 0,
             scratch: Vec::with_capacity(256),
+            mode: config.reply,
             bx: BxReply::with_capacity(),
             tx: TxReply::with_capacity(),
-            last_tx: false,
+            bx2: Bx2Reply::with_capacity(),
+            frames: (0..bx2::MAX_FRAMES)
+                .map(|_| BxReply::with_capacity())
+                .collect(),
+            last: Last::Bx,
             redetections: 0,
         };
         session.probe()?;
@@ -240,14 +266,48 @@ impl Session {
             },
             "TSTART",
         )?;
+        if session.mode == NdiReply::Stream {
+            let stream = session.stream_command();
+            session.expect_okay(&stream, "STREAM")?;
+        }
         info!(
             family = ?session.family,
             link = session.link.describe(),
             handles = session.handles.len(),
+            reply = ?session.mode,
             options = format_args!("{:04X}", session.options),
             "tracking"
         );
         Ok(session)
+    }
+
+    /// How the session gets its frames (the configured reply, or BX on firmware without
+    /// BX2).
+    pub fn mode(&self) -> NdiReply {
+        self.mode
+    }
+
+    /// The `BX2` options: transforms, and the tools' markers where the device has them.
+    fn bx2_options(&self) -> Bx2Options {
+        let optical = matches!(self.family, Family::Polaris | Family::Vega);
+        Bx2Options {
+            transforms: true,
+            markers: if optical && self.config.marker_positions {
+                Bx2Scope::Tools
+            } else {
+                Bx2Scope::None
+            },
+            buttons: false,
+            ..Bx2Options::default()
+        }
+    }
+
+    fn stream_command(&self) -> Command {
+        Command::Stream {
+            id: STREAM_ID.to_string(),
+            interval: 1,
+            command: Box::new(Command::Bx2(self.bx2_options())),
+        }
     }
 
     /// The line.
@@ -274,7 +334,13 @@ impl Session {
         let mut attempt = 0;
         loop {
             self.link.send(command, &mut self.scratch)?;
-            let reply = self.link.read_reply(self.config.reply_timeout_ns)?;
+            let mut reply = self.link.read_reply(self.config.reply_timeout_ns)?;
+            // While a stream runs, its frames come between a command and its answer.
+            let mut skipped = 0;
+            while reply.stream_id.is_some() && skipped < MAX_STREAMED_BETWEEN {
+                skipped += 1;
+                reply = self.link.read_reply(self.config.reply_timeout_ns)?;
+            }
             match reply::decode_text(reply.bytes) {
                 Ok(body) => return Ok(body.to_vec()),
                 Err(error @ (ReplyError::BadCrc { .. } | ReplyError::Malformed(_)))
@@ -402,7 +468,28 @@ impl Session {
             version = version.text.lines().next().unwrap_or(""),
             "device identified"
         );
+        if matches!(self.config.reply, NdiReply::Bx2 | NdiReply::Stream) {
+            self.mode = match self.api_revision() {
+                Ok(revision) if revision.has_bx2() => self.config.reply,
+                found => {
+                    warn!(
+                        revision = ?found,
+                        "the device's API revision has no BX2 (G.003 and later do): polling BX"
+                    );
+                    NdiReply::Bx
+                }
+            };
+        }
         Ok(())
+    }
+
+    /// `APIREV`: the device's API revision.
+    fn api_revision(&mut self) -> Result<ApiRevision, SessionError> {
+        let body = self.command(&Command::Apirev, "APIREV")?;
+        reply::parse_api_revision(&body).map_err(|error| SessionError::Reply {
+            command: "APIREV",
+            error,
+        })
     }
 
     /// `PHRQ` a handle for every passive tool and upload its definition.
@@ -493,26 +580,60 @@ impl Session {
     /// or the device does not answer.
     /// Allocation-free while no port becomes occupied (that re-initializes handles).
     pub fn poll(&mut self) -> Result<Polled, SessionError> {
-        let (command, name) = match self.config.reply {
-            NdiReply::Bx => (Command::Bx(self.options), "BX"),
-            NdiReply::Tx => (
-                Command::Tx(tx::options::TRANSFORMS | tx::options::NOT_NORMALLY_REPORTED),
-                "TX",
-            ),
+        let name = match self.mode {
+            NdiReply::Bx => {
+                self.link
+                    .send(&Command::Bx(self.options), &mut self.scratch)?;
+                "BX"
+            }
+            NdiReply::Tx => {
+                let options = tx::options::TRANSFORMS | tx::options::NOT_NORMALLY_REPORTED;
+                self.link.send(&Command::Tx(options), &mut self.scratch)?;
+                "TX"
+            }
+            NdiReply::Bx2 => {
+                self.link
+                    .send(&Command::Bx2(self.bx2_options()), &mut self.scratch)?;
+                "BX2"
+            }
+            // The device sends every frame unasked.
+            NdiReply::Stream => "STREAM",
         };
-        self.link.send(&command, &mut self.scratch)?;
         let (decoded, t_last_byte_ns, len) =
             match self.link.read_reply(self.config.reply_timeout_ns) {
                 Ok(raw) => {
-                    self.last_tx = !raw.binary;
-                    let decoded = if raw.binary {
-                        bx::decode_into(raw.bytes, self.options, &mut self.bx)
-                    } else {
-                        reply::decode_text(raw.bytes).and_then(|body| match self.config.reply {
-                            NdiReply::Tx => tx::decode_into(body, &mut self.tx),
-                            // A text answer to BX is an error reply (or garbage).
-                            NdiReply::Bx => Err(ReplyError::Malformed("text reply to BX")),
-                        })
+                    let decoded = match (self.mode, raw.binary, raw.stream_id) {
+                        (NdiReply::Stream, _, None) => match reply::decode_text(raw.bytes) {
+                            Err(error) => Err(error),
+                            Ok(_) => Err(ReplyError::Malformed("a reply the stream did not send")),
+                        },
+                        (NdiReply::Stream, _, Some(id)) if id != STREAM_ID.as_bytes() => {
+                            Err(ReplyError::Malformed("a reply of another stream"))
+                        }
+                        (NdiReply::Bx2 | NdiReply::Stream, true, _) => {
+                            self.last = Last::Bx2;
+                            bx2::decode_into(raw.bytes, &mut self.bx2).map(|()| {
+                                for (frame, bx) in self.bx2.frames().iter().zip(&mut self.frames) {
+                                    frame.as_bx(bx);
+                                }
+                            })
+                        }
+                        (NdiReply::Bx, true, _) => {
+                            self.last = Last::Bx;
+                            bx::decode_into(raw.bytes, self.options, &mut self.bx)
+                        }
+                        (NdiReply::Tx, false, _) => {
+                            self.last = Last::Tx;
+                            reply::decode_text(raw.bytes)
+                                .and_then(|body| tx::decode_into(body, &mut self.tx))
+                        }
+                        // A text answer to a binary command is an error reply (or garbage).
+                        (NdiReply::Bx | NdiReply::Bx2, false, _) => reply::decode_text(raw.bytes)
+                            .and(Err(ReplyError::Malformed("text reply to a binary command"))),
+                        (NdiReply::Tx, true, _) => Err(ReplyError::Malformed("binary reply to TX")),
+                        // The stream's own text: an error it reports each frame.
+                        (NdiReply::Stream, false, Some(_)) => reply::decode_text(raw.bytes)
+                            .and(Err(ReplyError::Malformed("text in the stream"))),
                     };
                     (decoded, raw.t_last_byte_ns, raw.bytes.len())
                 }
@@ -532,7 +653,9 @@ impl Session {
             };
         match decoded {
             Ok(()) => {}
-            Err(ReplyError::Device(code)) if self.options & MARKER_OPTIONS != 0 => {
+            Err(ReplyError::Device(code))
+                if self.mode == NdiReply::Bx && self.options & MARKER_OPTIONS != 0 =>
+            {
                 // Firmware that refuses the marker options: fall back to transforms only.
                 warn!(
                     code = format_args!("{code:02X}"),
@@ -552,7 +675,9 @@ impl Session {
                 });
             }
         }
-        if self.tracking().system_status() & system_status::PORT_OCCUPIED != 0 {
+        let occupied = (0..self.frame_count())
+            .any(|i| self.frame(i).system_status() & system_status::PORT_OCCUPIED != 0);
+        if occupied {
             self.redetect()?;
         }
         Ok(Polled {
@@ -561,17 +686,39 @@ impl Session {
         })
     }
 
-    /// The newest tracking reply (valid after a successful [`poll`](Self::poll)).
-    pub fn tracking(&self) -> Tracking<'_> {
-        if self.last_tx {
-            Tracking::Tx(&self.tx)
-        } else {
-            Tracking::Bx(&self.bx)
+    /// Frames in the newest tracking reply: one for BX and TX, one per frame type (or
+    /// none, when the device had no new frame) for BX2.
+    pub fn frame_count(&self) -> usize {
+        match self.last {
+            Last::Bx | Last::Tx => 1,
+            Last::Bx2 => self.bx2.frames().len(),
+        }
+    }
+
+    /// Frame `index` (below [`frame_count`](Self::frame_count)) of the newest reply.
+    pub fn frame(&self, index: usize) -> Tracking<'_> {
+        match self.last {
+            Last::Bx => Tracking::Bx(&self.bx),
+            Last::Tx => Tracking::Tx(&self.tx),
+            Last::Bx2 => Tracking::Bx(&self.frames[index]),
+        }
+    }
+
+    /// The device's own time of frame `index` of the newest reply (BX2), ns since 1970.
+    pub fn frame_device_time_ns(&self, index: usize) -> Option<u64> {
+        match self.last {
+            Last::Bx2 => self.bx2.frames().get(index).map(bx2::Frame::device_time_ns),
+            Last::Bx | Last::Tx => None,
         }
     }
 
     /// Stops tracking (best effort: the session is ending).
     pub fn stop(&mut self) {
+        if self.mode == NdiReply::Stream
+            && let Err(e) = self.expect_okay(&Command::Ustream(STREAM_ID.to_string()), "USTREAM")
+        {
+            warn!("USTREAM: {e}");
+        }
         if let Err(e) = self.expect_okay(&Command::Tstop, "TSTOP") {
             warn!("TSTOP: {e}");
         }

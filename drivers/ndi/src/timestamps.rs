@@ -14,6 +14,12 @@
 //! (the device was reset), a sample far off the line (the host was suspended) or one that
 //! arrives well before the line says it was measured (the counter jumped forward) restarts
 //! the fit. Times are strictly increasing and never later than the arrival.
+//!
+//! A device that stamps its frames with its own clock (BX2's frame time) gives a second
+//! witness: between two samples its clock and its counter must advance by the same number
+//! of frame periods. When they disagree (the counter jumped or was reset while the clock
+//! went on, or the clock was stepped), the fit restarts at once, without waiting for the
+//! arrivals to contradict the line.
 
 /// Frames in the fitting window (about 2 s at 60 Hz).
 pub const WINDOW: usize = 128;
@@ -67,6 +73,10 @@ pub struct FrameClock {
     last_frame: u64,
     last_out: u64,
     restarts: u64,
+    /// The device time of the previous sample (BX2), ns.
+    last_device_ns: Option<u64>,
+    /// Restarts because the device's clock and counter disagreed.
+    disagreements: u64,
     scratch: [f64; WINDOW],
 }
 
@@ -84,6 +94,8 @@ impl FrameClock {
             last_frame: 0,
             last_out: 0,
             restarts: 0,
+            last_device_ns: None,
+            disagreements: 0,
             scratch: [0.0; WINDOW],
         }
     }
@@ -98,12 +110,49 @@ impl FrameClock {
         self.fit().map_or(self.nominal_period_ns, |(_, b)| b)
     }
 
+    /// How often the fit restarted because the device's own clock and its frame counter
+    /// disagreed ([`FrameClock::filter_timed`]).
+    pub fn disagreements(&self) -> u64 {
+        self.disagreements
+    }
+
     /// Forgets everything (a new session with the device).
     pub fn reset(&mut self) {
         self.len = 0;
         self.next = 0;
         self.last_raw = None;
         self.wraps = 0;
+        self.last_device_ns = None;
+    }
+
+    /// [`FrameClock::filter`] with the device's own time of the frame (BX2), ns: when the
+    /// counter advanced by another number of frame periods than the device's clock (more
+    /// than one period apart, or 1 % of a long gap), or the clock went back, the fit
+    /// restarts at this sample.
+    pub fn filter_timed(&mut self, raw_frame: u32, device_ns: u64, arrival_ns: u64) -> Filtered {
+        let previous = self.last_device_ns.replace(device_ns);
+        if let (Some(previous), Some(last_raw)) = (previous, self.last_raw)
+            && raw_frame != last_raw
+        {
+            let by_counter = f64::from(raw_frame.wrapping_sub(last_raw));
+            let disagree = match device_ns.checked_sub(previous) {
+                None => true,
+                Some(elapsed) => {
+                    let by_clock = elapsed as f64 / self.nominal_period_ns;
+                    (by_counter - by_clock).abs() > 1.0_f64.max(0.01 * by_clock)
+                }
+            };
+            if disagree {
+                self.disagreements += 1;
+                self.restart();
+                self.last_raw = None;
+                self.wraps = 0;
+                let mut filtered = self.filter(raw_frame, arrival_ns);
+                filtered.event = Event::Restarted;
+                return filtered;
+            }
+        }
+        self.filter(raw_frame, arrival_ns)
     }
 
     /// Filters one sample: the device's 32-bit frame number and the host arrival time.
@@ -268,6 +317,41 @@ fn least_squares(
 fn quantile(values: &mut [f64], q: f64) -> f64 {
     let k = ((values.len() - 1) as f64 * q).round() as usize;
     *values.select_nth_unstable_by(k, |a, b| a.total_cmp(b)).1
+}
+
+#[cfg(test)]
+mod timed_tests {
+    use super::*;
+
+    #[test]
+    fn a_counter_that_jumps_while_the_device_clock_goes_on_restarts_the_fit_at_once() {
+        let period = 16_666_667.0;
+        let mut clock = FrameClock::new(period);
+        let device = |k: u64| 1_700_000_000_000_000_000 + (k as f64 * period) as u64;
+        let arrival = |k: u64| 1_000_000_000 + (k as f64 * period) as u64 + 3_000_000;
+        for k in 0..50u64 {
+            let f = clock.filter_timed(k as u32, device(k), arrival(k));
+            assert_ne!(f.event, Event::Restarted, "frame {k}");
+        }
+        assert_eq!(clock.disagreements(), 0);
+        // The counter jumps by 1000 frames; the device's clock says one frame passed.
+        let f = clock.filter_timed(1050, device(50), arrival(50));
+        assert_eq!(f.event, Event::Restarted);
+        assert_eq!(clock.disagreements(), 1);
+        // The new line goes on from there: frames after the jump are not stamped late.
+        for k in 51..80u64 {
+            let f = clock.filter_timed((k + 1000) as u32, device(k), arrival(k));
+            assert_ne!(f.event, Event::Restarted, "frame {k}");
+            assert!(arrival(k) - f.t_ns < 5_000_000, "frame {k}: {f:?}");
+        }
+        // Gaps in the counter that the clock confirms are fine (missed frames).
+        let f = clock.filter_timed(1090, device(90), arrival(90));
+        assert_ne!(f.event, Event::Restarted);
+        // A clock stepped back restarts too.
+        let f = clock.filter_timed(1091, device(10), arrival(91));
+        assert_eq!(f.event, Event::Restarted);
+        assert_eq!(clock.disagreements(), 2);
+    }
 }
 
 #[cfg(test)]

@@ -320,6 +320,13 @@ pub enum NdiReply {
     Bx,
     /// `TX`: text, transforms only (for firmware whose BX misbehaves).
     Tx,
+    /// `BX2` polled: NDI's General Binary Format (Vega, Lyra: API revision G.003 and later;
+    /// the driver falls back to `BX` on older firmware), one frame per frame type, with
+    /// the device's time stamp.
+    Bx2,
+    /// `STREAM` of `BX2`: the device sends every frame unasked (same firmware as `bx2`;
+    /// falls back to `BX` polling on older firmware).
+    Stream,
 }
 
 /// Which device an emulator plays.

@@ -512,10 +512,28 @@ fn median(mut values: Vec<u64>) -> u64 {
 #[test]
 fn a_frame_counter_that_jumps_forward_is_followed_without_stamping_frames_late() {
     let _watchdog = Watchdog::start("frame jump", Duration::from_secs(120));
+    // A Polaris polled with BX on a serial line (the arrivals tell), and a Vega streaming
+    // BX2 over TCP (its frame times tell too).
+    for (model, reply) in [("polaris", "bx"), ("vega", "stream")] {
+        frame_jumps(model, reply);
+    }
+}
+
+fn frame_jumps(model: &str, reply: &str) {
     let ns = Namespace::new("ndijump");
-    let config = ns.file("deployment.toml", &deployment("polaris", &Setup::default()));
+    let what = format!("frame jumps, {model}, {reply}");
+    let (text, emulated_at) = if reply == "stream" {
+        let (text, port) = on_ethernet(model, 60.0, reply);
+        (text, ["--listen".to_string(), format!("127.0.0.1:{port}")])
+    } else {
+        let link = posebus_config::runtime_dir_for(&ns.prefix).join("optical-link");
+        (
+            deployment(model, &Setup::default()),
+            ["--link".to_string(), link.display().to_string()],
+        )
+    };
+    let config = ns.file("deployment.toml", &text);
     let config = config.to_str().unwrap();
-    let link = posebus_config::runtime_dir_for(&ns.prefix).join("optical-link");
     let node = ns.node("test");
     let mut watcher = Watcher::open(&ns, &node);
     // A third of a second of frames skipped at 5 s (within the line's restart bound), a
@@ -525,9 +543,9 @@ fn a_frame_counter_that_jumps_forward_is_followed_without_stamping_frames_late()
         &[
             "ndi",
             "--model",
-            "polaris",
-            "--link",
-            link.to_str().unwrap(),
+            model,
+            &emulated_at[0],
+            &emulated_at[1],
             "--config",
             config,
             "--fault",
@@ -541,11 +559,17 @@ fn a_frame_counter_that_jumps_forward_is_followed_without_stamping_frames_late()
     let summary = summary(optical);
     assert!(emulator.terminate().success(), "{}", emulator.stderr());
     let seen = &watcher.seen_optical;
-    assert_clean("frame jumps", seen);
+    assert_clean(&what, seen);
     assert!(
         number(&summary, "clock_restarts") >= 2.0,
-        "each jump restarts the frame clock's line: {summary}"
+        "{what}: each jump restarts the frame clock's line: {summary}"
     );
+    if reply == "stream" {
+        assert!(
+            number(&summary, "clock_disagreements") >= 2.0,
+            "{what}: the device's clock says each jump is not time passing: {summary}"
+        );
+    }
     // The two jumps, found in the published frame numbers.
     let jumps: Vec<(usize, u64)> = seen
         .lags
@@ -554,7 +578,7 @@ fn a_frame_counter_that_jumps_forward_is_followed_without_stamping_frames_late()
         .filter(|(_, w)| w[1].0 > w[0].0 + 15)
         .map(|(i, w)| (i + 1, w[1].0 - w[0].0))
         .collect();
-    assert_eq!(jumps.len(), 2, "{jumps:?}");
+    assert_eq!(jumps.len(), 2, "{what}: {jumps:?}");
     assert!(
         (18..=40).contains(&jumps[0].1) && jumps[1].1 >= 3500,
         "{jumps:?}"
@@ -578,7 +602,7 @@ fn a_frame_counter_that_jumps_forward_is_followed_without_stamping_frames_late()
         ));
         assert!(
             before.abs_diff(after) < 2_000_000,
-            "jump by {size} frames: measured {:.1} ms before arrival before it, {:.1} ms after",
+            "{what}: jump by {size} frames: measured {:.1} ms before arrival before it, {:.1} ms after",
             before as f64 * 1e-6,
             after as f64 * 1e-6
         );
@@ -638,30 +662,40 @@ fn a_killed_emulator_is_reconnected_when_it_comes_back() {
     assert_clean("restart", seen);
 }
 
-/// The optical tracker of [`deployment`] on a TCP port of the loopback address.
-fn on_ethernet(model: &str, rate_hz: f64) -> (String, u16) {
+/// The optical tracker of [`deployment`] on a TCP port of the loopback address, polled or
+/// streamed with `reply`.
+fn on_ethernet(model: &str, rate_hz: f64, reply: &str) -> (String, u16) {
     let port = free_port();
     let setup = Setup {
         optical_tcp_port: Some(port),
         optical_rate_hz: rate_hz,
+        reply,
         ..Setup::default()
     };
     (deployment(model, &setup), port)
 }
 
 #[test]
-fn a_vega_and_a_vega_xt_on_ethernet_stream_every_frame() {
-    let _watchdog = Watchdog::start("ndi over tcp", Duration::from_secs(120));
-    for (model, rate_hz) in [("vega", 60.0), ("lyra", 60.0), ("vega-xt", 400.0)] {
+fn a_vega_and_a_vega_xt_on_ethernet_stream_every_frame_polled_and_streamed() {
+    let _watchdog = Watchdog::start("ndi over tcp", Duration::from_secs(200));
+    for (model, rate_hz, reply) in [
+        ("vega", 60.0, "bx"),
+        ("vega", 60.0, "bx2"),
+        ("vega", 60.0, "stream"),
+        ("lyra", 60.0, "stream"),
+        ("vega-xt", 400.0, "bx"),
+        ("vega-xt", 400.0, "bx2"),
+        ("vega-xt", 400.0, "stream"),
+    ] {
         let ns = Namespace::new("nditcp");
-        let (text, port) = on_ethernet(model, rate_hz);
+        let (text, port) = on_ethernet(model, rate_hz, reply);
         let config = ns.file("deployment.toml", &text);
         let config = config.to_str().unwrap();
         let node = ns.node("test");
         let mut watcher = Watcher::open(&ns, &node);
         let mut sim = ns.spawn("posebus-sim", &["--config", config]);
         let optical = driver(&ns, config, "optical");
-        let what = format!("{model} on tcp at {rate_hz} Hz");
+        let what = format!("{model} on tcp at {rate_hz} Hz, {reply}");
         assert!(
             wait_until(Duration::from_secs(20), || {
                 watcher.drain();
@@ -695,7 +729,7 @@ fn a_vega_and_a_vega_xt_on_ethernet_stream_every_frame() {
 fn network_faults_are_counted_never_published_and_the_driver_reconnects() {
     let _watchdog = Watchdog::start("network faults", Duration::from_secs(150));
     let ns = Namespace::new("nditcpfault");
-    let (text, port) = on_ethernet("vega", 60.0);
+    let (text, port) = on_ethernet("vega", 60.0, "bx");
     let config = ns.file("deployment.toml", &text);
     let config = config.to_str().unwrap();
     let listen = format!("127.0.0.1:{port}");
@@ -766,7 +800,7 @@ fn an_unresolvable_host_and_a_refused_connection_are_reported_by_name() {
         ("127.0.0.1", "cannot connect to 127.0.0.1:"),
     ] {
         let ns = Namespace::new("nditcperr");
-        let (text, _) = on_ethernet("vega", 60.0);
+        let (text, _) = on_ethernet("vega", 60.0, "bx");
         let text = text.replace("host = \"127.0.0.1\"", &format!("host = \"{host}\""));
         let config = ns.file("deployment.toml", &text);
         let node = ns.node("test");

@@ -4,8 +4,9 @@
 use posebus_config::{Deployment, NdiModel};
 use posebus_math::geometry::parts_from_isometry;
 use posebus_ndi_capi::bx::{self, MarkerInfo, MarkerPositions};
-use posebus_ndi_capi::command::{Command, CommandError, TrackingPriority, phsr_option};
-use posebus_ndi_capi::reply::{self, PhsrEntry};
+use posebus_ndi_capi::bx2::{self, Bx2Reply, FrameType, Marker3d, Markers3d, Tool6d};
+use posebus_ndi_capi::command::{Bx2Options, Command, CommandError, TrackingPriority, phsr_option};
+use posebus_ndi_capi::reply::{self, ApiRevision, PhsrEntry};
 use posebus_ndi_capi::rom::{RomImage, ToolDefinition};
 use posebus_ndi_capi::tx::{self, TxHandle, TxStatus};
 use posebus_ndi_capi::{
@@ -23,7 +24,9 @@ mod error_code {
     pub const INVALID_HANDLE: u8 = 0x0A;
     /// No port handle is free.
     pub const NO_HANDLE_LEFT: u8 = 0x0D;
-    /// The reply option is not supported by this model.
+    /// The command is not one this model knows.
+    pub const INVALID_COMMAND: u8 = 0x01;
+    /// The reply option is not supported by this model (also: a parameter out of range).
     pub const INVALID_REPLY_OPTION: u8 = 0x06;
     /// The tool definition is unusable (nothing written).
     pub const BAD_TOOL_DEFINITION: u8 = 0x13;
@@ -92,6 +95,8 @@ pub struct EmulatedDevice {
     pub line: Baud,
     tracking: bool,
     period_ns: f64,
+    /// The frame period by the device's own clock (drift not counted), ns.
+    nominal_period_ns: f64,
     latency_ns: u64,
     /// Host time of frame 0, ns.
     origin_ns: u64,
@@ -105,8 +110,24 @@ pub struct EmulatedDevice {
     pending_status: u16,
     /// The scene measured for the newest frame polled.
     cache: Option<MeasuredFrame>,
+    /// The newest frame index `BX2` reported (it never reports a frame twice).
+    bx2_reported: Option<u64>,
+    /// Streams the host started (`STREAM`).
+    streams: Vec<Stream>,
+    /// Host (wall clock) time of frame 0 as the device's own clock says it, ns since 1970.
+    utc_origin_ns: u64,
     /// Commands answered, errors answered.
     pub counters: DeviceCounters,
+}
+
+/// A stream the host started.
+#[derive(Debug)]
+struct Stream {
+    id: String,
+    interval: u32,
+    command: Command,
+    /// The newest frame index streamed.
+    last_sent: Option<u64>,
 }
 
 /// The scene as the device measured it in one frame.
@@ -173,6 +194,7 @@ impl EmulatedDevice {
             line: Baud::B9600,
             tracking: false,
             period_ns: device.frame_period_ns(),
+            nominal_period_ns: 1e9 / device.rate_hz,
             latency_ns: device.latency_ns,
             origin_ns: now_ns,
             scene_t0_ns: options.scene_t0_ns,
@@ -182,6 +204,11 @@ impl EmulatedDevice {
             tools,
             pending_status: 0,
             cache: None,
+            bx2_reported: None,
+            streams: Vec::new(),
+            utc_origin_ns: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos() as u64),
             counters: DeviceCounters::default(),
         };
         emulated.power_on(now_ns);
@@ -263,6 +290,7 @@ impl EmulatedDevice {
         let body: Result<Vec<u8>, u8> = match command {
             Command::Init => {
                 self.tracking = false;
+                self.streams.clear();
                 for port in &mut self.ports {
                     port.initialized = false;
                     port.enabled = false;
@@ -350,6 +378,53 @@ impl EmulatedDevice {
                     Ok(tx::encode(&self.tx(scene, options, now_ns)))
                 }
             }
+            Command::Apirev => Ok(self.api_revision().encode()),
+            Command::Phinf(..) => Err(error_code::INVALID_COMMAND),
+            Command::Bx2(options) => {
+                if !self.api_revision().has_bx2() {
+                    Err(error_code::INVALID_COMMAND)
+                } else if !self.tracking {
+                    Err(error_code::INVALID_MODE)
+                } else {
+                    let index = self.current_frame(now_ns).0;
+                    let reply = self.bx2(scene, options, index);
+                    self.counters.tracking_replies += 1;
+                    let mut bytes = Vec::with_capacity(256);
+                    bx2::encode(&reply, &mut bytes);
+                    return Response {
+                        bytes,
+                        switch_to: None,
+                    };
+                }
+            }
+            Command::Stream {
+                id,
+                interval,
+                command,
+            } => {
+                if !self.api_revision().has_bx2() {
+                    Err(error_code::INVALID_COMMAND)
+                } else if self.streams.iter().any(|s| s.id == id) {
+                    Err(error_code::INVALID_REPLY_OPTION)
+                } else {
+                    self.streams.push(Stream {
+                        id,
+                        interval,
+                        command: *command,
+                        last_sent: None,
+                    });
+                    Ok(b"OKAY".to_vec())
+                }
+            }
+            Command::Ustream(id) => {
+                let before = self.streams.len();
+                self.streams.retain(|s| s.id != id);
+                if self.streams.len() < before {
+                    Ok(b"OKAY".to_vec())
+                } else {
+                    Err(error_code::INVALID_REPLY_OPTION)
+                }
+            }
         };
         match body {
             Ok(body) => {
@@ -396,6 +471,75 @@ impl EmulatedDevice {
             | bx::options::PASSIVE_STRAY
             | bx::options::SINGLE_STRAY;
         self.model != NdiModel::Aurora || options & optical_only == 0
+    }
+
+    /// The API revision `APIREV` reports: Spectra and Vicra G.001, Vega and Lyra G.003
+    /// (which have BX2 and STREAM), Aurora D.001.
+    fn api_revision(&self) -> ApiRevision {
+        let (family, major, minor) = match self.model {
+            NdiModel::Polaris => (b'G', 1, 12),
+            NdiModel::Vega | NdiModel::VegaXt | NdiModel::Lyra => (b'G', 3, 1),
+            NdiModel::Aurora => (b'D', 1, 8),
+        };
+        ApiRevision {
+            family,
+            major,
+            minor,
+        }
+    }
+
+    /// The host's connection closed: its streams end with it.
+    pub fn connection_closed(&mut self) {
+        self.streams.clear();
+    }
+
+    /// Whether any stream is running (the runner then wakes for every frame).
+    pub fn streaming(&self) -> bool {
+        self.tracking && !self.streams.is_empty()
+    }
+
+    /// When the frame after the newest one becomes available, host ns.
+    pub fn next_frame_ns(&self, now_ns: u64) -> u64 {
+        let (index, _) = self.current_frame(now_ns);
+        self.origin_ns + self.latency_ns + ((index + 1) as f64 * self.period_ns).ceil() as u64
+    }
+
+    /// Appends to `out` what the running streams send at `now_ns`: each stream's reply to a
+    /// frame it has not sent yet (every `interval` frames), wrapped with its id.
+    pub fn stream_due(&mut self, scene: &mut Scene, now_ns: u64, out: &mut Vec<u8>) {
+        if !self.tracking {
+            return;
+        }
+        let (index, _) = self.current_frame(now_ns);
+        for k in 0..self.streams.len() {
+            let stream = &self.streams[k];
+            let due = stream
+                .last_sent
+                .is_none_or(|last| index >= last + u64::from(stream.interval));
+            if !due {
+                continue;
+            }
+            let command = stream.command.clone();
+            posebus_ndi_capi::stream::encode_header(&self.streams[k].id, out);
+            match command {
+                Command::Bx2(options) => {
+                    let reply = self.bx2(scene, options, index);
+                    bx2::encode(&reply, out);
+                }
+                Command::Bx(options) => {
+                    let reply = self.bx(scene, options, now_ns);
+                    bx::encode(&reply, options, out);
+                }
+                Command::Tx(options) => {
+                    let body = tx::encode(&self.tx(scene, options, now_ns));
+                    reply::encode_text(&body, out);
+                }
+                // STREAM accepts no other command.
+                _ => {}
+            }
+            self.counters.tracking_replies += 1;
+            self.streams[k].last_sent = Some(index);
+        }
     }
 
     fn version(&self) -> String {
@@ -503,12 +647,18 @@ impl EmulatedDevice {
     /// same data.
     fn measure(&mut self, scene: &mut Scene, now_ns: u64) -> u64 {
         let (index, at_ns) = self.current_frame(now_ns);
+        self.measure_frame(scene, index, at_ns);
+        index
+    }
+
+    /// Measures the scene for frame `index`, taken at `at_ns`, unless it already is.
+    fn measure_frame(&mut self, scene: &mut Scene, index: u64, at_ns: u64) {
         if self
             .cache
             .as_ref()
             .is_some_and(|frame| frame.index == index)
         {
-            return index;
+            return;
         }
         let t_s = at_ns.saturating_sub(self.scene_t0_ns) as f64 * 1e-9;
         let mut optical = Vec::new();
@@ -527,7 +677,6 @@ impl EmulatedDevice {
             optical,
             coils,
         });
-        index
     }
 
     fn bx(&mut self, scene: &mut Scene, options: u16, now_ns: u64) -> BxReply {
@@ -594,6 +743,146 @@ impl EmulatedDevice {
                 .collect(),
             system_status: reply.system_status,
         }
+    }
+}
+
+impl EmulatedDevice {
+    /// The frame type of port `port`'s tool: passive tools (uploaded definitions) in passive
+    /// frames, wired tools in active frames.
+    fn frame_type(port: &Port) -> FrameType {
+        match port.source {
+            Source::Passive(_) => FrameType::Passive,
+            Source::Wired => FrameType::Active,
+        }
+    }
+
+    /// The frame types of the enabled tools, in the order the device's sequence runs them.
+    fn frame_sequence(&self) -> Vec<FrameType> {
+        let mut types: Vec<FrameType> = [FrameType::Passive, FrameType::Active]
+            .into_iter()
+            .filter(|t| {
+                self.ports
+                    .iter()
+                    .any(|p| p.enabled && Self::frame_type(p) == *t)
+            })
+            .collect();
+        if types.is_empty() {
+            types.push(FrameType::Passive);
+        }
+        types
+    }
+
+    /// The `BX2` reply at frame `newest`: every frame since the last one reported, at most
+    /// one of each type of the sequence (a reply never repeats a frame).
+    fn bx2(&mut self, scene: &mut Scene, options: Bx2Options, newest: u64) -> Bx2Reply {
+        let sequence = self.frame_sequence();
+        let n = sequence.len() as u64;
+        let first = match self.bx2_reported {
+            Some(last) => (last + 1).max(newest.saturating_sub(n - 1)),
+            None => newest.saturating_sub(n - 1),
+        };
+        let mut frames = Vec::new();
+        for index in first..=newest {
+            if self.bx2_reported.is_some_and(|last| index <= last) {
+                continue;
+            }
+            let frame_type = sequence[(index % n) as usize];
+            frames.push(self.bx2_frame(scene, options, index, frame_type, (index % n) as u8));
+        }
+        if !frames.is_empty() {
+            self.bx2_reported = Some(newest);
+        }
+        Bx2Reply::new(bx2::Header::Short, frames)
+    }
+
+    fn bx2_frame(
+        &mut self,
+        scene: &mut Scene,
+        options: Bx2Options,
+        index: u64,
+        frame_type: FrameType,
+        sequence_index: u8,
+    ) -> bx2::Frame {
+        let at_ns = self.origin_ns + (index as f64 * self.period_ns).round() as u64;
+        self.measure_frame(scene, index, at_ns);
+        // The device's own clock: its frames at the nominal period (the counter and the
+        // time stamp drift together).
+        let device_ns = self.utc_origin_ns + (index as f64 * self.nominal_period_ns) as u64;
+        let mut frame = bx2::Frame::with_capacity();
+        if self.pending_status & system_status::PORT_OCCUPIED != 0 {
+            // A wired tool was plugged in: the event "active tool connected".
+            self.pending_status &= !system_status::PORT_OCCUPIED;
+            frame.alerts.push(bx2::SystemAlert {
+                condition: bx2::ALERT_EVENT,
+                code: 1,
+            });
+        }
+        frame.frame_type = frame_type;
+        frame.sequence_index = sequence_index;
+        frame.frame_number = self.frame_number(index);
+        frame.time_s = (device_ns / 1_000_000_000) as u32;
+        frame.time_ns = (device_ns % 1_000_000_000) as u32;
+        let measured = self.cache.as_ref().expect("measured");
+        for port in self.ports.iter().filter(|p| p.enabled) {
+            if Self::frame_type(port) != frame_type {
+                continue;
+            }
+            let handle = u16::from(port.handle);
+            let seen = measured.optical.iter().find(|m| Some(m.tool) == port.tool);
+            let transform = seen.and_then(|m| m.device_pose).map(|(pose, rms)| {
+                let (position, orientation) = parts_from_isometry(&pose);
+                to_transform(position, orientation, rms)
+            });
+            if options.transforms {
+                // Face 1 of a single-face tool, as in NDI's example; when missing, why:
+                // 13 too few markers, 31 tool missing.
+                let status = match (transform, seen.map_or(0, |m| m.visible)) {
+                    (Some(_), _) => 0x2000,
+                    (None, 0) => bx2::STATUS_MISSING | 31,
+                    (None, _) => bx2::STATUS_MISSING | 13,
+                };
+                frame.tools.push(Tool6d {
+                    handle,
+                    status,
+                    transform,
+                });
+            }
+            if options.markers.tools() {
+                let mut item = Markers3d {
+                    handle,
+                    ..Markers3d::default()
+                };
+                if let Some(m) = seen {
+                    let count = m.marker_count.min(bx2::MAX_MARKERS_3D);
+                    item.count = count;
+                    for (i, marker) in item.markers[..count].iter_mut().enumerate() {
+                        let p = m.markers_mm[i];
+                        *marker = if m.visible & (1 << i) != 0 {
+                            Marker3d {
+                                status: bx2::MARKER_OK,
+                                index: i as u16,
+                                position_mm: Some([p.x as f32, p.y as f32, p.z as f32]),
+                            }
+                        } else {
+                            Marker3d {
+                                status: bx2::MARKER_MISSING,
+                                index: i as u16,
+                                position_mm: None,
+                            }
+                        };
+                    }
+                }
+                frame.markers.push(item);
+            }
+        }
+        if options.markers.strays() {
+            // The scene has no stray markers: an empty list.
+            frame.markers.push(Markers3d {
+                handle: bx2::STRAY_HANDLE,
+                ..Markers3d::default()
+            });
+        }
+        frame
     }
 }
 

@@ -15,6 +15,7 @@ pub mod tcp;
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::str::FromStr;
+use std::time::Duration;
 
 use anyhow::Context as _;
 use posebus_config::{Deployment, NdiLink, NdiModel};
@@ -418,6 +419,21 @@ fn serve_terminal(
             }
         }
 
+        // What the running streams send, unasked, for a new frame.
+        if device.streaming() && !active(FaultKind::Silence) {
+            let mut streamed = Vec::new();
+            device.stream_due(scene, clock::now_ns(), &mut streamed);
+            if !streamed.is_empty() {
+                corrupt(&mut streamed, &active, rng, counters);
+                let queue = transmission.get_or_insert(Transmission {
+                    queue: VecDeque::new(),
+                    next_byte_ns: clock::now_ns() + byte_time_ns(device.line) as u64,
+                    switch_to: None,
+                });
+                queue.queue.extend(streamed);
+            }
+        }
+
         // Unasked garbage on the line.
         if active(FaultKind::Garbage) && transmission.is_none() && now >= next_garbage_ns {
             let n = rng.random_range(1..40);
@@ -479,10 +495,50 @@ fn serve_terminal(
                     wait_ns.clamp(50_000, 1_000_000),
                 ));
             }
-            None => terminal.wait_readable(2),
+            None => terminal.wait_readable(idle_wait(device, now, Duration::from_millis(2))),
         }
     }
     Ok(())
+}
+
+/// Waits up to `timeout` for one of `fds` to be readable (a negative descriptor is
+/// ignored).
+pub(crate) fn wait_readable(fds: &[std::os::fd::RawFd], timeout: std::time::Duration) {
+    let mut polled: Vec<libc::pollfd> = fds
+        .iter()
+        .map(|&fd| libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        })
+        .collect();
+    let timeout = libc::timespec {
+        tv_sec: timeout.as_secs() as libc::time_t,
+        tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
+    };
+    // SAFETY: `polled` is a valid array of pollfd for the call's duration; the timeout is a
+    // valid timespec and no signal mask is given.
+    unsafe {
+        libc::ppoll(
+            polled.as_mut_ptr(),
+            polled.len() as libc::nfds_t,
+            &timeout,
+            std::ptr::null(),
+        );
+    }
+}
+
+/// How long a runner may sleep: `limit`, or less when a stream's next frame is due sooner.
+fn idle_wait(
+    device: &EmulatedDevice,
+    now_ns: u64,
+    limit: std::time::Duration,
+) -> std::time::Duration {
+    if !device.streaming() {
+        return limit;
+    }
+    let until_frame = device.next_frame_ns(now_ns).saturating_sub(clock::now_ns());
+    limit.min(std::time::Duration::from_nanos(until_frame))
 }
 
 /// Applies the line faults active now to one reply.

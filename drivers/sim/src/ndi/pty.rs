@@ -134,14 +134,8 @@ impl Pty {
     }
 
     /// Waits up to `timeout_ms` for bytes from the driver.
-    pub fn wait_readable(&self, timeout_ms: i32) {
-        let mut poll = libc::pollfd {
-            fd: self.master.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
-        // SAFETY: one valid pollfd.
-        unsafe { libc::poll(&mut poll, 1, timeout_ms) };
+    pub fn wait_readable(&self, timeout: std::time::Duration) {
+        super::wait_readable(&[self.master.as_raw_fd()], timeout);
     }
 }
 

@@ -11,6 +11,7 @@
 use std::io::{self, Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::os::fd::AsRawFd;
+use std::time::Duration;
 
 use anyhow::Context as _;
 use posebus_rt::Shutdown;
@@ -75,6 +76,7 @@ pub(super) fn serve(
                 hung_up = true;
                 emulation.counters.hang_ups += 1;
                 if client.take().is_some() {
+                    emulation.device.connection_closed();
                     info!("connection closed by the device");
                 }
             }
@@ -82,7 +84,7 @@ pub(super) fn serve(
             while let Ok((stream, _)) = listener.accept() {
                 drop(stream);
             }
-            wait_readable(&listener, None, 5);
+            wait_readable(&listener, None, Duration::from_millis(5));
             continue;
         }
         hung_up = false;
@@ -91,12 +93,13 @@ pub(super) fn serve(
                 half_open = true;
                 info!("connection half-open: nothing read or answered");
             }
-            wait_readable(&listener, None, 5);
+            wait_readable(&listener, None, Duration::from_millis(5));
             continue;
         }
         if half_open {
             half_open = false;
             if client.take().is_some() {
+                emulation.device.connection_closed();
                 info!("the half-open connection is closed");
             }
         }
@@ -115,7 +118,7 @@ pub(super) fn serve(
             }
         }
         let Some(served) = client.as_mut() else {
-            wait_readable(&listener, None, 5);
+            wait_readable(&listener, None, Duration::from_millis(5));
             continue;
         };
 
@@ -158,6 +161,24 @@ pub(super) fn serve(
             }
         }
 
+        // What the running streams send, unasked, for a new frame.
+        if emulation.device.streaming() && !active(FaultKind::Silence) {
+            let start = served.outgoing.len();
+            emulation
+                .device
+                .stream_due(emulation.scene, clock::now_ns(), &mut served.outgoing);
+            if served.outgoing.len() > start {
+                let mut streamed = served.outgoing.split_off(start);
+                corrupt(
+                    &mut streamed,
+                    &active,
+                    emulation.rng,
+                    &mut emulation.counters,
+                );
+                served.outgoing.extend_from_slice(&streamed);
+            }
+        }
+
         // Unasked garbage between replies.
         if active(FaultKind::Garbage) && served.outgoing.is_empty() && now >= next_garbage_ns {
             let n = emulation.rng.random_range(1..40);
@@ -184,6 +205,7 @@ pub(super) fn serve(
         }
         if closed {
             info!("connection closed by the host");
+            emulation.device.connection_closed();
             client = None;
             continue;
         }
@@ -191,7 +213,8 @@ pub(super) fn serve(
         if waiting_to_send {
             std::thread::sleep(std::time::Duration::from_micros(200));
         } else {
-            wait_readable(&listener, Some(&served.stream), 2);
+            let wait = super::idle_wait(emulation.device, now, Duration::from_millis(2));
+            wait_readable(&listener, Some(&served.stream), wait);
         }
     }
     Ok(())
@@ -208,23 +231,10 @@ fn accept(stream: TcpStream) -> io::Result<Client> {
     })
 }
 
-/// Waits up to `timeout_ms` for a connection to accept or bytes to read.
-fn wait_readable(listener: &TcpListener, stream: Option<&TcpStream>, timeout_ms: i32) {
-    let mut fds = [
-        libc::pollfd {
-            fd: listener.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        },
-        libc::pollfd {
-            fd: stream.map_or(-1, AsRawFd::as_raw_fd),
-            events: libc::POLLIN,
-            revents: 0,
-        },
-    ];
-    // SAFETY: `fds` is a valid array of two pollfd for the duration of the call; a negative
-    // descriptor is ignored by poll.
-    unsafe {
-        libc::poll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, timeout_ms);
-    }
+/// Waits up to `timeout` for a connection to accept or bytes to read.
+fn wait_readable(listener: &TcpListener, stream: Option<&TcpStream>, timeout: Duration) {
+    super::wait_readable(
+        &[listener.as_raw_fd(), stream.map_or(-1, AsRawFd::as_raw_fd)],
+        timeout,
+    );
 }

@@ -822,3 +822,98 @@ fn an_unresolvable_host_and_a_refused_connection_are_reported_by_name() {
         assert!(optical.stderr().contains(expected), "{}", optical.stderr());
     }
 }
+
+/// PLUS's ndicapi (its Python binding `ndicapy`, as scikit-surgerynditracker uses it), an
+/// independent client of the Combined API, runs a whole session against the Vega emulator
+/// over TCP: open, INIT, VER, PHRQ and PVWR of a real tool definition, PINIT, PENA,
+/// TSTART, BX polls, TSTOP.
+#[test]
+fn plus_ndicapi_runs_a_whole_session_against_the_vega_emulator_over_tcp() {
+    let _watchdog = Watchdog::start("ndicapi session", Duration::from_secs(60));
+    let available = std::process::Command::new("python3")
+        .args(["-c", "import ndicapy"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !available {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI needs python3 with the `ndicapi` package (./dev test installs it)"
+        );
+        eprintln!(
+            "SKIPPED: python3 with the `ndicapi` package is not installed (pip install ndicapi)"
+        );
+        return;
+    }
+    let ns = Namespace::new("ndicapi");
+    let port = free_port();
+    let setup = Setup {
+        optical_tcp_port: Some(port),
+        tools: vec![("pointer", Some(rom("8700339.rom")), true)],
+        ..Setup::default()
+    };
+    let config = ns.file("deployment.toml", &deployment("vega", &setup));
+    let listen = format!("127.0.0.1:{port}");
+    let mut emulator = ns.spawn(
+        "posebus-sim",
+        &[
+            "ndi",
+            "--model",
+            "vega",
+            "--listen",
+            &listen,
+            "--config",
+            config.to_str().unwrap(),
+        ],
+    );
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/python/ndicapi_session.py");
+    let rom = rom("8700339.rom");
+    let mut out = None;
+    // The emulator listens within a moment of starting.
+    assert!(
+        wait_until(Duration::from_secs(20), || {
+            let run = std::process::Command::new("python3")
+                .args([script, "127.0.0.1", &port.to_string(), &rom, "120"])
+                .output()
+                .unwrap();
+            let done = run.status.success();
+            out = Some(run);
+            done
+        }),
+        "the ndicapi session failed: {}\nemulator:\n{}",
+        out.as_ref()
+            .map(|o| String::from_utf8_lossy(&o.stderr).to_string())
+            .unwrap_or_default(),
+        emulator.stderr()
+    );
+    assert!(emulator.terminate().success(), "{}", emulator.stderr());
+    let out = out.unwrap();
+    let report: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    assert_eq!(report["init"], "OKAY", "{report}");
+    assert!(
+        report["version"].as_str().unwrap().contains("Vega"),
+        "{report}"
+    );
+    assert_eq!(number(&report, "polls"), 120.0, "{report}");
+    // The tool moves in view all the time: every poll tracks it, and the frame counter
+    // advances at the device's 60 Hz (120 polls, at least 2 s of frames).
+    assert_eq!(number(&report, "tracked"), 120.0, "{report}");
+    let frames = number(&report, "last_frame") - number(&report, "first_frame");
+    assert!(frames >= 110.0, "{report}");
+    // Where the scene puts the pointer: 1500 mm in front of the camera, on a circle of
+    // 80 mm around (-150, 0).
+    for p in report["positions"].as_array().unwrap() {
+        let p: Vec<f64> = p
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert!((p[2] + 1500.0).abs() < 120.0, "{report}");
+        assert!(
+            ((p[0] + 150.0).powi(2) + p[1].powi(2)).sqrt() < 200.0,
+            "{report}"
+        );
+    }
+    println!("ndicapi session: {report}");
+}

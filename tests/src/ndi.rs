@@ -21,6 +21,22 @@ pub fn rom(name: &str) -> String {
         .to_string()
 }
 
+/// The marker geometry of a tool of [`deployment`]: its tool definition's, or [`MARKERS`].
+pub fn geometry(rom: Option<&str>) -> Vec<[f64; 3]> {
+    match rom {
+        Some(path) => {
+            let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e}"));
+            posebus_ndi_capi::rom::RomContents::read(&bytes)
+                .unwrap_or_else(|e| panic!("{path}: {e}"))
+                .markers_mm
+                .iter()
+                .map(|m| m.map(f64::from))
+                .collect()
+        }
+        None => MARKERS.to_vec(),
+    }
+}
+
 /// What the generated deployment holds.
 pub struct Setup<'a> {
     /// Line rate of the optical tracker.
@@ -98,10 +114,12 @@ noise_deg = 0.2
     );
     for (name, rom, _) in &setup.tools {
         text += &format!(
-            "\n[[tools]]\nname = \"{name}\"\noptical_device = \"optical\"\nmarkers_mm = {MARKERS:?}\nem_device = \"em\"\nem_sensor = \"{name}-coil\"\n"
+            "\n[[tools]]\nname = \"{name}\"\noptical_device = \"optical\"\nem_device = \"em\"\nem_sensor = \"{name}-coil\"\n"
         );
-        if let Some(rom) = rom {
-            text += &format!("rom = \"{rom}\"\n");
+        // A passive tool's markers come from its tool definition.
+        match rom {
+            Some(rom) => text += &format!("rom = \"{rom}\"\n"),
+            None => text += &format!("markers_mm = {MARKERS:?}\n"),
         }
     }
     text += "\n[scene]\nseed = 3\noptical_from_em = { position_mm = [0, 0, -1200], orientation_wxyz = [1, 0, 0, 0] }\n";

@@ -1,4 +1,20 @@
-//! Tool definition (`.rom`) files and their upload with `PVWR`.
+//! Tool definition (`.rom`) files: their upload with `PVWR`, and what they hold.
+//!
+//! NDI does not publish the file's layout. [`RomContents`] reads the fields whose offsets
+//! independent readers of the format agree on (the layout table of JHU's sawNDITracker,
+//! `share/ndi_tool.py`, and rom-parser), each checked on real files (the tests read the
+//! three in `shared/data/plus`):
+//!
+//! ```text
+//!   0  "NDI\0"                 4  u16 checksum: sum of the bytes from 6 on
+//!  12  u8 tool subtype         15  u8 tool main type (1 reference, 2 probe, ...)
+//!  28  u8 marker count (3-20)  32  u8 fewest markers to track
+//!  36  f32 largest 3-D error of a marker, mm
+//!  72  20 x f32 x y z marker positions, mm, tool frame (the first `count` used)
+//! 312  20 x f32 x y z marker normals
+//! 580  12 bytes manufacturer   592  20 bytes part number (ASCII, NUL padded)
+//! 655  u8 marker type (41 passive sphere, 49 passive disc, 57 Radix, 17 active)
+//! ```
 
 use thiserror::Error;
 
@@ -92,6 +108,111 @@ impl ToolDefinition {
     }
 }
 
+/// The smallest file that holds every field [`RomContents`] reads.
+pub const CONTENTS_LEN: usize = 656;
+
+/// What a tool definition file says of its tool (see the module's layout).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RomContents {
+    /// Tool main type (1 reference, 2 probe, 3 button box, ... as `PHINF` reports it).
+    pub main_type: u8,
+    /// Tool subtype.
+    pub subtype: u8,
+    /// Marker positions, mm, tool frame, in definition order.
+    pub markers_mm: Vec<[f32; 3]>,
+    /// Marker normals (unit vectors, or zero where the file has none).
+    pub normals: Vec<[f32; 3]>,
+    /// Fewest markers the device tracks the tool with.
+    pub min_markers: u8,
+    /// Largest 3-D error of a marker the device accepts, mm.
+    pub max_marker_error_mm: f32,
+    /// Manufacturer.
+    pub manufacturer: String,
+    /// Part number.
+    pub part_number: String,
+    /// Marker type (41 passive sphere, 49 passive disc, 57 Radix, 17 active).
+    pub marker_type: u8,
+}
+
+/// Why a file's contents cannot be read.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum RomContentsError {
+    /// Too short for its fields.
+    #[error("{0} bytes: a tool definition holds at least {CONTENTS_LEN}")]
+    TooShort(usize),
+    /// It does not start with `NDI`.
+    #[error("not an NDI tool definition (it does not start with \"NDI\")")]
+    NotNdi,
+    /// The checksum does not match: the file is damaged.
+    #[error("checksum {stored:04X} stored, {computed:04X} computed: the file is damaged")]
+    Checksum {
+        /// In the file.
+        stored: u16,
+        /// Of its bytes.
+        computed: u16,
+    },
+    /// A field that cannot be what it is.
+    #[error("{0}")]
+    Field(&'static str),
+}
+
+impl RomContents {
+    /// Reads a tool definition file.
+    ///
+    /// # Errors
+    /// [`RomContentsError`]: too short, not NDI's, a bad checksum, a marker count outside
+    /// 3..=20, marker positions that are not finite.
+    pub fn read(file: &[u8]) -> Result<Self, RomContentsError> {
+        if file.len() < CONTENTS_LEN {
+            return Err(RomContentsError::TooShort(file.len()));
+        }
+        if &file[..3] != b"NDI" {
+            return Err(RomContentsError::NotNdi);
+        }
+        let stored = u16::from_le_bytes([file[4], file[5]]);
+        let computed = file[6..]
+            .iter()
+            .fold(0u16, |sum, &b| sum.wrapping_add(u16::from(b)));
+        if stored != computed {
+            return Err(RomContentsError::Checksum { stored, computed });
+        }
+        let count = usize::from(file[28]);
+        if !(3..=crate::MAX_TOOL_MARKERS).contains(&count) {
+            return Err(RomContentsError::Field("marker count outside 3 to 20"));
+        }
+        let f32_at =
+            |at: usize| f32::from_le_bytes([file[at], file[at + 1], file[at + 2], file[at + 3]]);
+        let points = |base: usize| -> Vec<[f32; 3]> {
+            (0..count)
+                .map(|i| {
+                    let at = base + 12 * i;
+                    [f32_at(at), f32_at(at + 4), f32_at(at + 8)]
+                })
+                .collect()
+        };
+        let markers_mm = points(72);
+        if markers_mm.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(RomContentsError::Field("marker positions are not finite"));
+        }
+        let text = |range: std::ops::Range<usize>| {
+            let bytes = &file[range];
+            let end = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
+            String::from_utf8_lossy(&bytes[..end]).trim().to_string()
+        };
+        Ok(Self {
+            main_type: file[15],
+            subtype: file[12],
+            markers_mm,
+            normals: points(312),
+            min_markers: file[32],
+            max_marker_error_mm: f32_at(36),
+            manufacturer: text(580..592),
+            part_number: text(592..612),
+            marker_type: file[655],
+        })
+    }
+}
+
 /// A device's tool definition memory for one port handle, filled by `PVWR` (emulator side).
 #[derive(Clone, PartialEq, Eq)]
 pub struct RomImage {
@@ -140,6 +261,112 @@ impl RomImage {
     /// The 1024 bytes as written so far.
     pub fn bytes(&self) -> &[u8; ROM_SIZE] {
         &self.bytes
+    }
+}
+
+#[cfg(test)]
+mod contents_tests {
+    use super::*;
+
+    fn shared(name: &str) -> Option<Vec<u8>> {
+        let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/plus")
+            .join(name);
+        match std::fs::read(&path) {
+            Ok(bytes) => Some(bytes),
+            Err(e) => {
+                assert!(
+                    std::env::var_os("CI").is_none(),
+                    "{}: {e} (CI needs the shared data)",
+                    path.display()
+                );
+                eprintln!("SKIPPED {name}: {e}");
+                None
+            }
+        }
+    }
+
+    /// The real tool definitions in the shared data: their part numbers, types and marker
+    /// geometry (as independent readers of the format decode these files).
+    #[test]
+    fn the_real_tool_definitions_read_as_their_tools() {
+        let expected: [(&str, u8, &[[f32; 3]]); 3] = [
+            (
+                "8700339",
+                1,
+                &[
+                    [0.0, 0.0, 0.0],
+                    [0.0, 28.59, 41.02],
+                    [0.0, 0.0, 88.0],
+                    [0.0, -44.32, 40.45],
+                ],
+            ),
+            (
+                "8700340",
+                2,
+                &[
+                    [0.0, 0.0, 0.0],
+                    [0.0, 0.0, 50.0],
+                    [0.0, 25.0, 100.0],
+                    [0.0, -25.0, 135.0],
+                ],
+            ),
+            (
+                "8700248",
+                2,
+                &[[0.0, 0.0, 0.0], [0.0, 0.0, 50.0], [0.0, 0.0, 105.0]],
+            ),
+        ];
+        for (part, main_type, markers) in expected {
+            let Some(file) = shared(&format!("{part}.rom")) else {
+                continue;
+            };
+            let rom = RomContents::read(&file).unwrap();
+            assert_eq!(rom.part_number, part);
+            assert_eq!(rom.manufacturer, "NDI");
+            assert_eq!(rom.main_type, main_type, "{part}");
+            assert_eq!(rom.marker_type, 41, "{part}: passive spheres");
+            assert_eq!(rom.markers_mm.len(), markers.len(), "{part}");
+            for (read, known) in rom.markers_mm.iter().zip(markers) {
+                for (a, b) in read.iter().zip(known) {
+                    assert!((a - b).abs() < 0.01, "{part}: {:?}", rom.markers_mm);
+                }
+            }
+            println!("{part}: {:?}", rom.markers_mm);
+        }
+    }
+
+    #[test]
+    fn damaged_and_foreign_files_are_refused() {
+        let Some(good) = shared("8700339.rom") else {
+            return;
+        };
+        let mut flipped = good.clone();
+        flipped[80] ^= 0x04;
+        assert!(matches!(
+            RomContents::read(&flipped),
+            Err(RomContentsError::Checksum { .. })
+        ));
+        assert_eq!(
+            RomContents::read(&good[..600]),
+            Err(RomContentsError::TooShort(600))
+        );
+        let mut foreign = good.clone();
+        foreign[0] = b'X';
+        assert_eq!(RomContents::read(&foreign), Err(RomContentsError::NotNdi));
+        let mut two_markers = good;
+        let sum = |f: &[u8]| {
+            f[6..]
+                .iter()
+                .fold(0u16, |s, &b| s.wrapping_add(u16::from(b)))
+        };
+        two_markers[28] = 2;
+        let checksum = sum(&two_markers);
+        two_markers[4..6].copy_from_slice(&checksum.to_le_bytes());
+        assert_eq!(
+            RomContents::read(&two_markers),
+            Err(RomContentsError::Field("marker count outside 3 to 20"))
+        );
     }
 }
 

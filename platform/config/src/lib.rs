@@ -444,7 +444,9 @@ pub struct Tool {
     pub name: String,
     /// The optical device that sees its markers.
     pub optical_device: String,
-    /// Marker positions in the tool frame, mm, in the order the device reports them.
+    /// Marker positions in the tool frame, mm, in the order the device reports them:
+    /// `markers_mm` in the file, or read from the tool definition (`rom`) when left out;
+    /// when both are given they must agree within 0.05 mm.
     pub markers_mm: Vec<[f64; 3]>,
     /// Marker noise standard deviation the estimator assumes, mm.
     pub marker_sigma_mm: f64,

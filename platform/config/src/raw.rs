@@ -168,7 +168,7 @@ pub struct SimDevice {
 pub struct Tool {
     pub name: Spanned<String>,
     pub optical_device: Spanned<String>,
-    pub markers_mm: Spanned<Vec<Vec<f64>>>,
+    pub markers_mm: Option<Spanned<Vec<Vec<f64>>>>,
     pub marker_sigma_mm: Option<Spanned<f64>>,
     pub em_device: Option<Spanned<String>>,
     pub em_sensor: Option<Spanned<String>>,

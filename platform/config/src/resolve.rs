@@ -1053,7 +1053,57 @@ fn resolve_tools(
                 ));
             }
         }
-        let markers_mm = resolve_markers(c, &t.markers_mm, &key)?;
+        let rom = match &t.rom {
+            Some(rom) => Some(resolve_rom(c, rom, &key)?),
+            None => None,
+        };
+        let markers_mm = match (&t.markers_mm, &rom) {
+            (Some(typed), None) => resolve_markers(c, typed, &key)?,
+            // A file whose layout cannot be read: uploaded as it is, the typed markers used.
+            (Some(typed), Some((_, None))) => resolve_markers(c, typed, &key)?,
+            (Some(typed), Some((path, Some(from_rom)))) => {
+                let markers = resolve_markers(c, typed, &key)?;
+                let agree = markers.len() == from_rom.len()
+                    && markers.iter().zip(from_rom).all(|(a, b)| {
+                        (0..3).all(|k| (a[k] - b[k]).abs() <= ROM_MARKER_TOLERANCE_MM)
+                    });
+                if !agree {
+                    return Err(c.at(
+                        typed.span(),
+                        format!(
+                            "{key}.markers_mm {} disagree with the markers of {} {} (by more than {ROM_MARKER_TOLERANCE_MM} mm, in the file's order): drop markers_mm to use the file's, or fix one of them",
+                            geometry_text(&markers),
+                            path.display(),
+                            geometry_text(from_rom)
+                        ),
+                    ));
+                }
+                markers
+            }
+            (None, Some((path, Some(from_rom)))) => {
+                let span = t.rom.as_ref().map(|r| r.span()).unwrap_or_default();
+                check_geometry(c, from_rom, span, &format!("{key}.rom {}", path.display()))?;
+                from_rom.clone()
+            }
+            (None, Some((path, None))) => {
+                return Err(c.at(
+                    t.rom.as_ref().map(|r| r.span()).unwrap_or_default(),
+                    format!(
+                        "{key}.rom {}: its marker geometry cannot be read; give markers_mm",
+                        path.display()
+                    ),
+                ));
+            }
+            (None, None) => {
+                return Err(c.at(
+                    t.name.span(),
+                    format!(
+                        "{key} needs markers_mm (the marker geometry, mm), or a rom to read it from"
+                    ),
+                ));
+            }
+        };
+        let rom = rom.map(|(path, _)| path);
         let marker_sigma_mm = c.optional(
             &t.marker_sigma_mm,
             defaults::MARKER_SIGMA_MM,
@@ -1115,25 +1165,6 @@ fn resolve_tools(
                     format!("{key}.em_sensor needs {key}.em_device"),
                 ));
             }
-        };
-        let rom = match &t.rom {
-            Some(rom) => {
-                let path = c.beside_file(rom.get_ref());
-                let len = std::fs::metadata(&path)
-                    .map_err(|e| c.at(rom.span(), format!("{key}.rom {}: {e}", path.display())))?
-                    .len();
-                if len == 0 || len > 1024 {
-                    return Err(c.at(
-                        rom.span(),
-                        format!(
-                            "{key}.rom {} has {len} bytes: an NDI tool definition has 1 to 1024",
-                            path.display()
-                        ),
-                    ));
-                }
-                Some(path)
-            }
-            None => None,
         };
         let tip_mm = match &t.tip_mm {
             Some(v) => Some(c.vector3(v, &format!("{key}.tip_mm"))?),
@@ -1257,6 +1288,41 @@ fn resolve_calibration(
     })
 }
 
+/// Marker positions, mm, tool frame.
+type Geometry = Vec<[f64; 3]>;
+
+/// A tool definition file: its path, and the marker geometry it holds when its layout can
+/// be read (`None`: it is uploaded as it is, and the deployment must type the markers).
+fn resolve_rom(
+    c: &Checker,
+    rom: &Spanned<String>,
+    key: &str,
+) -> Result<(PathBuf, Option<Geometry>), ConfigError> {
+    let path = c.beside_file(rom.get_ref());
+    let bytes = std::fs::read(&path)
+        .map_err(|e| c.at(rom.span(), format!("{key}.rom {}: {e}", path.display())))?;
+    if bytes.is_empty() || bytes.len() > 1024 {
+        return Err(c.at(
+            rom.span(),
+            format!(
+                "{key}.rom {} has {} bytes: an NDI tool definition has 1 to 1024",
+                path.display(),
+                bytes.len()
+            ),
+        ));
+    }
+    let geometry = posebus_ndi_capi::rom::RomContents::read(&bytes)
+        .ok()
+        .map(|contents| {
+            contents
+                .markers_mm
+                .iter()
+                .map(|m| m.map(f64::from))
+                .collect()
+        });
+    Ok((path, geometry))
+}
+
 fn resolve_markers(
     c: &Checker,
     markers: &Spanned<Vec<Vec<f64>>>,
@@ -1281,6 +1347,18 @@ fn resolve_markers(
             )),
         }
     }
+    check_geometry(c, &out, markers.span(), &format!("{key}.markers_mm"))?;
+    Ok(out)
+}
+
+/// The markers must be apart and span a plane; `what` names them in the error.
+fn check_geometry(
+    c: &Checker,
+    out: &[[f64; 3]],
+    span: Range<usize>,
+    what: &str,
+) -> Result<(), ConfigError> {
+    let markers_span = || span.clone();
     // The markers must span a plane (at least 1 mm off their best-fit line), or the tool's
     // rotation about that line cannot be measured.
     let n = out.len() as f64;
@@ -1312,15 +1390,28 @@ fn resolve_markers(
             .any(|b| norm(&[a[0] - b[0], a[1] - b[1], a[2] - b[2]]) < 1.0)
         {
             return Err(c.at(
-                markers.span(),
-                format!("{key}.markers_mm: markers {i} and another are closer than 1 mm"),
+                markers_span(),
+                format!("{what}: markers {i} and another are closer than 1 mm"),
             ));
         }
     }
     if off_line < 1.0 {
-        return Err(c.at(markers.span(), format!("{key}.markers_mm: the markers are collinear; the tool's rotation about their line could not be measured")));
+        return Err(c.at(markers_span(), format!("{what}: the markers are collinear; the tool's rotation about their line could not be measured")));
     }
-    Ok(out)
+    Ok(())
+}
+
+/// Typed markers and those of the tool definition may differ by this much, mm (the file
+/// holds 32-bit floats; a typed copy rounds them).
+const ROM_MARKER_TOLERANCE_MM: f64 = 0.05;
+
+/// Formats a geometry for an error message.
+fn geometry_text(markers: &[[f64; 3]]) -> String {
+    let points: Vec<String> = markers
+        .iter()
+        .map(|m| format!("[{}, {}, {}]", m[0], m[1], m[2]))
+        .collect();
+    format!("[{}]", points.join(", "))
 }
 
 fn norm(v: &[f64; 3]) -> f64 {

@@ -336,7 +336,7 @@ fn bad_ndi_settings_are_refused_with_what_to_use_instead() {
         ),
         (
             ndi_device("port = \"/dev/ttyS0\"\nreply = \"gx\"", ""),
-            "unknown variant `gx`, expected `bx` or `tx`",
+            "unknown variant `gx`, expected one of `bx`, `tx`, `bx2`, `stream`",
         ),
         (ndi_device("port = \"\"", ""), "must not be empty"),
         (
@@ -831,4 +831,86 @@ fn a_robot_loop_acts_on_live_poses_unless_its_deployment_accepts_more() {
         let err = resolve(&text(accept)).unwrap_err().to_string();
         assert!(err.contains(expected), "{expected:?} not in {err}");
     }
+}
+
+/// A real tool definition of the shared data, or `None` (outside CI) when it is missing.
+fn shared_rom(name: &str) -> Option<String> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/plus")
+        .join(name);
+    if path.is_file() {
+        return Some(path.display().to_string());
+    }
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{}: CI needs the shared data",
+        path.display()
+    );
+    eprintln!("SKIPPED: {} is missing", path.display());
+    None
+}
+
+fn with_rom(rom: &str, markers: Option<&str>) -> String {
+    let markers = markers.map_or(String::new(), |m| format!("markers_mm = {m}\n"));
+    minimal().replace(
+        "markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\n",
+        &format!("rom = \"{rom}\"\n{markers}"),
+    )
+}
+
+#[test]
+fn a_tool_with_a_rom_takes_its_markers_from_the_file_and_typed_ones_must_agree() {
+    let Some(rom) = shared_rom("8700339.rom") else {
+        return;
+    };
+    let d = resolve(&with_rom(&rom, None)).unwrap();
+    assert_eq!(
+        d.tools[0].markers_mm,
+        [
+            [0.0, 0.0, 0.0],
+            [0.0, 28.59, 41.02],
+            [0.0, 0.0, 88.0],
+            [0.0, -44.32, 40.45]
+        ]
+        .map(|m| m.map(|v: f64| f64::from(v as f32)))
+    );
+    // The same geometry typed: accepted.
+    let typed = "[[0, 0, 0], [0, 28.59, 41.02], [0, 0, 88], [0, -44.32, 40.45]]";
+    assert!(resolve(&with_rom(&rom, Some(typed))).is_ok());
+    // Another: refused, with both geometries in the message.
+    let other = "[[0, 0, 0], [0, 28.59, 41.02], [0, 0, 88], [0, -44.32, 41.45]]";
+    let error = resolve(&with_rom(&rom, Some(other)))
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("disagree with the markers of"), "{error}");
+    assert!(error.contains("[0, -44.32, 41.45]"), "{error}");
+    assert!(
+        error.contains("[0, -44.31999969482422, 40.45000076293945]"),
+        "{error}"
+    );
+    // A count that differs.
+    let three = "[[0, 0, 0], [0, 28.59, 41.02], [0, 0, 88]]";
+    assert!(
+        resolve(&with_rom(&rom, Some(three)))
+            .unwrap_err()
+            .to_string()
+            .contains("disagree")
+    );
+}
+
+#[test]
+fn a_rom_whose_markers_lie_on_a_line_and_a_tool_without_geometry_are_refused() {
+    if let Some(rom) = shared_rom("8700248.rom") {
+        let error = resolve(&with_rom(&rom, None)).unwrap_err().to_string();
+        assert!(error.contains("8700248.rom"), "{error}");
+        assert!(error.contains("the markers are collinear"), "{error}");
+    }
+    let error =
+        resolve(&minimal().replace("markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\n", ""))
+            .unwrap_err()
+            .to_string();
+    assert!(
+        error.contains("needs markers_mm (the marker geometry, mm), or a rom to read it from"),
+        "{error}"
+    );
 }

@@ -10,7 +10,7 @@ use posebus_math::geometry::fit_rigid;
 use posebus_shm_schema::{
     EmFrame, Health, HealthState, OpticalFrame, em_flags, services, tool_flags,
 };
-use posebus_tests::ndi::{MARKERS, Setup, deployment, rom};
+use posebus_tests::ndi::{MARKERS, Setup, deployment, geometry, rom};
 use posebus_tests::{Namespace, Proc, ReferenceLoop, Watchdog, free_port, wait_until};
 use posebus_transport::Subscriber;
 use serde_json::Value;
@@ -33,6 +33,8 @@ struct Seen {
     /// Frames seen per tool name.
     per_tool: std::collections::BTreeMap<String, u64>,
     max_device_frame: u64,
+    /// Marker geometry per tool name, where it is not [`MARKERS`].
+    geometry: std::collections::BTreeMap<String, Vec<[f64; 3]>>,
     /// Per frame: its device frame number, when it arrived and how much earlier it was
     /// measured (`t_arrival - t_meas`), ns.
     lags: Vec<(u64, u64, u64)>,
@@ -65,11 +67,18 @@ impl Seen {
     /// onto them.
     fn optical(&mut self, frame: &OpticalFrame) {
         self.stamp(&frame.stamp);
-        let model: Vec<Vector3<f64>> = MARKERS.iter().map(|m| Vector3::from(*m)).collect();
         for tool in frame.tools() {
             let name = tool.name.as_str().unwrap_or("?").to_string();
+            let model: Vec<Vector3<f64>> = self
+                .geometry
+                .get(&name)
+                .map_or(&MARKERS[..], Vec::as_slice)
+                .iter()
+                .map(|m| Vector3::from(*m))
+                .collect();
+            let n = model.len();
             *self.per_tool.entry(name.clone()).or_default() += 1;
-            let measured: Vec<Vector3<f64>> = tool.markers_mm[..4]
+            let measured: Vec<Vector3<f64>> = tool.markers_mm[..n]
                 .iter()
                 .map(|m| Vector3::from(*m))
                 .collect();
@@ -214,7 +223,7 @@ fn number(summary: &Value, key: &str) -> f64 {
 /// than a frame loses frames. So the bound is the `share` of its periods an ordinary loop
 /// ran in the same window, with room for the emulator and the driver stalling at different
 /// times (alone on a quiet machine 95-98 % are fetched).
-fn assert_full_rate(what: &str, seen: &Seen, rate_hz: f64, summary: &Value, share: f64) {
+fn assert_full_rate(what: &str, seen: &Seen, summary: &Value, share: f64) {
     let first = seen.first_frame.expect("frames") as f64;
     let spanned = seen.last_frame as f64 - first + 1.0;
     let fraction = seen.frames as f64 / spanned;
@@ -230,14 +239,14 @@ fn assert_full_rate(what: &str, seen: &Seen, rate_hz: f64, summary: &Value, shar
         seen.frames,
         100.0 * share
     );
-    let streaming = number(summary, "streaming_s");
+    // The driver counted at least what was seen (its rate over the whole session
+    // includes the session's setup, which a loaded machine stretches: the window above is
+    // what is judged).
     assert!(
-        number(summary, "rate_hz") >= 0.8 * share * rate_hz,
-        "{what}: {:.1} Hz over {streaming:.1} s, the device makes {rate_hz} Hz, a bare loop at that rate \
-         ran {:.0} % of its periods; {summary}",
-        number(summary, "rate_hz"),
-        100.0 * share
+        number(summary, "frames_published") >= seen.frames as f64,
+        "{what}: the driver counts fewer frames than were seen: {summary}"
     );
+    assert!(number(summary, "rate_hz") > 0.0, "{what}: {summary}");
 }
 
 fn assert_clean(what: &str, seen: &Seen) {
@@ -293,14 +302,8 @@ fn every_model_streams_every_frame_at_115200_and_230400_baud() {
         assert!(sim.terminate().success(), "{}", sim.stderr());
         assert_clean(&what, &watcher.seen_optical);
         assert_clean(&format!("{what}, aurora"), &watcher.seen_em);
-        assert_full_rate(&what, &watcher.seen_optical, 60.0, &optical, share);
-        assert_full_rate(
-            &format!("{what}, aurora"),
-            &watcher.seen_em,
-            40.0,
-            &em,
-            share,
-        );
+        assert_full_rate(&what, &watcher.seen_optical, &optical, share);
+        assert_full_rate(&format!("{what}, aurora"), &watcher.seen_em, &em, share);
         assert!(watcher.seen_optical.tracked.contains("pointer"), "{what}");
         assert!(watcher.seen_em.tracked.contains("pointer-coil"), "{what}");
         if reply == "bx" {
@@ -316,14 +319,17 @@ fn every_model_streams_every_frame_at_115200_and_230400_baud() {
 }
 
 #[test]
-fn three_passive_tools_one_out_of_view_stream_at_the_full_rate() {
+fn three_tools_one_out_of_view_stream_at_the_full_rate() {
     let _watchdog = Watchdog::start("three tools", Duration::from_secs(120));
     let ns = Namespace::new("ndithree");
+    // Two passive tools with real tool definitions (their markers read from the files),
+    // and a wired one. (The third real definition, 8700248, has its three markers on a
+    // line: a deployment refuses it, its rotation about the line cannot be measured.)
     let setup = Setup {
         tools: vec![
             ("pointer", Some(rom("8700339.rom")), true),
             ("reference", Some(rom("8700340.rom")), true),
-            ("probe", Some(rom("8700248.rom")), false),
+            ("probe", None, false),
         ],
         ..Setup::default()
     };
@@ -331,6 +337,11 @@ fn three_passive_tools_one_out_of_view_stream_at_the_full_rate() {
     let config = config.to_str().unwrap();
     let node = ns.node("test");
     let mut watcher = Watcher::open(&ns, &node);
+    let geometry: std::collections::BTreeMap<String, Vec<[f64; 3]>> = setup
+        .tools
+        .iter()
+        .map(|(name, rom, _)| (name.to_string(), geometry(rom.as_deref())))
+        .collect();
     let mut sim = ns.spawn("posebus-sim", &["--config", config]);
     let optical = driver(&ns, config, "optical");
     assert!(
@@ -341,13 +352,16 @@ fn three_passive_tools_one_out_of_view_stream_at_the_full_rate() {
         "no frames:\n{}",
         optical.stderr()
     );
-    watcher.seen_optical = Seen::default();
+    watcher.seen_optical = Seen {
+        geometry,
+        ..Seen::default()
+    };
     let share = watcher.watch(Duration::from_secs(5));
     let summary = summary(optical);
     assert!(sim.terminate().success());
     let seen = &watcher.seen_optical;
     assert_clean("three tools", seen);
-    assert_full_rate("three tools at 230400 baud", seen, 60.0, &summary, share);
+    assert_full_rate("three tools at 230400 baud", seen, &summary, share);
     // Every frame lists all three; the one out of view is never tracked.
     for tool in ["pointer", "reference", "probe"] {
         assert_eq!(
@@ -710,7 +724,7 @@ fn a_vega_and_a_vega_xt_on_ethernet_stream_every_frame_polled_and_streamed() {
         let summary = summary(optical);
         assert!(sim.terminate().success(), "{}", sim.stderr());
         assert_clean(&what, &watcher.seen_optical);
-        assert_full_rate(&what, &watcher.seen_optical, rate_hz, &summary, share);
+        assert_full_rate(&what, &watcher.seen_optical, &summary, share);
         assert!(watcher.seen_optical.tracked.contains("pointer"), "{what}");
         assert_eq!(
             summary["link"].as_str(),

@@ -34,4 +34,11 @@ fuzz_target!(|data: &[u8]| {
         assert_eq!(accepted, valid);
         assert_eq!(image.is_written(), valid);
     }
+
+    // What a file holds: read or refused, never a panic; a read file has 3 to 20 finite
+    // marker positions.
+    if let Ok(contents) = posebus_ndi_capi::rom::RomContents::read(data) {
+        assert!((3..=20).contains(&contents.markers_mm.len()));
+        assert!(contents.markers_mm.iter().flatten().all(|v| v.is_finite()));
+    }
 });

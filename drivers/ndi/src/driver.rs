@@ -242,11 +242,17 @@ impl NdiDriver {
                 Some(baud) => format!("{baud} baud"),
                 None => session.link().describe(),
             };
-            let detail = format!(
-                "{} handles on {line}, BX:{:04X}",
-                session.handles.len(),
-                session.options()
-            );
+            // Refusals first: the detail holds 96 characters.
+            let detail = if session.refused.is_empty() {
+                format!(
+                    "{} handles on {line}, BX:{:04X}",
+                    session.handles.len(),
+                    session.options()
+                )
+            } else {
+                let refused: Vec<&str> = session.refused.iter().map(|(_, w)| w.as_str()).collect();
+                format!("refused: {}", refused.join("; "))
+            };
             self.health.set_state(HealthState::Streaming, &detail);
             let why = self.stream(&mut session, shutdown, until_ns);
             self.summary.redetections += session.redetections;
@@ -464,11 +470,12 @@ impl NdiDriver {
         let device_name = self.device_name;
         let names = &self.names;
         let tools = &self.session_config.tools;
+        // A handle whose tool is not who the deployment says is not published.
         let tool_of = |handle: u8| {
             session
                 .handles
                 .iter()
-                .find(|a| a.handle == handle)
+                .find(|a| a.handle == handle && !session.is_refused(handle))
                 .and_then(|a| a.tool)
         };
         let mut rejected = 0;
@@ -574,6 +581,7 @@ fn tools_of(deployment: &Deployment, device: &Device) -> anyhow::Result<Vec<Tool
                     name: tool.name.clone(),
                     marker_count: tool.markers_mm.len(),
                     definition,
+                    identity: tool.identity.clone(),
                 });
             }
             DeviceKind::Em => {
@@ -582,6 +590,7 @@ fn tools_of(deployment: &Deployment, device: &Device) -> anyhow::Result<Vec<Tool
                         name: em.sensor.clone(),
                         marker_count: 0,
                         definition: None,
+                        identity: em.identity.clone(),
                     });
                 }
             }

@@ -15,7 +15,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use posebus_config::{DeviceKind, NdiReply};
+use posebus_config::{DeviceKind, NdiReply, ToolIdentity};
 use posebus_ndi_capi::bx::{self, BxHandle, BxReply};
 use posebus_ndi_capi::bx2::{self, Bx2Reply};
 use posebus_ndi_capi::command::{
@@ -53,6 +53,8 @@ pub struct ToolSpec {
     pub marker_count: usize,
     /// Its tool definition (passive tools); `None`: wired, found by the device.
     pub definition: Option<ToolDefinition>,
+    /// Who it must be (checked with `PHINF`).
+    pub identity: ToolIdentity,
 }
 
 /// Where the device is.
@@ -221,6 +223,11 @@ pub struct Session {
     last: Last,
     /// Handles added after a port became occupied.
     pub redetections: u64,
+    /// Handles whose tool is not who the deployment says (`PHINF`), and why: their data
+    /// is not published.
+    pub refused: Vec<(u8, String)>,
+    /// Handles whose identity was checked.
+    verified: Vec<u8>,
 }
 
 impl Session {
@@ -253,12 +260,15 @@ impl Session {
                 .collect(),
             last: Last::Bx,
             redetections: 0,
+            refused: Vec::new(),
+            verified: Vec::new(),
         };
         session.probe()?;
         session.negotiate_rate()?;
         session.identify()?;
         session.load_passive_tools()?;
         session.enable_new_handles()?;
+        session.verify_identities()?;
         session.options = session.initial_options();
         session.command(
             &Command::Tstart {
@@ -557,10 +567,78 @@ impl Session {
         Ok(added)
     }
 
+    /// Whether `handle`'s tool was refused ([`Session::refused`]).
+    pub fn is_refused(&self, handle: u8) -> bool {
+        self.refused.iter().any(|(h, _)| *h == handle)
+    }
+
+    /// `PHINF` for every handle of a tool that names its serial or port location, once:
+    /// a handle whose tool says otherwise is refused.
+    fn verify_identities(&mut self) -> Result<(), SessionError> {
+        use posebus_ndi_capi::command::phinf_option;
+        for k in 0..self.handles.len() {
+            let Assigned { handle, tool } = self.handles[k];
+            let Some(t) = tool else { continue };
+            let identity = self.config.tools[t].identity.clone();
+            if !identity.is_required() || self.verified.contains(&handle) {
+                continue;
+            }
+            let mut options = 0;
+            if identity.serial.is_some() {
+                options |= phinf_option::TOOL_INFO;
+            }
+            if identity.port_location.is_some() {
+                options |= phinf_option::PORT_LOCATION;
+            }
+            let body = self.command(&Command::Phinf(handle, options), "PHINF")?;
+            let info = reply::parse_phinf(&body, options).map_err(|error| SessionError::Reply {
+                command: "PHINF",
+                error,
+            })?;
+            self.verified.push(handle);
+            let name = &self.config.tools[t].name;
+            // Short, for the health channel's 96 characters: "01 has 3A11F00D, pointer is
+            // 3A11F00C".
+            let why = match info {
+                None => Some(format!("{handle:02X} has no tool, {name} expected")),
+                Some(info) => {
+                    let serial = identity
+                        .serial
+                        .as_ref()
+                        .filter(|s| !s.eq_ignore_ascii_case(&info.serial))
+                        .map(|s| format!("{handle:02X} has {}, {name} is {s}", info.serial));
+                    let location = identity
+                        .port_location
+                        .as_ref()
+                        .filter(|l| **l != info.port_location)
+                        .map(|l| {
+                            format!("{handle:02X} at {:?}, {name} at {l:?}", info.port_location)
+                        });
+                    serial.or(location)
+                }
+            };
+            match why {
+                Some(why) => {
+                    warn!(
+                        "refusing port handle {why} (serial number or port location, PHINF): a swapped cable? Its data is not published"
+                    );
+                    self.refused.push((handle, why));
+                }
+                None => info!(
+                    handle = format_args!("{handle:02X}"),
+                    tool = name,
+                    "tool identity confirmed"
+                ),
+            }
+        }
+        Ok(())
+    }
+
     /// A port became occupied while tracking: stop, set up the new handles, resume.
     fn redetect(&mut self) -> Result<(), SessionError> {
         self.expect_okay(&Command::Tstop, "TSTOP")?;
         let added = self.enable_new_handles()?;
+        self.verify_identities()?;
         self.expect_okay(
             &Command::Tstart {
                 reset_frame_counter: false,

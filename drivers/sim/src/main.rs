@@ -105,6 +105,10 @@ struct NdiArgs {
     /// Plug a wired tool in late: TOOL@SECONDS (repeatable).
     #[arg(long = "plug", value_parser = parse_plug)]
     plugs: Vec<(String, f64)>,
+    /// Plug two wired tools into each other's ports: TOOL,TOOL (a swapped cable; each gets
+    /// the other's port handle).
+    #[arg(long, value_parser = parse_swap)]
+    swap: Option<(String, String)>,
 }
 
 fn parse_model(name: &str) -> Result<NdiModel, String> {
@@ -123,6 +127,14 @@ fn parse_listen(text: &str) -> Result<(String, u16), String> {
         return Err(format!("{text:?}: expected HOST:PORT, e.g. 127.0.0.1:8765"));
     }
     Ok((host.to_string(), port))
+}
+
+fn parse_swap(text: &str) -> Result<(String, String), String> {
+    let (a, b) = text
+        .split_once(',')
+        .filter(|(a, b)| !a.is_empty() && !b.is_empty() && a != b)
+        .ok_or_else(|| format!("{text:?}: expected TOOL,TOOL (two different tools)"))?;
+    Ok((a.to_string(), b.to_string()))
 }
 
 fn parse_plug(text: &str) -> Result<(String, f64), String> {
@@ -181,6 +193,7 @@ fn run(deployment: &Deployment, until: Option<u64>) -> anyhow::Result<()> {
                 frame_start: 0,
                 faults: Vec::new(),
                 late_plugs: Vec::new(),
+                swapped: None,
                 scene_t0_ns: t0,
             };
             let (deployment, shutdown) = (deployment.clone(), shutdown.clone());
@@ -235,6 +248,7 @@ fn emulate_one(deployment: &Deployment, args: NdiArgs, until: Option<u64>) -> an
         frame_start: args.frame_start,
         faults: args.faults,
         late_plugs: args.plugs,
+        swapped: args.swap,
         scene_t0_ns: clock::now_ns(),
     };
     ndi::run(deployment, &options, &shutdown, until)?;

@@ -455,6 +455,8 @@ pub struct Tool {
     /// Its NDI tool definition file (passive tools; uploaded with `PVWR`). Without one the
     /// tool is wired (active tool, Aurora coil) and found by the device.
     pub rom: Option<PathBuf>,
+    /// Who the tool must be on its optical device (`serial`, `port_location` in the file).
+    pub identity: ToolIdentity,
     /// The tool's tip in the tool frame, mm (`tip_mm` in the file: the result of
     /// `posebus calibrate pivot`); `None` when not calibrated (the display then shows the
     /// tool's origin).
@@ -480,6 +482,28 @@ pub struct ToolEm {
     pub sensor: String,
     /// The OTS-EM calibration of the coil; without it the EM data cannot aid the filter.
     pub calibration: Option<EmCalibration>,
+    /// Who the coil must be (`em_serial`, `em_port_location` in the file).
+    pub identity: ToolIdentity,
+}
+
+/// Who a tool on a device must be, as the device's `PHINF` reports it; the driver refuses
+/// (does not publish) a port handle whose tool says otherwise, rather than publish one
+/// tool's pose under another's name (a swapped cable).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ToolIdentity {
+    /// The tool's serial number (8 hex digits, as `PHINF` option 0x0001 reports it).
+    pub serial: Option<String>,
+    /// The physical port (14 characters of `PHINF` option 0x0020: on a Vega the device's
+    /// serial, system type, tool type, port number; on an Aurora the SCU serial, port and
+    /// channel), compared without its trailing blanks.
+    pub port_location: Option<String>,
+}
+
+impl ToolIdentity {
+    /// Whether anything is required.
+    pub fn is_required(&self) -> bool {
+        self.serial.is_some() || self.port_location.is_some()
+    }
 }
 
 /// The OTS-EM calibration of a tool's coil (the thesis' `A X = Y B`) and the noise the

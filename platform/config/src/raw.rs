@@ -176,6 +176,10 @@ pub struct Tool {
     pub rom: Option<Spanned<String>>,
     pub tip_mm: Option<Spanned<Vec<f64>>>,
     pub em_only_valid_ms: Option<Spanned<f64>>,
+    pub serial: Option<Spanned<String>>,
+    pub port_location: Option<Spanned<String>>,
+    pub em_serial: Option<Spanned<String>>,
+    pub em_port_location: Option<Spanned<String>>,
 }
 
 #[derive(Debug, Deserialize)]

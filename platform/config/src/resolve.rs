@@ -1140,6 +1140,13 @@ fn resolve_tools(
                     }
                 }
                 Some(ToolEm {
+                    identity: resolve_identity(
+                        c,
+                        t.em_serial.as_ref(),
+                        t.em_port_location.as_ref(),
+                        &key,
+                        "em_",
+                    )?,
                     device: device_name,
                     sensor: c.name(sensor, &format!("{key}.em_sensor"))?,
                     calibration: match &t.em_calibration {
@@ -1185,6 +1192,7 @@ fn resolve_tools(
             rom,
             tip_mm,
             em_only_valid_ns: defaults::ns_from_ms(em_only_valid_ms),
+            identity: resolve_identity(c, t.serial.as_ref(), t.port_location.as_ref(), &key, "")?,
         });
     }
     for device in devices {
@@ -1290,6 +1298,51 @@ fn resolve_calibration(
 
 /// Marker positions, mm, tool frame.
 type Geometry = Vec<[f64; 3]>;
+
+/// `serial` (8 hex digits) and `port_location` (up to 14 printable characters), with
+/// `prefix` (`em_` for the coil's).
+fn resolve_identity(
+    c: &Checker,
+    serial: Option<&Spanned<String>>,
+    port_location: Option<&Spanned<String>>,
+    key: &str,
+    prefix: &str,
+) -> Result<ToolIdentity, ConfigError> {
+    let serial = match serial {
+        Some(s) if s.get_ref().len() == 8 && s.get_ref().bytes().all(|b| b.is_ascii_hexdigit()) => {
+            Some(s.get_ref().to_ascii_uppercase())
+        }
+        Some(s) => {
+            return Err(c.at(
+                s.span(),
+                format!("{key}.{prefix}serial must be 8 hex digits, as PHINF reports it"),
+            ));
+        }
+        None => None,
+    };
+    let port_location = match port_location {
+        Some(p)
+            if !p.get_ref().trim().is_empty()
+                && p.get_ref().len() <= 14
+                && p.get_ref().bytes().all(|b| (0x20..=0x7E).contains(&b)) =>
+        {
+            Some(p.get_ref().trim_end().to_string())
+        }
+        Some(p) => {
+            return Err(c.at(
+                p.span(),
+                format!(
+                    "{key}.{prefix}port_location must be 1 to 14 printable characters, as PHINF reports it"
+                ),
+            ));
+        }
+        None => None,
+    };
+    Ok(ToolIdentity {
+        serial,
+        port_location,
+    })
+}
 
 /// A tool definition file: its path, and the marker geometry it holds when its layout can
 /// be read (`None`: it is uploaded as it is, and the deployment must type the markers).

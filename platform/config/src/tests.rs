@@ -914,3 +914,45 @@ fn a_rom_whose_markers_lie_on_a_line_and_a_tool_without_geometry_are_refused() {
         "{error}"
     );
 }
+
+#[test]
+fn tool_identities_are_8_hex_digit_serials_and_14_character_port_locations() {
+    let with = |lines: &str| {
+        minimal().replace(
+            "name = \"pointer\"\n",
+            &format!("name = \"pointer\"\n{lines}\n"),
+        )
+    };
+    let d = resolve(&with(
+        "serial = \"3a11f00c\"\nport_location = \"P9-001230020 \"",
+    ))
+    .unwrap();
+    assert_eq!(
+        d.tools[0].identity,
+        ToolIdentity {
+            serial: Some("3A11F00C".into()),
+            port_location: Some("P9-001230020".into()),
+        }
+    );
+    for (lines, error) in [
+        (
+            "serial = \"3A11F00\"",
+            "tools[0].serial must be 8 hex digits",
+        ),
+        (
+            "serial = \"3A11F00G\"",
+            "tools[0].serial must be 8 hex digits",
+        ),
+        (
+            "port_location = \"P9-00123002010000\"",
+            "tools[0].port_location must be 1 to 14",
+        ),
+        (
+            "port_location = \"  \"",
+            "tools[0].port_location must be 1 to 14",
+        ),
+    ] {
+        let e = resolve(&with(lines)).unwrap_err().to_string();
+        assert!(e.contains(error), "{lines}: {e}");
+    }
+}

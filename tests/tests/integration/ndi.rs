@@ -931,3 +931,86 @@ fn plus_ndicapi_runs_a_whole_session_against_the_vega_emulator_over_tcp() {
     }
     println!("ndicapi session: {report}");
 }
+
+/// Two wired tools that name their serial numbers: plugged in as the deployment says, both
+/// are published; with their cables swapped (each in the other's port, so port order gives
+/// each the other's name), neither is, and the health names the serials.
+#[test]
+fn a_swapped_cable_is_refused_with_the_serials_named() {
+    let _watchdog = Watchdog::start("swapped cable", Duration::from_secs(90));
+    for swapped in [false, true] {
+        let ns = Namespace::new("ndiswap");
+        let setup = Setup {
+            tools: vec![("pointer", None, true), ("reference", None, true)],
+            occlusion: false,
+            ..Setup::default()
+        };
+        let text = deployment("polaris", &setup)
+            .replace(
+                "name = \"pointer\"\n",
+                "name = \"pointer\"\nserial = \"3A11F00C\"\n",
+            )
+            .replace(
+                "name = \"reference\"\n",
+                "name = \"reference\"\nserial = \"3A11F00D\"\n",
+            );
+        let config = ns.file("deployment.toml", &text);
+        let config = config.to_str().unwrap();
+        let link = posebus_config::runtime_dir_for(&ns.prefix).join("optical-link");
+        let mut args = vec![
+            "ndi".to_string(),
+            "--model".into(),
+            "polaris".into(),
+            "--link".into(),
+            link.display().to_string(),
+            "--config".into(),
+            config.to_string(),
+        ];
+        if swapped {
+            args.extend(["--swap".into(), "pointer,reference".into()]);
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let node = ns.node("test");
+        let mut watcher = Watcher::open(&ns, &node);
+        let mut emulator = ns.spawn("posebus-sim", &args);
+        let optical = driver(&ns, config, "optical");
+        assert!(
+            wait_until(Duration::from_secs(20), || {
+                watcher.drain();
+                watcher.seen_optical.frames > 30
+            }),
+            "no frames:\n{}",
+            optical.stderr()
+        );
+        watcher.watch(Duration::from_secs(1));
+        let summary = summary(optical);
+        assert!(emulator.terminate().success(), "{}", emulator.stderr());
+        let streaming = watcher
+            .states
+            .iter()
+            .rev()
+            .find(|(_, state, _)| *state == HealthState::Streaming)
+            .map(|(_, _, detail)| detail.clone())
+            .unwrap_or_default();
+        let per_tool = &watcher.seen_optical.per_tool;
+        if swapped {
+            assert!(per_tool.is_empty(), "published: {per_tool:?}");
+            for expected in [
+                "refused: 01 has 3A11F00D, pointer is 3A11F00C",
+                "02 has 3A11F00C, reference is 3A11F00D",
+            ] {
+                assert!(
+                    streaming.contains(expected),
+                    "{expected:?} not in {streaming:?}"
+                );
+            }
+        } else {
+            assert!(
+                per_tool.contains_key("pointer") && per_tool.contains_key("reference"),
+                "{per_tool:?}"
+            );
+            assert!(!streaming.contains("refused"), "{streaming}");
+        }
+        println!("swapped {swapped}: {streaming}; {summary}");
+    }
+}

@@ -1,6 +1,7 @@
 //! The emulated NDI device: its command interpreter, port handles, frame counter and
 //! tracking replies, driven by the scene. No I/O: the runner ([`super::run`]) moves bytes.
 
+use anyhow::Context as _;
 use posebus_config::{Deployment, NdiModel};
 use posebus_math::geometry::parts_from_isometry;
 use posebus_ndi_capi::bx::{self, MarkerInfo, MarkerPositions};
@@ -107,6 +108,11 @@ pub struct EmulatedDevice {
     late: Vec<LatePlug>,
     /// Tools of the scene this device can see, and their definitions (passive tools).
     tools: Vec<(usize, Option<ToolDefinition>)>,
+    /// Serial number of each scene tool's part on this device (`PHINF`): the deployment's
+    /// `serial` (`em_serial` on an Aurora) where it names one, else made from the name.
+    serials: Vec<String>,
+    /// The device's own serial number (the first field of a port location).
+    device_serial: String,
     pending_status: u16,
     /// The scene measured for the newest frame polled.
     cache: Option<MeasuredFrame>,
@@ -188,7 +194,40 @@ impl EmulatedDevice {
             };
             tools.push((index, definition));
         }
+        if let Some((a, b)) = &options.swapped {
+            // Two wired tools in each other's ports: they get each other's handles.
+            let position = |name: &str| {
+                tools
+                    .iter()
+                    .position(|(t, _)| scene.tools[*t].name == name)
+                    .with_context(|| format!("--swap: {name} is not a tool of this device"))
+            };
+            let (i, j) = (position(a)?, position(b)?);
+            tools.swap(i, j);
+        }
+        let serials = deployment
+            .tools
+            .iter()
+            .map(|tool| {
+                let (declared, name) = match model {
+                    NdiModel::Aurora => (
+                        tool.em.as_ref().and_then(|em| em.identity.serial.clone()),
+                        tool.em
+                            .as_ref()
+                            .map_or(tool.name.as_str(), |em| em.sensor.as_str()),
+                    ),
+                    _ => (tool.identity.serial.clone(), tool.name.as_str()),
+                };
+                declared.unwrap_or_else(|| format!("{:08X}", name_hash(name) as u32))
+            })
+            .collect();
+        let device_serial = match model {
+            NdiModel::Aurora => format!("SCU{:05}", name_hash(&device.name) % 100_000),
+            _ => format!("P9-{:05}", name_hash(&device.name) % 100_000),
+        };
         let mut emulated = Self {
+            serials,
+            device_serial,
             model,
             scene_device,
             line: Baud::B9600,
@@ -379,7 +418,7 @@ impl EmulatedDevice {
                 }
             }
             Command::Apirev => Ok(self.api_revision().encode()),
-            Command::Phinf(..) => Err(error_code::INVALID_COMMAND),
+            Command::Phinf(handle, options) => self.phinf(handle, options),
             Command::Bx2(options) => {
                 if !self.api_revision().has_bx2() {
                     Err(error_code::INVALID_COMMAND)
@@ -883,6 +922,68 @@ impl EmulatedDevice {
             });
         }
         frame
+    }
+}
+
+/// A stable number made from a name (FNV-1a), for the serial numbers the emulator makes up.
+fn name_hash(name: &str) -> u64 {
+    name.bytes().fold(0xcbf2_9ce4_8422_2325, |hash, b| {
+        (hash ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+impl EmulatedDevice {
+    /// `PHINF`: what the port handle's tool says of itself.
+    fn phinf(&self, handle: u8, options: u16) -> Result<Vec<u8>, u8> {
+        if options & !posebus_ndi_capi::command::phinf_option::SUPPORTED != 0 {
+            return Err(error_code::INVALID_REPLY_OPTION);
+        }
+        let port = self
+            .ports
+            .iter()
+            .find(|p| p.handle == handle)
+            .ok_or(error_code::INVALID_HANDLE)?;
+        let Some(tool) = port.tool.filter(|_| port.occupied) else {
+            return Ok(b"UNOCCUPIED".to_vec());
+        };
+        let contents = match &port.source {
+            Source::Passive(image) => posebus_ndi_capi::rom::RomContents::read(image.bytes()).ok(),
+            Source::Wired => None,
+        };
+        // Main type: the definition's; wired: a probe, or on an Aurora a catheter.
+        let (main_type, subtype) = match (&contents, self.model) {
+            (Some(c), _) => (c.main_type, c.subtype),
+            (None, NdiModel::Aurora) => (0x0B, 0),
+            (None, _) => (0x02, 0),
+        };
+        // Wired tools sit in ports 1, 2, 3 in the order they were plugged in; wireless
+        // tools have no physical port (00).
+        let wired_port = self
+            .ports
+            .iter()
+            .filter(|p| matches!(p.source, Source::Wired))
+            .position(|p| p.handle == handle)
+            .map_or(0, |i| i + 1);
+        let port_location = match (self.model, &port.source) {
+            (NdiModel::Aurora, _) => format!("{}00{wired_port:02}00", self.device_serial),
+            (_, Source::Passive(_)) => format!("{}010000", self.device_serial),
+            (_, Source::Wired) => format!("{}00{wired_port:02}00", self.device_serial),
+        };
+        let info = reply::ToolInfo {
+            tool_type: format!("{main_type:02X}0000{subtype:02X}"),
+            manufacturer: contents
+                .as_ref()
+                .map_or_else(|| "NDI".to_string(), |c| c.manufacturer.clone()),
+            revision: "000".into(),
+            serial: self.serials[tool].clone(),
+            port_status: port.status() as u8,
+            electrical: 0,
+            part_number: contents.map(|c| c.part_number).unwrap_or_default(),
+            switches: 0,
+            marker_type: 0,
+            port_location,
+        };
+        Ok(reply::encode_phinf(&info, options))
     }
 }
 

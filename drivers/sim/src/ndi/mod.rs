@@ -126,6 +126,8 @@ pub struct EmulatorOptions {
     pub faults: Vec<Fault>,
     /// Wired tools plugged in late: tool name and seconds after start.
     pub late_plugs: Vec<(String, f64)>,
+    /// Two wired tools plugged into each other's ports (a swapped cable).
+    pub swapped: Option<(String, String)>,
     /// Scene time zero, host clock ns (shared with the other simulator threads).
     pub scene_t0_ns: u64,
 }

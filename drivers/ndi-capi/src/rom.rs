@@ -134,6 +134,72 @@ pub struct RomContents {
     pub marker_type: u8,
 }
 
+/// Marker type of passive spheres (type 5, 880 nm), as NDI's passive definitions hold it.
+pub const MARKER_PASSIVE_SPHERE: u8 = 41;
+/// Marker type of active (infrared-emitting) markers, as an active wireless tool's
+/// definition holds it.
+pub const MARKER_ACTIVE: u8 = 17;
+
+/// Length of the files [`RomContents::encode`] writes (that of NDI's passive definitions).
+pub const ENCODED_LEN: usize = 752;
+
+impl RomContents {
+    /// Whether the tool's markers emit (an active wireless tool) rather than reflect.
+    pub fn is_active(&self) -> bool {
+        self.marker_type == MARKER_ACTIVE
+    }
+
+    /// A tool definition file of these contents, in the layout [`RomContents::read`]
+    /// reads, with the constants NDI's passive files hold where the layout has fields this
+    /// implementation does not interpret (firing order, face and group of each marker,
+    /// unique geometry). Made for the emulator, which recognizes an uploaded tool by its
+    /// bytes; a real device's tools come with NDI's own files.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut file = vec![0u8; ENCODED_LEN];
+        file[..3].copy_from_slice(b"NDI");
+        file[8] = 1;
+        file[12] = self.subtype;
+        file[15] = self.main_type;
+        file[24] = 90;
+        let count = self.markers_mm.len().min(crate::MAX_TOOL_MARKERS);
+        file[28] = count as u8;
+        file[32] = self.min_markers;
+        file[36..40].copy_from_slice(&self.max_marker_error_mm.to_le_bytes());
+        file[64..68].copy_from_slice(&10.0f32.to_le_bytes());
+        let mut put = |base: usize, points: &[[f32; 3]]| {
+            for (i, p) in points.iter().take(count).enumerate() {
+                for (k, v) in p.iter().enumerate() {
+                    let at = base + 12 * i + 4 * k;
+                    file[at..at + 4].copy_from_slice(&v.to_le_bytes());
+                }
+            }
+        };
+        put(72, &self.markers_mm);
+        put(312, &self.normals);
+        for i in 0..count {
+            file[552 + i] = i as u8;
+            file[613 + i] = 1;
+            file[633 + i] = 1;
+        }
+        file[572..576].fill(0x1F);
+        file[576] = 9;
+        let text = |file: &mut [u8], at: usize, len: usize, value: &str| {
+            let bytes = &value.as_bytes()[..value.len().min(len)];
+            file[at..at + bytes.len()].copy_from_slice(bytes);
+        };
+        text(&mut file, 580, 12, &self.manufacturer);
+        text(&mut file, 592, 20, &self.part_number);
+        file[612] = 9;
+        file[653] = if self.is_active() { 0xC0 } else { 0x80 };
+        file[655] = self.marker_type;
+        let checksum = file[6..]
+            .iter()
+            .fold(0u16, |sum, &b| sum.wrapping_add(u16::from(b)));
+        file[4..6].copy_from_slice(&checksum.to_le_bytes());
+        file
+    }
+}
+
 /// Why a file's contents cannot be read.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum RomContentsError {
@@ -333,6 +399,35 @@ mod contents_tests {
                 }
             }
             println!("{part}: {:?}", rom.markers_mm);
+        }
+    }
+
+    #[test]
+    fn written_definitions_read_back_and_a_real_one_rewrites_to_what_it_reads() {
+        let contents = RomContents {
+            main_type: 2,
+            subtype: 1,
+            markers_mm: vec![
+                [0.0, 0.0, 0.0],
+                [0.0, 40.0, 10.0],
+                [30.0, 80.0, 0.0],
+                [-30.0, 120.0, 5.0],
+            ],
+            normals: vec![[0.0, 0.0, 1.0]; 4],
+            min_markers: 3,
+            max_marker_error_mm: 0.5,
+            manufacturer: "posebus".into(),
+            part_number: "demo-active".into(),
+            marker_type: MARKER_ACTIVE,
+        };
+        let file = contents.encode();
+        assert_eq!(file.len(), ENCODED_LEN);
+        let read = RomContents::read(&file).unwrap();
+        assert_eq!(read, contents);
+        assert!(read.is_active());
+        if let Some(real) = shared("8700339.rom") {
+            let read = RomContents::read(&real).unwrap();
+            assert_eq!(RomContents::read(&read.encode()).unwrap(), read);
         }
     }
 

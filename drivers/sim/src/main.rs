@@ -33,10 +33,33 @@ enum Command {
     /// Emulate one NDI device (Polaris, Vega, Vega XT, Lyra, Aurora) on a pseudo-terminal
     /// or a TCP port.
     Ndi(NdiArgs),
+    /// Write an NDI tool definition (.rom) for a marker geometry, for the emulator (which
+    /// recognizes an uploaded tool by its file); a real device's tools come with NDI's
+    /// files.
+    Rom(RomArgs),
     /// Write a simulated water-tank ultrasound session (tracker and video with a known
     /// video latency) as PLUS sequence files and an FFV1 video, then print what it wrote
     /// as JSON.
     Watertank(WatertankArgs),
+}
+
+#[derive(clap::Args)]
+struct RomArgs {
+    /// The file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Marker positions, mm, tool frame: X,Y,Z;X,Y,Z;... (3 to 20).
+    #[arg(long)]
+    markers: String,
+    /// The part number written into it.
+    #[arg(long)]
+    part: String,
+    /// Its markers emit (an active wireless tool) instead of reflecting.
+    #[arg(long)]
+    active: bool,
+    /// Tool main type (1 reference, 2 probe, ...).
+    #[arg(long, default_value_t = 2)]
+    main_type: u8,
 }
 
 #[derive(clap::Args)]
@@ -155,6 +178,9 @@ fn main() -> ExitCode {
     if let Some(Command::Watertank(tank)) = &args.command {
         return posebus_rt::exit::from_run(watertank(tank));
     }
+    if let Some(Command::Rom(rom)) = &args.command {
+        return posebus_rt::exit::from_run(write_rom(rom));
+    }
     let mut deployment_args = args.deployment.clone();
     if let Some(Command::Ndi(NdiArgs {
         scene: Some(scene), ..
@@ -169,7 +195,7 @@ fn main() -> ExitCode {
     let until = args.deployment.until_ns(clock::now_ns());
     posebus_rt::exit::from_run(match args.command {
         Some(Command::Ndi(ndi)) => emulate_one(&deployment, ndi, until),
-        Some(Command::Watertank(_)) => unreachable!("handled above"),
+        Some(Command::Watertank(_) | Command::Rom(_)) => unreachable!("handled above"),
         None => run(&deployment, until),
     })
 }
@@ -252,6 +278,48 @@ fn emulate_one(deployment: &Deployment, args: NdiArgs, until: Option<u64>) -> an
         scene_t0_ns: clock::now_ns(),
     };
     ndi::run(deployment, &options, &shutdown, until)?;
+    Ok(())
+}
+
+fn write_rom(args: &RomArgs) -> anyhow::Result<()> {
+    use posebus_ndi_capi::rom::{MARKER_ACTIVE, MARKER_PASSIVE_SPHERE, RomContents};
+    let markers_mm = args
+        .markers
+        .split(';')
+        .map(|m| {
+            let v: Vec<f32> = m
+                .split(',')
+                .map(|x| x.trim().parse::<f32>())
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("--markers: {m:?} is not X,Y,Z"))?;
+            match v.as_slice() {
+                [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([*x, *y, *z]),
+                _ => anyhow::bail!("--markers: {m:?} is not X,Y,Z"),
+            }
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    anyhow::ensure!(
+        (3..=20).contains(&markers_mm.len()),
+        "--markers: 3 to 20 markers, not {}",
+        markers_mm.len()
+    );
+    let contents = RomContents {
+        main_type: args.main_type,
+        subtype: 0,
+        normals: vec![[0.0, 0.0, 1.0]; markers_mm.len()],
+        min_markers: 3,
+        max_marker_error_mm: 0.5,
+        manufacturer: "posebus".into(),
+        part_number: args.part.clone(),
+        marker_type: if args.active {
+            MARKER_ACTIVE
+        } else {
+            MARKER_PASSIVE_SPHERE
+        },
+        markers_mm,
+    };
+    posebus_rt::files::write_atomically(&args.out, &contents.encode())
+        .with_context(|| format!("writing {}", args.out.display()))?;
     Ok(())
 }
 

@@ -1014,3 +1014,85 @@ fn a_swapped_cable_is_refused_with_the_serials_named() {
         println!("swapped {swapped}: {streaming}; {summary}");
     }
 }
+
+/// The repository's Vega deployment (`deployments/vega.toml`, on a free port) under
+/// `posebus up`: the Vega streams BX2 with passive and active wireless frames in turn;
+/// no frame lists a tool of the other type, both kinds come, and all three tools are fused
+/// to valid poses; `posebus up` exits 0.
+#[test]
+fn the_vega_deployment_streams_passive_and_active_wireless_frames_in_turn() {
+    use posebus_shm_schema::FusedPose;
+    let _watchdog = Watchdog::start("vega deployment", Duration::from_secs(90));
+    let ns = Namespace::new("ndivega");
+    let folder = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deployments");
+    let text = std::fs::read_to_string(folder.join("vega.toml")).unwrap();
+    let port = free_port();
+    let mut text = text.replace("tcp_port = 18765", &format!("tcp_port = {port}"));
+    for rom in ["vega-pointer.rom", "vega-reference.rom", "vega-probe.rom"] {
+        let path = folder.join(rom).canonicalize().unwrap();
+        text = text.replace(&format!("\"{rom}\""), &format!("\"{}\"", path.display()));
+    }
+    let config = ns.file("vega.toml", &text);
+    let node = ns.node("test");
+    let mut frames: Subscriber<OpticalFrame> =
+        Subscriber::open(&node, &services::device_frames("optical"), 128).unwrap();
+    let mut fused: Vec<Subscriber<FusedPose>> = ["pointer", "reference", "probe"]
+        .iter()
+        .map(|t| Subscriber::open(&node, &format!("posebus/fused/{t}"), 64).unwrap())
+        .collect();
+    let mut up = ns.spawn(
+        "posebus",
+        &[
+            "up",
+            "--config",
+            config.to_str().unwrap(),
+            "--duration",
+            "12",
+        ],
+    );
+    let (mut passive, mut active, mut mixed) = (0u64, 0u64, Vec::new());
+    let mut valid = [false; 3];
+    let end = Instant::now() + Duration::from_secs(11);
+    while Instant::now() < end {
+        while let Some(frame) = frames.receive().unwrap() {
+            let names: Vec<String> = frame
+                .tools()
+                .iter()
+                .map(|t| t.name.as_str().unwrap_or("?").to_string())
+                .collect();
+            let has_probe = names.iter().any(|n| n == "probe");
+            let has_passive = names.iter().any(|n| n == "pointer" || n == "reference");
+            match (has_passive, has_probe) {
+                (true, true) => mixed.push(names),
+                (true, false) => passive += 1,
+                (false, true) => active += 1,
+                (false, false) => {}
+            }
+        }
+        for (k, subscriber) in fused.iter_mut().enumerate() {
+            while let Some(pose) = subscriber.receive().unwrap() {
+                valid[k] |= pose.valid == 1;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let status = up.wait_timeout(Duration::from_secs(30));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "posebus up: {}",
+        up.stderr()
+    );
+    assert!(mixed.is_empty(), "frames listing both types: {mixed:?}");
+    assert!(
+        passive > 100 && active > 100,
+        "{passive} passive and {active} active wireless frames in 11 s:\n{}",
+        up.stderr()
+    );
+    // In turn: as many of each, within the frames lost to the start and the stop.
+    assert!(
+        passive.abs_diff(active) < 30,
+        "{passive} passive, {active} active wireless"
+    );
+    assert_eq!(valid, [true; 3], "valid poses of pointer, reference, probe");
+    println!("vega deployment: {passive} passive frames, {active} active wireless frames");
+}

@@ -51,6 +51,9 @@ struct Port {
     occupied: bool,
     initialized: bool,
     enabled: bool,
+    /// An active wireless tool (its definition says its markers emit): tracked in active
+    /// wireless frames.
+    active_wireless: bool,
 }
 
 impl Port {
@@ -294,6 +297,7 @@ impl EmulatedDevice {
                 occupied: true,
                 initialized: false,
                 enabled: false,
+                active_wireless: false,
             });
         }
     }
@@ -609,6 +613,7 @@ impl EmulatedDevice {
             occupied: true,
             initialized: false,
             enabled: false,
+            active_wireless: false,
         });
         Ok(format!("{handle:02X}").into_bytes())
     }
@@ -627,6 +632,8 @@ impl EmulatedDevice {
             if !image.is_written() {
                 return Err(error_code::BAD_TOOL_DEFINITION);
             }
+            port.active_wireless = posebus_ndi_capi::rom::RomContents::read(image.bytes())
+                .is_ok_and(|contents| contents.is_active());
             // The device recognizes the tool by its definition.
             port.tool = tools
                 .iter()
@@ -786,10 +793,12 @@ impl EmulatedDevice {
 }
 
 impl EmulatedDevice {
-    /// The frame type of port `port`'s tool: passive tools (uploaded definitions) in passive
+    /// The frame type of port `port`'s tool: passive tools in passive frames, active
+    /// wireless tools (an uploaded definition of emitting markers) in active wireless
     /// frames, wired tools in active frames.
     fn frame_type(port: &Port) -> FrameType {
         match port.source {
+            Source::Passive(_) if port.active_wireless => FrameType::ActiveWireless,
             Source::Passive(_) => FrameType::Passive,
             Source::Wired => FrameType::Active,
         }
@@ -797,14 +806,18 @@ impl EmulatedDevice {
 
     /// The frame types of the enabled tools, in the order the device's sequence runs them.
     fn frame_sequence(&self) -> Vec<FrameType> {
-        let mut types: Vec<FrameType> = [FrameType::Passive, FrameType::Active]
-            .into_iter()
-            .filter(|t| {
-                self.ports
-                    .iter()
-                    .any(|p| p.enabled && Self::frame_type(p) == *t)
-            })
-            .collect();
+        let mut types: Vec<FrameType> = [
+            FrameType::Passive,
+            FrameType::ActiveWireless,
+            FrameType::Active,
+        ]
+        .into_iter()
+        .filter(|t| {
+            self.ports
+                .iter()
+                .any(|p| p.enabled && Self::frame_type(p) == *t)
+        })
+        .collect();
         if types.is_empty() {
             types.push(FrameType::Passive);
         }

@@ -340,3 +340,40 @@ fn up_restarts_a_killed_and_a_hung_driver_and_exits_zero() {
         up.stdout()
     );
 }
+
+/// `posebus check` refuses a tool whose typed markers disagree with its tool definition's,
+/// printing both geometries, and accepts the tool when the markers are left to the file.
+#[test]
+fn posebus_check_refuses_markers_that_disagree_with_the_rom() {
+    let ns = Namespace::new("checkrom");
+    let rom = posebus_tests::ndi::rom("8700340.rom");
+    let tool = |markers: &str| {
+        format!(
+            "[[devices]]\nname = \"optical\"\nkind = \"optical\"\ndriver = \"sim\"\n\n[[tools]]\nname = \"reference\"\noptical_device = \"optical\"\nrom = \"{rom}\"\n{markers}\n[scene]\n"
+        )
+    };
+    let wrong = ns.file(
+        "wrong.toml",
+        &tool("markers_mm = [[0, 0, 0], [0, 0, 50], [0, 25, 100], [0, -25, 125]]\n"),
+    );
+    let mut check = ns.spawn("posebus", &["check", "--config", wrong.to_str().unwrap()]);
+    let status = check.wait_timeout(Duration::from_secs(20)).expect("exits");
+    assert_eq!(status.code(), Some(2), "{}", check.stderr());
+    for expected in [
+        "markers_mm [[0, 0, 0], [0, 0, 50], [0, 25, 100], [0, -25, 125]] disagree with the markers of",
+        "8700340.rom [[0, 0, 0], [0, 0, 50], [0, 25, 100], [0, -25, 135]]",
+    ] {
+        assert!(
+            check.stderr().contains(expected),
+            "{expected:?} not in {}",
+            check.stderr()
+        );
+    }
+    let from_file = ns.file("from-file.toml", &tool(""));
+    let mut check = ns.spawn(
+        "posebus",
+        &["check", "--config", from_file.to_str().unwrap()],
+    );
+    let status = check.wait_timeout(Duration::from_secs(20)).expect("exits");
+    assert!(status.success(), "{}", check.stderr());
+}

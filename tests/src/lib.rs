@@ -322,13 +322,40 @@ impl Drop for Proc {
 
 /// Aborts the whole test process if a test runs longer than its limit (a hung child or a
 /// deadlock must fail the run, not stall CI).
+///
+/// It also keeps the tests of one process that hold one from running beside a test that
+/// must run alone ([`Watchdog::start_alone`]): a real-time CPU hog would starve every other
+/// test's pinned real-time fusion.
 pub struct Watchdog {
     done: Option<mpsc::Sender<()>>,
+    _share: Share,
 }
 
+/// How a test shares the machine with the others of its process.
+enum Share {
+    Beside(#[allow(dead_code)] std::sync::RwLockReadGuard<'static, ()>),
+    Alone(#[allow(dead_code)] std::sync::RwLockWriteGuard<'static, ()>),
+}
+
+/// Held shared by every test with a [`Watchdog`], exclusively by one that runs alone.
+static MACHINE: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
 impl Watchdog {
-    /// Starts a watchdog for `what` that fires after `limit`.
+    /// Starts a watchdog for `what` that fires after `limit` (counted once no test that
+    /// runs alone is running).
     pub fn start(what: &str, limit: Duration) -> Self {
+        let share = Share::Beside(MACHINE.read().unwrap_or_else(|e| e.into_inner()));
+        Self::arm(what, limit, share)
+    }
+
+    /// [`Watchdog::start`] for a test that disturbs the others (a real-time CPU hog): it
+    /// waits until the running tests with a watchdog are done, and they wait for it.
+    pub fn start_alone(what: &str, limit: Duration) -> Self {
+        let share = Share::Alone(MACHINE.write().unwrap_or_else(|e| e.into_inner()));
+        Self::arm(what, limit, share)
+    }
+
+    fn arm(what: &str, limit: Duration, share: Share) -> Self {
         let (done, wait) = mpsc::channel::<()>();
         let what = what.to_string();
         std::thread::spawn(move || {
@@ -337,7 +364,10 @@ impl Watchdog {
                 std::process::abort();
             }
         });
-        Self { done: Some(done) }
+        Self {
+            done: Some(done),
+            _share: share,
+        }
     }
 }
 

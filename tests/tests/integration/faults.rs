@@ -412,7 +412,8 @@ fn fault_suite_every_process_killed_and_stopped_under_posebus_up() {
 #[test]
 fn a_cpu_hog_beside_the_fusion_is_counted_and_never_doubles_a_tick() {
     use posebus_rt::{RealtimeRequest, realtime};
-    let _watchdog = Watchdog::start("cpu hog", Duration::from_secs(120));
+    // Alone: the hog would starve the other tests' fusions, pinned to the same CPU.
+    let _watchdog = Watchdog::start_alone("cpu hog", Duration::from_secs(120));
     let ns = Namespace::new("hog");
     let text = posebus_tests::direct_default_deployment();
     let deployment = Deployment::from_toml(&text, "hog").unwrap();

@@ -24,6 +24,7 @@
 //! them from marker 20 down to marker 1.
 
 use crate::crc::crc16;
+use crate::cursor::{Reader, low_bits};
 use crate::reply::ReplyError;
 use crate::{HandleStatus, MAX_HANDLES, MAX_TOOL_MARKERS, Transform};
 
@@ -254,10 +255,7 @@ pub fn decode_into(bytes: &[u8], options: u16, reply: &mut BxReply) -> Result<()
         }
     }
     reply.system_status = r.u16()?;
-    if !r.0.is_empty() {
-        return Err(ReplyError::Malformed("bytes after the system status"));
-    }
-    Ok(())
+    r.end("bytes after the system status")
 }
 
 /// Decodes one handle's part of the body.
@@ -323,62 +321,6 @@ fn decode_handle(r: &mut Reader<'_>, options: u16) -> Result<BxHandle, ReplyErro
         h.markers = Some(markers);
     }
     Ok(h)
-}
-
-/// Reads little-endian fields off the front of the body.
-struct Reader<'a>(&'a [u8]);
-
-impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], ReplyError> {
-        let (field, rest) = self
-            .0
-            .split_at_checked(n)
-            .ok_or(ReplyError::Malformed("reply body ends inside a field"))?;
-        self.0 = rest;
-        Ok(field)
-    }
-
-    fn array<const N: usize>(&mut self) -> Result<[u8; N], ReplyError> {
-        let mut field = [0; N];
-        field.copy_from_slice(self.take(N)?);
-        Ok(field)
-    }
-
-    fn u8(&mut self) -> Result<u8, ReplyError> {
-        Ok(u8::from_le_bytes(self.array()?))
-    }
-
-    fn u16(&mut self) -> Result<u16, ReplyError> {
-        Ok(u16::from_le_bytes(self.array()?))
-    }
-
-    fn u32(&mut self) -> Result<u32, ReplyError> {
-        Ok(u32::from_le_bytes(self.array()?))
-    }
-
-    fn f32(&mut self) -> Result<f32, ReplyError> {
-        Ok(f32::from_le_bytes(self.array()?))
-    }
-
-    fn point(&mut self) -> Result<[f32; 3], ReplyError> {
-        Ok([self.f32()?, self.f32()?, self.f32()?])
-    }
-
-    /// A little-endian bitfield of `count` flags in `ceil(count / 8)` bytes (`count` <= 64);
-    /// bits past `count` are ignored.
-    fn bits(&mut self, count: usize) -> Result<u64, ReplyError> {
-        let bytes = self.take(count.div_ceil(8))?;
-        let bits = bytes
-            .iter()
-            .rev()
-            .fold(0u64, |acc, &b| (acc << 8) | u64::from(b));
-        Ok(bits & low_bits(count))
-    }
-}
-
-/// A mask of the `count` lowest bits (`count` <= 64).
-fn low_bits(count: usize) -> u64 {
-    u64::MAX.checked_shr(64 - count.min(64) as u32).unwrap_or(0)
 }
 
 /// Appends the BX reply a device sends for `reply` and `options`. Fields the options do not

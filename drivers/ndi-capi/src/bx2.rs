@@ -32,6 +32,7 @@
 //! (two passive tools, one missing) is a test below.
 
 use crate::crc::crc16;
+use crate::cursor::Reader;
 use crate::reply::ReplyError;
 use crate::{MAX_HANDLES, Transform};
 
@@ -550,10 +551,7 @@ pub fn decode_into(bytes: &[u8], reply: &mut Bx2Reply) -> Result<(), ReplyError>
             _ => reply.skipped_components = reply.skipped_components.saturating_add(1),
         }
     }
-    if !r.0.is_empty() {
-        return Err(ReplyError::Malformed("bytes after the last component"));
-    }
-    Ok(())
+    r.end("bytes after the last component")
 }
 
 /// Reads a container's version and component count.
@@ -850,56 +848,6 @@ fn push_u16(out: &mut Vec<u8>, value: u16) {
 fn push_point(out: &mut Vec<u8>, point: &[f32; 3]) {
     for value in point {
         out.extend_from_slice(&value.to_le_bytes());
-    }
-}
-
-/// A little-endian cursor that fails instead of reading past its end.
-struct Reader<'a>(&'a [u8]);
-
-impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], ReplyError> {
-        if n > self.0.len() {
-            return Err(ReplyError::Malformed("reply ends inside a field"));
-        }
-        let (head, rest) = self.0.split_at(n);
-        self.0 = rest;
-        Ok(head)
-    }
-
-    fn array<const N: usize>(&mut self) -> Result<[u8; N], ReplyError> {
-        let bytes = self.take(N)?;
-        let mut array = [0; N];
-        array.copy_from_slice(bytes);
-        Ok(array)
-    }
-
-    fn u8(&mut self) -> Result<u8, ReplyError> {
-        Ok(self.array::<1>()?[0])
-    }
-
-    fn u16(&mut self) -> Result<u16, ReplyError> {
-        Ok(u16::from_le_bytes(self.array()?))
-    }
-
-    fn u32(&mut self) -> Result<u32, ReplyError> {
-        Ok(u32::from_le_bytes(self.array()?))
-    }
-
-    fn f32(&mut self) -> Result<f32, ReplyError> {
-        Ok(f32::from_le_bytes(self.array()?))
-    }
-
-    fn point(&mut self) -> Result<[f32; 3], ReplyError> {
-        Ok([self.f32()?, self.f32()?, self.f32()?])
-    }
-
-    /// The component's items must fill it exactly; `error` says which when they do not.
-    fn end(&self, error: &'static str) -> Result<(), ReplyError> {
-        if self.0.is_empty() {
-            Ok(())
-        } else {
-            Err(ReplyError::Malformed(error))
-        }
     }
 }
 

@@ -35,6 +35,7 @@ pub mod bx;
 pub mod bx2;
 pub mod command;
 pub mod crc;
+mod cursor;
 mod hex;
 pub mod reply;
 pub mod rom;

@@ -24,12 +24,7 @@ fn main() {
         posebus_tests::bin_dir().display()
     );
     let ns = Namespace::new("faultbench");
-    let mut suite = Suite::start(&ns);
-    assert!(
-        suite.wait_steady(Duration::from_secs(60)),
-        "the deployment never became steady:\n{}",
-        suite.up.stderr()
-    );
+    let mut suite = Suite::start_steady(&ns);
     let mut outcomes = Vec::new();
     for round in 0..rounds {
         for target in TARGETS {

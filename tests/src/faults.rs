@@ -193,6 +193,20 @@ pub struct Suite {
 }
 
 impl Suite {
+    /// [`Suite::start`], then waits (up to 60 s) until the deployment is steady.
+    ///
+    /// # Panics
+    /// When it never becomes steady, with `posebus up`'s output.
+    pub fn start_steady(ns: &Namespace) -> Self {
+        let mut suite = Self::start(ns);
+        assert!(
+            suite.wait_steady(Duration::from_secs(60)),
+            "the deployment never became steady:\n{}",
+            suite.up.stderr()
+        );
+        suite
+    }
+
     /// Starts the suite's deployment under `posebus up` in `ns`.
     pub fn start(ns: &Namespace) -> Self {
         let recordings = bin_dir()

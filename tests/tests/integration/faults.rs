@@ -354,12 +354,7 @@ fn fault_suite_every_process_killed_and_stopped_under_posebus_up() {
 
     let _watchdog = Watchdog::start("fault suite", Duration::from_secs(400));
     let ns = Namespace::new("suite");
-    let mut suite = Suite::start(&ns);
-    assert!(
-        suite.wait_steady(Duration::from_secs(60)),
-        "the deployment never became steady:\n{}",
-        suite.up.stderr()
-    );
+    let mut suite = Suite::start_steady(&ns);
     let mut outcomes = Vec::new();
     for target in TARGETS {
         for fault in Fault::ALL {

@@ -174,6 +174,28 @@ impl Watcher {
         }
     }
 
+    /// The optical driver's health said `Faulted` within 2 s of `fault_start` (when
+    /// `what`), and `Streaming` again after that.
+    fn assert_faulted_then_streaming(&self, fault_start: Instant, what: &str) {
+        let faulted = self
+            .states
+            .iter()
+            .find(|(at, state, _)| *at > fault_start && *state == HealthState::Faulted)
+            .unwrap_or_else(|| panic!("never faulted: {:?}", self.states));
+        assert!(
+            faulted.0 - fault_start < Duration::from_secs(2),
+            "faulted {:?} after {what}",
+            faulted.0 - fault_start
+        );
+        assert!(
+            self.states
+                .iter()
+                .any(|(at, state, _)| *at > faulted.0 && *state == HealthState::Streaming),
+            "{:?}",
+            self.states
+        );
+    }
+
     /// Watches for `duration`; returns the share of its periods a bare 60 Hz loop of an
     /// ordinary process ran meanwhile, what this machine allowed the emulator and the driver.
     fn watch(&mut self, duration: Duration) -> f64 {
@@ -495,25 +517,7 @@ fn line_faults_are_counted_never_published_and_the_driver_recovers() {
     );
     // The silent device was reported faulted within 2 s of going silent, and streaming again
     // after it spoke again.
-    let silence_start = started + Duration::from_secs(9);
-    let faulted = watcher
-        .states
-        .iter()
-        .find(|(at, state, _)| *at > silence_start && *state == HealthState::Faulted)
-        .unwrap_or_else(|| panic!("never faulted: {:?}", watcher.states));
-    assert!(
-        faulted.0 - silence_start < Duration::from_secs(2),
-        "faulted {:?} after the silence began",
-        faulted.0 - silence_start
-    );
-    assert!(
-        watcher
-            .states
-            .iter()
-            .any(|(at, state, _)| *at > faulted.0 && *state == HealthState::Streaming),
-        "{:?}",
-        watcher.states
-    );
+    watcher.assert_faulted_then_streaming(started + Duration::from_secs(9), "the silence began");
     println!("line faults: {summary}");
 }
 
@@ -784,24 +788,9 @@ fn network_faults_are_counted_never_published_and_the_driver_reconnects() {
         100.0 * share
     );
     // The half-open connection was reported within 2 s, and streaming resumed after it.
-    let half_open = started + Duration::from_secs(10);
-    let faulted = watcher
-        .states
-        .iter()
-        .find(|(at, state, _)| *at > half_open && *state == HealthState::Faulted)
-        .unwrap_or_else(|| panic!("never faulted: {:?}", watcher.states));
-    assert!(
-        faulted.0 - half_open < Duration::from_secs(2),
-        "faulted {:?} after the connection went half-open",
-        faulted.0 - half_open
-    );
-    assert!(
-        watcher
-            .states
-            .iter()
-            .any(|(at, state, _)| *at > faulted.0 && *state == HealthState::Streaming),
-        "{:?}",
-        watcher.states
+    watcher.assert_faulted_then_streaming(
+        started + Duration::from_secs(10),
+        "the connection went half-open",
     );
     println!("network faults: {summary}");
 }

@@ -29,7 +29,7 @@ use tracing::{debug, info, warn};
 
 use crate::pacing::PollPhase;
 use crate::session::{Endpoint, Polled, Session, SessionConfig, SessionError, ToolSpec, Tracking};
-use crate::timestamps::{Event, FrameClock};
+use posebus_math::frame_clock::{Event, FrameClock};
 
 /// Consecutive failed polls after which the device counts as silent and the session is
 /// restarted from scratch.
@@ -160,7 +160,9 @@ impl NdiDriver {
             DeviceKind::Em => {
                 Output::Em(Publisher::open(node, &service)?, Box::new(EmFrame::EMPTY))
             }
-            DeviceKind::Ultrasound => anyhow::bail!("device {name:?} is not a tracker"),
+            DeviceKind::Ultrasound | DeviceKind::Imu => {
+                anyhow::bail!("device {name:?} is not a tracker")
+            }
         };
         let health = HealthReporter::open(node, &process_name(name))?;
         let period_ns = 1e9 / device.rate_hz;
@@ -198,7 +200,9 @@ impl NdiDriver {
         match &self.device.driver {
             Driver::Ndi(ndi) => posebus_rt::realtime::apply(&ndi.realtime),
             // `open` accepts NDI devices only.
-            Driver::Sim | Driver::Us(_) => posebus_rt::realtime::apply(&Default::default()),
+            Driver::Sim | Driver::Us(_) | Driver::Xsens(_) => {
+                posebus_rt::realtime::apply(&Default::default())
+            }
         }
     }
 
@@ -601,7 +605,7 @@ fn tools_of(deployment: &Deployment, device: &Device) -> anyhow::Result<Vec<Tool
                     });
                 }
             }
-            DeviceKind::Optical | DeviceKind::Ultrasound => {}
+            DeviceKind::Optical | DeviceKind::Ultrasound | DeviceKind::Imu => {}
         }
     }
     Ok(tools)

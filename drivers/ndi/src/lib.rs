@@ -2,10 +2,10 @@
 //! Aurora electromagnetic) on a serial line or over TCP (Vega, Lyra).
 //!
 //! [`session`] runs the CAPI session (probe, line rate, tools, tracking) over a [`link`],
-//! which frames replies over a [`wire`] (a serial port or a TCP connection);
-//! [`timestamps`] turns the device's frame counter into measurement times; [`driver`] is the
-//! acquisition loop that publishes each new device frame into shared memory and recovers
-//! from every failure by a full re-initialization. The wire format itself is in
+//! which frames replies over a [`wire`] (a serial port or a TCP connection); [`driver`] is
+//! the acquisition loop that stamps each new device frame by its frame counter (through
+//! `posebus_math::frame_clock`), publishes it into shared memory and recovers from every
+//! failure by a full re-initialization. The wire format itself is in
 //! `posebus-ndi-capi`.
 #![deny(missing_docs)]
 
@@ -13,5 +13,4 @@ pub mod driver;
 pub mod link;
 pub mod pacing;
 pub mod session;
-pub mod timestamps;
 pub mod wire;

@@ -469,7 +469,7 @@ impl Session {
         let matches = match self.config.kind {
             DeviceKind::Optical => matches!(version.family, Family::Polaris | Family::Vega),
             DeviceKind::Em => version.family == Family::Aurora,
-            DeviceKind::Ultrasound => false,
+            DeviceKind::Ultrasound | DeviceKind::Imu => false,
         };
         if !matches {
             return Err(SessionError::WrongDevice {

@@ -9,6 +9,8 @@
 //! - [`estimator`]: the interface every per-tool estimator implements, and the inputs and
 //!   outputs it works on.
 //! - [`calibration`]: OTS-EM `A X = Y B`, hand-eye `A X = X B` and pivot calibration.
+//! - [`frame_clock`]: a device's frame counter (or sample clock) turned into host times by
+//!   a line fitted through the arrivals, for every driver.
 //! - [`closed_form`]: the estimator that fits each optical frame on its own (no filter).
 //! - [`state`]: the thesis' tool state `(p, v, q, w)` and its manifold operations.
 //! - [`ukf`]: the error-state unscented Kalman filter over that state.
@@ -19,6 +21,7 @@
 pub mod calibration;
 pub mod closed_form;
 pub mod estimator;
+pub mod frame_clock;
 pub mod geometry;
 pub mod state;
 pub mod tool_filter;

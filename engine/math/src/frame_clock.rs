@@ -28,7 +28,8 @@
 //! went on, or the clock was stepped), the fit restarts at once, without waiting for the
 //! arrivals to contradict the line.
 
-/// Frames in the fitting window (about 2 s at 60 Hz).
+/// Frames in the default fitting window (about 2 s at 60 Hz); a faster device takes a longer
+/// one (the window should span a second or more: [`FrameClock`]'s parameter).
 pub const WINDOW: usize = 128;
 
 /// Fewer samples than this: the slope is the nominal period, not fitted.
@@ -87,10 +88,10 @@ pub struct Filtered {
 
 /// The frame-counter time filter of one device. Allocation-free after construction.
 #[derive(Debug, Clone)]
-pub struct FrameClock {
+pub struct FrameClock<const W: usize = WINDOW> {
     nominal_period_ns: f64,
-    frames: [u64; WINDOW],
-    times: [u64; WINDOW],
+    frames: [u64; W],
+    times: [u64; W],
     len: usize,
     next: usize,
     last_raw: Option<u32>,
@@ -111,16 +112,16 @@ pub struct FrameClock {
     line: Option<(f64, f64)>,
     /// Samples pushed since the slope was last fitted.
     slope_age: u32,
-    scratch: [f64; WINDOW],
+    scratch: [f64; W],
 }
 
-impl FrameClock {
+impl<const W: usize> FrameClock<W> {
     /// A filter for a device whose frames are nominally `nominal_period_ns` apart.
     pub fn new(nominal_period_ns: f64) -> Self {
         Self {
             nominal_period_ns,
-            frames: [0; WINDOW],
-            times: [0; WINDOW],
+            frames: [0; W],
+            times: [0; W],
             len: 0,
             next: 0,
             last_raw: None,
@@ -134,7 +135,7 @@ impl FrameClock {
             waited: 0,
             line: None,
             slope_age: 0,
-            scratch: [0.0; WINDOW],
+            scratch: [0.0; W],
         }
     }
 
@@ -238,7 +239,7 @@ impl FrameClock {
             let waited_after = (WAITED_AFTER_PERIODS * self.nominal_period_ns).max(WAITED_AFTER_NS);
             // (Once the line rests on half a window: before, one delayed sample can tilt it,
             // and the arrivals must be able to correct it.)
-            if late_ns > waited_after && self.len >= WINDOW / 2 {
+            if late_ns > waited_after && self.len >= W / 2 {
                 if self.late_since_ns == 0 {
                     self.late_since_ns = arrival_ns;
                 }
@@ -297,14 +298,14 @@ impl FrameClock {
     fn push(&mut self, frame: u64, t_ns: u64) {
         self.frames[self.next] = frame;
         self.times[self.next] = t_ns;
-        self.next = (self.next + 1) % WINDOW;
-        self.len = (self.len + 1).min(WINDOW);
+        self.next = (self.next + 1) % W;
+        self.len = (self.len + 1).min(W);
         // The slope (the device's period in host time) changes as slowly as the clocks drift:
         // once the window is full it is fitted again every few samples, the intercept (the
         // lower envelope) at every one.
         self.slope_age += 1;
         let slope = match self.line {
-            Some((_, slope)) if self.len == WINDOW && self.slope_age < SLOPE_REFIT_EVERY => slope,
+            Some((_, slope)) if self.len == W && self.slope_age < SLOPE_REFIT_EVERY => slope,
             _ => {
                 self.slope_age = 0;
                 self.fit_slope()
@@ -315,7 +316,7 @@ impl FrameClock {
 
     /// The newest sample, the origin of the fit (keeps the numbers small).
     fn origin(&self) -> (u64, u64) {
-        let newest = (self.next + WINDOW - 1) % WINDOW;
+        let newest = (self.next + W - 1) % W;
         (self.frames[newest], self.times[newest])
     }
 
@@ -419,7 +420,7 @@ mod timed_tests {
     #[test]
     fn a_counter_that_jumps_while_the_device_clock_goes_on_restarts_the_fit_at_once() {
         let period = 16_666_667.0;
-        let mut clock = FrameClock::new(period);
+        let mut clock: FrameClock = FrameClock::new(period);
         let device = |k: u64| 1_700_000_000_000_000_000 + (k as f64 * period) as u64;
         let arrival = |k: u64| 1_000_000_000 + (k as f64 * period) as u64 + 3_000_000;
         for k in 0..50u64 {
@@ -472,7 +473,7 @@ mod tests {
 
     #[test]
     fn delays_and_stalls_are_filtered_out() {
-        let mut clock = FrameClock::new(PERIOD);
+        let mut clock: FrameClock = FrameClock::new(PERIOD);
         // Poll-phase delays up to one frame, and a 230 ms stall every 300 frames.
         let out = run(&mut clock, (0..2000).step_by(2), |f| {
             let phase = (f as f64 * 0.618).fract() * PERIOD;
@@ -492,7 +493,7 @@ mod tests {
 
     #[test]
     fn the_counter_wraps_without_a_restart() {
-        let mut clock = FrameClock::new(PERIOD);
+        let mut clock: FrameClock = FrameClock::new(PERIOD);
         let start = u32::MAX - 100;
         let frames = (0..300u32).map(|k| start.wrapping_add(k));
         let t0 = 1e9;
@@ -512,7 +513,7 @@ mod tests {
 
     #[test]
     fn a_counter_reset_restarts_and_keeps_every_sample() {
-        let mut clock = FrameClock::new(PERIOD);
+        let mut clock: FrameClock = FrameClock::new(PERIOD);
         let mut times = Vec::new();
         for k in 0..100u32 {
             times.push(clock.filter(1000 + k, 1_000_000_000 + u64::from(k) * 16_666_667));
@@ -533,7 +534,7 @@ mod tests {
         // Small (a third of a second) and large (a minute) jumps of the counter while the
         // device's real frames go on at 60 Hz.
         for jump in [20u32, 3600] {
-            let mut clock = FrameClock::new(PERIOD);
+            let mut clock: FrameClock = FrameClock::new(PERIOD);
             let arrival = |k: u64| 1_000_000_000 + k * 16_666_667 + 2_000_000;
             let mut last = 0;
             for k in 0..400u64 {
@@ -561,7 +562,7 @@ mod tests {
     fn frames_that_waited_out_a_stall_are_stamped_by_the_counter() {
         // 60 Hz, 2 ms delay; the reader stalls for 1.5 s at frame 300 and then reads the 90
         // queued frames at once, 0.1 ms apart.
-        let mut clock = FrameClock::new(PERIOD);
+        let mut clock: FrameClock = FrameClock::new(PERIOD);
         let exact = |k: u64| 1_000_000_000 + k * 16_666_667;
         let resume = exact(390) + 2_000_000;
         for k in 0..500u64 {
@@ -588,7 +589,7 @@ mod tests {
         // The counter pauses for 3 s, then goes on from where it stopped: every frame after
         // is late by 3 s. They are stamped early (older, never fresher, than they are) for a
         // second, then the fit restarts on the new line.
-        let mut clock = FrameClock::new(PERIOD);
+        let mut clock: FrameClock = FrameClock::new(PERIOD);
         let mut last = 0;
         for k in 0..400u64 {
             let pause = if k >= 200 { 3_000_000_000 } else { 0 };
@@ -609,7 +610,7 @@ mod tests {
 
     #[test]
     fn a_repeated_frame_gets_the_same_time() {
-        let mut clock = FrameClock::new(PERIOD);
+        let mut clock: FrameClock = FrameClock::new(PERIOD);
         let a = clock.filter(10, 1_000_000_000);
         let b = clock.filter(10, 1_005_000_000);
         assert_eq!(a.t_ns, b.t_ns);

@@ -2,9 +2,13 @@
 //! (`TimestampFilteringTest.igs.mha`: frame numbers and raw arrival times, plus the times
 //! PLUS's own filter gave them).
 
+// The test prints the jitter figures it compares (the math crate's lint forbids printing
+// in the library).
+#![allow(clippy::disallowed_macros)]
+
 use std::path::PathBuf;
 
-use posebus_ndi::timestamps::{FrameClock, WINDOW};
+use posebus_math::frame_clock::{FrameClock, WINDOW};
 use posebus_seqfile::Sequence;
 
 struct Frame {
@@ -59,7 +63,7 @@ fn recorded_timestamps_come_out_smoother_than_plus_filtered_them_with_no_frame_d
     let frames = read_frames();
     assert_eq!(frames.len(), 500, "the recording has 500 frames");
     // The device's nominal rate is 60 Hz; the filter learns the real period from the data.
-    let mut clock = FrameClock::new(1e9 / 60.0);
+    let mut clock: FrameClock = FrameClock::new(1e9 / 60.0);
     let t0 = frames[0].unfiltered_s;
     let filtered: Vec<f64> = frames
         .iter()

@@ -68,6 +68,17 @@
 // so the C header can name it).
 #define POSEBUS_COVARIANCE_LEN 144
 
+// Standard gravity, mm/s^2 (the unit IMUs quote their accelerometers' noise in: g).
+#define POSEBUS_STANDARD_GRAVITY_MM_S2 9806.65
+
+// Largest angular rate accepted in a sample, rad/s (about 5700 deg/s, beyond any MEMS
+// gyroscope's range).
+#define POSEBUS_MAX_ANGULAR_RATE_RAD_S 100.0
+
+// Largest specific force accepted in a sample, mm/s^2 (100 g, beyond any navigation
+// accelerometer's range).
+#define POSEBUS_MAX_SPECIFIC_FORCE_MM_S2 (100.0 * POSEBUS_STANDARD_GRAVITY_MM_S2)
+
 // The largest frame side a header may announce, pixels (8K video).
 #define POSEBUS_MAX_IMAGE_SIDE 8192
 
@@ -520,7 +531,54 @@ typedef struct PosebusUsFrameHeader {
   uint32_t format;
 } PosebusUsFrameHeader;
 
-/* Flag bits (the Rust modules tool_flags, em_flags, status, rt_flags). */
+// One IMU sample (service `posebus/<device>/samples`).
+//
+// Every vector is in the IMU's sensor frame. `stamp.t_meas_ns` is the host time of the
+// sample (its device time through the driver's clock filter, minus the device latency);
+// `stamp.device_frame` is the device's packet counter, unwrapped.
+//
+// # Example
+// ```
+// use posebus_shm_schema::{ImuSample, Name, Stamp, imu_flags, provenance};
+// let mut sample = ImuSample::EMPTY;
+// sample.stamp = Stamp { t_meas_ns: 1, t_arrival_ns: 2, t_publish_ns: 3, provenance: provenance::LIVE, ..Stamp::ZERO };
+// sample.device = Name::new("imu").unwrap();
+// sample.angular_velocity_rad_s = [0.0, 0.0, 0.1];
+// sample.specific_force_mm_s2 = [0.0, 0.0, 9806.65];
+// sample.flags = imu_flags::RATE_VALID | imu_flags::ACCELERATION_VALID;
+// assert!(sample.validate().is_ok());
+// sample.angular_velocity_rad_s[0] = f64::NAN;
+// assert!(sample.validate().is_err());
+// ```
+typedef struct PosebusImuSample {
+  // Time stamps and counters.
+  struct PosebusStamp stamp;
+  // Angular velocity, rad/s (valid with [`imu_flags::RATE_VALID`]).
+  double angular_velocity_rad_s[3];
+  // Specific force (acceleration minus gravity), mm/s^2 (valid with
+  // [`imu_flags::ACCELERATION_VALID`]).
+  double specific_force_mm_s2[3];
+  // Orientation increment over the interval since the previous device sample, unit
+  // quaternion `(w, x, y, z)` (valid with [`imu_flags::DELTA_VALID`]).
+  double delta_q_wxyz[4];
+  // Velocity increment (of the specific force) over the same interval, mm/s.
+  double delta_v_mm_s[3];
+  // The device's own orientation estimate: its local earth frame from the sensor frame,
+  // unit quaternion `(w, x, y, z)` (valid with [`imu_flags::ORIENTATION_VALID`]).
+  double orientation_wxyz[4];
+  // The device's own time of the sample, ns since its clock started (the MTi's
+  // 10 kHz sample time, unwrapped): the clock the driver's filter maps to host time.
+  uint64_t device_time_ns;
+  // The device's name (as in the deployment file).
+  struct PosebusName device;
+  // The device's raw status word (Xsens: bit 0 self-test, bit 1 filter valid, bits 8 to
+  // 13 clipping), 0 if none.
+  uint32_t status_word;
+  // [`imu_flags`] bits.
+  uint32_t flags;
+} PosebusImuSample;
+
+/* Flag bits (the Rust modules tool_flags, em_flags, imu_flags, status, rt_flags). */
 #define POSEBUS_TOOL_FLAG_TRANSFORM_VALID 0x1u
 #define POSEBUS_TOOL_FLAG_MISSING 0x2u
 #define POSEBUS_TOOL_FLAG_DISABLED 0x4u
@@ -532,6 +590,12 @@ typedef struct PosebusUsFrameHeader {
 #define POSEBUS_EM_FLAG_OUT_OF_VOLUME 0x8u
 #define POSEBUS_EM_FLAG_PARTIALLY_OUT_OF_VOLUME 0x10u
 #define POSEBUS_EM_FLAG_FIVE_DOF 0x20u
+#define POSEBUS_IMU_FLAG_RATE_VALID 0x1u
+#define POSEBUS_IMU_FLAG_ACCELERATION_VALID 0x2u
+#define POSEBUS_IMU_FLAG_DELTA_VALID 0x4u
+#define POSEBUS_IMU_FLAG_ORIENTATION_VALID 0x8u
+#define POSEBUS_IMU_FLAG_CLIPPED 0x10u
+#define POSEBUS_IMU_FLAG_HIGH_RATE 0x20u
 #define POSEBUS_STATUS_FULL_OPTICAL 0x1u
 #define POSEBUS_STATUS_PARTIAL_OPTICAL 0x2u
 #define POSEBUS_STATUS_EM_AIDED 0x4u
@@ -564,6 +628,7 @@ typedef struct PosebusUsFrameHeader {
 #define POSEBUS_TYPE_NAME_OPTICAL_FRAME "posebus.OpticalFrame.v2"
 #define POSEBUS_TYPE_NAME_EM_SENSOR "posebus.EmSensor.v2"
 #define POSEBUS_TYPE_NAME_EM_FRAME "posebus.EmFrame.v2"
+#define POSEBUS_TYPE_NAME_IMU_SAMPLE "posebus.ImuSample.v2"
 #define POSEBUS_TYPE_NAME_FUSED_POSE "posebus.FusedPose.v2"
 #define POSEBUS_TYPE_NAME_LATENCY_HISTOGRAM "posebus.LatencyHistogram.v2"
 #define POSEBUS_TYPE_NAME_INPUT_STATS "posebus.InputStats.v2"

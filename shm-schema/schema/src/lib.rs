@@ -38,6 +38,7 @@ mod em;
 mod fused;
 mod health;
 pub mod histogram;
+mod imu;
 mod optical;
 pub mod services;
 mod stats;
@@ -50,6 +51,9 @@ pub use em::{EmFrame, EmSensor, em_flags};
 pub use fused::{COVARIANCE_LEN, FusedPose, STATE_DIM, status};
 pub use health::{Health, HealthState};
 pub use histogram::LatencyHistogram;
+pub use imu::{
+    ImuSample, MAX_ANGULAR_RATE_RAD_S, MAX_SPECIFIC_FORCE_MM_S2, STANDARD_GRAVITY_MM_S2, imu_flags,
+};
 pub use optical::{OpticalFrame, OpticalTool, tool_flags};
 pub use stats::{EngineStats, InputStats, ToolStats, rt_flags};
 pub use truth::{TruthFrame, TruthTool};

@@ -19,7 +19,8 @@ use core::fmt::Debug;
 use iceoryx2::prelude::ZeroCopySend;
 
 use crate::{
-    EmFrame, EngineStats, FusedPose, Health, InvalidSample, OpticalFrame, TruthFrame, UsFrameHeader,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, InvalidSample, OpticalFrame, TruthFrame,
+    UsFrameHeader,
 };
 
 /// Every posebus service name starts with this.
@@ -32,6 +33,15 @@ pub const SIM_TRUTH: &str = "posebus/sim/truth";
 /// The frames of a tracking device named `device` in the deployment (optical or EM).
 pub fn device_frames(device: &str) -> String {
     format!("{PREFIX}{device}/frames")
+}
+
+/// The samples of an inertial measurement unit named `device` in the deployment.
+///
+/// ```
+/// assert_eq!(posebus_shm_schema::services::device_samples("imu"), "posebus/imu/samples");
+/// ```
+pub fn device_samples(device: &str) -> String {
+    format!("{PREFIX}{device}/samples")
 }
 
 /// The fused poses of the tool named `tool`.
@@ -177,6 +187,16 @@ topic!(
     },
     stamped
 );
+// A second of buffer at an IMU's 1 kHz: the fusion drains it every tick, a recorder at its
+// own pace.
+topic!(
+    ImuSample,
+    PubSubQos {
+        subscriber_max_buffer_size: 1024,
+        ..STREAM_QOS
+    },
+    stamped
+);
 // Half a second of buffer at 1 kHz; latest-value readers ask for a queue of 1.
 topic!(
     FusedPose,
@@ -244,6 +264,8 @@ pub enum ChannelKind {
     Optical,
     /// EM tracker frames ([`EmFrame`]).
     Em,
+    /// Inertial measurement unit samples ([`ImuSample`]).
+    Imu,
     /// Ultrasound video frames (a slice channel with a [`UsFrameHeader`]).
     Ultrasound,
     /// Fused poses of one tool ([`FusedPose`]).
@@ -258,9 +280,10 @@ pub enum ChannelKind {
 
 impl ChannelKind {
     /// Every kind.
-    pub const ALL: [Self; 7] = [
+    pub const ALL: [Self; 8] = [
         Self::Optical,
         Self::Em,
+        Self::Imu,
         Self::Ultrasound,
         Self::Fused,
         Self::EngineStats,
@@ -273,6 +296,7 @@ impl ChannelKind {
         match self {
             Self::Optical => "optical",
             Self::Em => "em",
+            Self::Imu => "imu",
             Self::Ultrasound => "ultrasound",
             Self::Fused => "fused",
             Self::EngineStats => "engine_stats",
@@ -287,6 +311,7 @@ impl ChannelKind {
         match self {
             Self::Optical => OpticalFrame::iceoryx_type_name(),
             Self::Em => EmFrame::iceoryx_type_name(),
+            Self::Imu => ImuSample::iceoryx_type_name(),
             Self::Ultrasound => UsFrameHeader::iceoryx_type_name(),
             Self::Fused => FusedPose::iceoryx_type_name(),
             Self::EngineStats => EngineStats::iceoryx_type_name(),
@@ -310,6 +335,7 @@ impl ChannelKind {
         match self {
             Self::Optical => OpticalFrame::QOS,
             Self::Em => EmFrame::QOS,
+            Self::Imu => ImuSample::QOS,
             Self::Ultrasound => UsFrameHeader::QOS,
             Self::Fused => FusedPose::QOS,
             Self::EngineStats => EngineStats::QOS,
@@ -323,7 +349,7 @@ impl ChannelKind {
     pub fn is_measurement(self) -> bool {
         matches!(
             self,
-            Self::Optical | Self::Em | Self::Ultrasound | Self::Truth
+            Self::Optical | Self::Em | Self::Imu | Self::Ultrasound | Self::Truth
         )
     }
 }

@@ -96,6 +96,22 @@ fn layouts() -> Vec<Layout> {
             [stamp, sensors, device, sensor_count, system_status]
         ),
         layout!(
+            ImuSample,
+            "PosebusImuSample",
+            [
+                stamp,
+                angular_velocity_rad_s,
+                specific_force_mm_s2,
+                delta_q_wxyz,
+                delta_v_mm_s,
+                orientation_wxyz,
+                device_time_ns,
+                device,
+                status_word,
+                flags
+            ]
+        ),
+        layout!(
             FusedPose,
             "PosebusFusedPose",
             [
@@ -245,7 +261,7 @@ fn generate_header() -> String {
     let mut header = without_associated_constants(&header);
     let guard_end = header.rfind("#endif").expect("include guard");
     let mut names = String::from(
-        "/* Flag bits (the Rust modules tool_flags, em_flags, status, rt_flags). */\n",
+        "/* Flag bits (the Rust modules tool_flags, em_flags, imu_flags, status, rt_flags). */\n",
     );
     for (name, value) in flag_defines() {
         writeln!(names, "#define {name} 0x{value:X}u").unwrap();
@@ -325,6 +341,18 @@ fn flag_defines() -> Vec<(&'static str, u32)> {
             OUT_OF_VOLUME,
             PARTIALLY_OUT_OF_VOLUME,
             FIVE_DOF
+        ]
+    ));
+    all.extend(flags!(
+        imu_flags,
+        "POSEBUS_IMU_FLAG_",
+        [
+            RATE_VALID,
+            ACCELERATION_VALID,
+            DELTA_VALID,
+            ORIENTATION_VALID,
+            CLIPPED,
+            HIGH_RATE
         ]
     ));
     all.extend(flags!(

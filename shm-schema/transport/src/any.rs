@@ -6,7 +6,8 @@ use core::time::Duration;
 
 use posebus_shm_schema::services::{ChannelKind, Topic};
 use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, OpticalFrame, Stamp, TruthFrame, UsFrameHeader,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, OpticalFrame, Stamp, TruthFrame,
+    UsFrameHeader,
 };
 
 use crate::{FrameSubscriber, Node, ReceiveCounters, Received, ReceivedFrame, Subscriber};
@@ -18,6 +19,8 @@ pub enum AnySubscriber {
     Optical(Subscriber<OpticalFrame>),
     /// EM tracker frames.
     Em(Subscriber<EmFrame>),
+    /// IMU samples.
+    Imu(Subscriber<ImuSample>),
     /// Ultrasound video frames.
     Ultrasound(FrameSubscriber<UsFrameHeader>),
     /// Fused poses of one tool.
@@ -36,6 +39,8 @@ pub enum AnyReceived {
     Optical(Received<OpticalFrame>),
     /// An EM frame.
     Em(Received<EmFrame>),
+    /// An IMU sample.
+    Imu(Received<ImuSample>),
     /// A video frame (header and pixels).
     Ultrasound(ReceivedFrame<UsFrameHeader>),
     /// A fused pose.
@@ -55,6 +60,7 @@ impl AnyReceived {
         match self {
             Self::Optical(f) => Some(&f.stamp),
             Self::Em(f) => Some(&f.stamp),
+            Self::Imu(f) => Some(&f.stamp),
             Self::Ultrasound(f) => Some(&f.user_header().stamp),
             Self::Truth(f) => Some(&f.stamp),
             Self::Fused(_) | Self::EngineStats(_) | Self::Health(_) => None,
@@ -99,6 +105,7 @@ impl AnySubscriber {
         Ok(match kind {
             ChannelKind::Optical => Self::Optical(sub(node, service, buffer)?),
             ChannelKind::Em => Self::Em(sub(node, service, buffer)?),
+            ChannelKind::Imu => Self::Imu(sub(node, service, buffer)?),
             ChannelKind::Ultrasound => Self::Ultrasound(frames(node, service, buffer)?),
             ChannelKind::Fused => Self::Fused(sub(node, service, buffer)?),
             ChannelKind::EngineStats => Self::EngineStats(sub(node, service, buffer)?),
@@ -112,6 +119,7 @@ impl AnySubscriber {
         match self {
             Self::Optical(_) => ChannelKind::Optical,
             Self::Em(_) => ChannelKind::Em,
+            Self::Imu(_) => ChannelKind::Imu,
             Self::Ultrasound(_) => ChannelKind::Ultrasound,
             Self::Fused(_) => ChannelKind::Fused,
             Self::EngineStats(_) => ChannelKind::EngineStats,
@@ -128,6 +136,7 @@ impl AnySubscriber {
         Ok(match self {
             Self::Optical(s) => s.receive()?.map(AnyReceived::Optical),
             Self::Em(s) => s.receive()?.map(AnyReceived::Em),
+            Self::Imu(s) => s.receive()?.map(AnyReceived::Imu),
             Self::Ultrasound(s) => s.receive()?.map(AnyReceived::Ultrasound),
             Self::Fused(s) => s.receive()?.map(AnyReceived::Fused),
             Self::EngineStats(s) => s.receive()?.map(AnyReceived::EngineStats),
@@ -147,6 +156,7 @@ impl AnySubscriber {
         match self {
             Self::Optical(s) => s.wait(timeout),
             Self::Em(s) => s.wait(timeout),
+            Self::Imu(s) => s.wait(timeout),
             Self::Ultrasound(s) => s.wait(timeout),
             Self::Fused(s) => s.wait(timeout),
             Self::EngineStats(s) => s.wait(timeout),
@@ -160,6 +170,7 @@ impl AnySubscriber {
         match self {
             Self::Optical(s) => s.counters(),
             Self::Em(s) => s.counters(),
+            Self::Imu(s) => s.counters(),
             Self::Ultrasound(s) => s.counters(),
             Self::Fused(s) => s.counters(),
             Self::EngineStats(s) => s.counters(),
@@ -173,6 +184,7 @@ impl AnySubscriber {
         match self {
             Self::Optical(s) => s.publishers(),
             Self::Em(s) => s.publishers(),
+            Self::Imu(s) => s.publishers(),
             Self::Ultrasound(s) => s.publishers(),
             Self::Fused(s) => s.publishers(),
             Self::EngineStats(s) => s.publishers(),

@@ -11,7 +11,7 @@ use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_shm_schema::services::Topic;
 use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, OpticalFrame, TruthFrame, status,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, OpticalFrame, TruthFrame, status,
 };
 use posebus_transport::iceoryx2::prelude::*;
 use posebus_transport::{Node, Subscriber};
@@ -93,6 +93,13 @@ fn echo(args: &Args) -> anyhow::Result<ExitCode> {
             &shutdown,
             |f, _| json::em(f),
             move |f, _| text(json::em(f)),
+        ),
+        t if t == ImuSample::iceoryx_type_name() => print_samples::<ImuSample>(
+            &node,
+            args,
+            &shutdown,
+            |s, _| json::imu(s),
+            move |s, _| text(json::imu(s)),
         ),
         t if t == EngineStats::iceoryx_type_name() => print_samples::<EngineStats>(
             &node,

@@ -1,8 +1,8 @@
 //! Samples as JSON objects, for `posebus echo --json` (one object per line).
 
 use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, LatencyHistogram, Name, OpticalFrame, Pose, STATE_DIM,
-    Stamp, TruthFrame, em_flags, status, tool_flags,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, LatencyHistogram, Name, OpticalFrame, Pose,
+    STATE_DIM, Stamp, TruthFrame, em_flags, imu_flags, status, tool_flags,
 };
 use serde_json::{Value, json};
 
@@ -120,6 +120,29 @@ pub fn em(f: &EmFrame) -> Value {
         })
         .collect();
     json!({"stamp": stamp(&f.stamp), "device": name(&f.device), "system_status": f.system_status, "sensors": sensors})
+}
+
+/// An IMU sample: each quantity only when its flag says it was measured.
+pub fn imu(s: &ImuSample) -> Value {
+    let flags = [
+        (imu_flags::RATE_VALID, "rate_valid"),
+        (imu_flags::ACCELERATION_VALID, "acceleration_valid"),
+        (imu_flags::DELTA_VALID, "delta_valid"),
+        (imu_flags::ORIENTATION_VALID, "orientation_valid"),
+        (imu_flags::CLIPPED, "clipped"),
+        (imu_flags::HIGH_RATE, "high_rate"),
+    ];
+    let has = |bit: u32| s.flags & bit != 0;
+    let when = |bit: u32, value: Value| if has(bit) { value } else { Value::Null };
+    json!({
+        "stamp": stamp(&s.stamp), "device": name(&s.device), "device_time_ns": s.device_time_ns,
+        "flags": flag_names(s.flags, &flags), "status_word": s.status_word,
+        "angular_velocity_rad_s": when(imu_flags::RATE_VALID, json!(s.angular_velocity_rad_s)),
+        "specific_force_mm_s2": when(imu_flags::ACCELERATION_VALID, json!(s.specific_force_mm_s2)),
+        "delta_q_wxyz": when(imu_flags::DELTA_VALID, json!(s.delta_q_wxyz)),
+        "delta_v_mm_s": when(imu_flags::DELTA_VALID, json!(s.delta_v_mm_s)),
+        "orientation_wxyz": when(imu_flags::ORIENTATION_VALID, json!(s.orientation_wxyz)),
+    })
 }
 
 fn quantiles(h: &LatencyHistogram) -> Value {

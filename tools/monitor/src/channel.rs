@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use posebus_config::{Deployment, DeviceKind, Driver};
+use posebus_config::{Deployment, Driver};
 use posebus_shm_schema::services;
 use posebus_shm_schema::{EngineStats, Health, status};
 use posebus_transport::{AnyReceived, AnySubscriber, Node, TransportError};
@@ -41,6 +41,7 @@ pub fn processes(d: &Deployment) -> Vec<String> {
         match device.driver {
             Driver::Ndi(_) => names.push(format!("ndi-{}", device.name)),
             Driver::Us(_) => names.push(format!("us-{}", device.name)),
+            Driver::Xsens(_) => names.push(format!("imu-{}", device.name)),
             Driver::Sim => {}
         }
     }
@@ -59,11 +60,7 @@ pub fn processes(d: &Deployment) -> Vec<String> {
 pub fn expected_channels(d: &Deployment) -> Vec<ExpectedChannel> {
     let mut out = Vec::new();
     for device in &d.devices {
-        let kind = match device.kind {
-            DeviceKind::Optical => ChannelKind::Optical,
-            DeviceKind::Em => ChannelKind::Em,
-            DeviceKind::Ultrasound => ChannelKind::Ultrasound,
-        };
+        let kind = device.kind.channel_kind();
         out.push(ExpectedChannel {
             service: device.service(),
             kind,
@@ -157,6 +154,7 @@ fn next(port: &mut AnySubscriber) -> Result<Option<(Observation, Detail)>, ()> {
     Ok(received.map(|r| match r {
         AnyReceived::Optical(f) => (stamped(&f.stamp), Detail::None),
         AnyReceived::Em(f) => (stamped(&f.stamp), Detail::None),
+        AnyReceived::Imu(s) => (stamped(&s.stamp), Detail::None),
         AnyReceived::Truth(f) => (stamped(&f.stamp), Detail::None),
         AnyReceived::Ultrasound(f) => (stamped(&f.user_header().stamp), Detail::None),
         AnyReceived::Fused(p) => (

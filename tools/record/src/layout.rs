@@ -19,7 +19,7 @@
 use core::mem::{align_of, offset_of, size_of};
 
 use posebus_shm_schema::{
-    EmFrame, EmSensor, EngineStats, FusedPose, HISTOGRAM_BUCKETS, Health, InputStats,
+    EmFrame, EmSensor, EngineStats, FusedPose, HISTOGRAM_BUCKETS, Health, ImuSample, InputStats,
     InvalidSample, LatencyHistogram, MAX_EM_SENSORS, MAX_MARKERS_PER_TOOL, MAX_STRAY_MARKERS,
     MAX_TOOLS, NAME_LEN, Name, OpticalFrame, OpticalTool, Pose, Stamp, ToolStats, TruthFrame,
     TruthTool, UsFrameHeader, services::Topic,
@@ -320,6 +320,17 @@ layout!(EM_FRAME, EmFrame, "posebus.EmFrame.v2", {
     device: Struct(&NAME),
     sensor_count: U32, system_status: U32,
 });
+layout!(IMU_SAMPLE, ImuSample, "posebus.ImuSample.v2", {
+    stamp: Struct(&STAMP),
+    angular_velocity_rad_s: Array(Scalar::F64, 3),
+    specific_force_mm_s2: Array(Scalar::F64, 3),
+    delta_q_wxyz: Array(Scalar::F64, 4),
+    delta_v_mm_s: Array(Scalar::F64, 3),
+    orientation_wxyz: Array(Scalar::F64, 4),
+    device_time_ns: U64,
+    device: Struct(&NAME),
+    status_word: U32, flags: U32,
+});
 layout!(TRUTH_TOOL, TruthTool, "posebus.TruthTool.v2", {
     tracker_from_tool: Struct(&POSE),
     velocity_mm_s: Array(Scalar::F64, 3),
@@ -471,6 +482,7 @@ macro_rules! raw_sample {
 
 raw_sample!(OpticalFrame, OPTICAL_FRAME);
 raw_sample!(EmFrame, EM_FRAME);
+raw_sample!(ImuSample, IMU_SAMPLE);
 raw_sample!(TruthFrame, TRUTH_FRAME);
 raw_sample!(FusedPose, FUSED_POSE);
 raw_sample!(EngineStats, ENGINE_STATS);
@@ -509,6 +521,7 @@ mod tests {
         assert_eq!(TOOL_STATS.type_name, type_name::<ToolStats>());
         assert_eq!(OPTICAL_FRAME.type_name, OpticalFrame::iceoryx_type_name());
         assert_eq!(EM_FRAME.type_name, EmFrame::iceoryx_type_name());
+        assert_eq!(IMU_SAMPLE.type_name, ImuSample::iceoryx_type_name());
         assert_eq!(TRUTH_FRAME.type_name, TruthFrame::iceoryx_type_name());
         assert_eq!(FUSED_POSE.type_name, FusedPose::iceoryx_type_name());
         assert_eq!(ENGINE_STATS.type_name, EngineStats::iceoryx_type_name());

@@ -77,7 +77,7 @@ pub fn fuse_recording(
         let wanted = match inputs[input].1 {
             DeviceKind::Optical => ChannelKind::Optical,
             DeviceKind::Em => ChannelKind::Em,
-            DeviceKind::Ultrasound => return None,
+            DeviceKind::Ultrasound | DeviceKind::Imu => return None,
         };
         if kind != wanted {
             return None;

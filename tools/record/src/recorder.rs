@@ -170,6 +170,7 @@ fn receive(port: &mut AnySubscriber) -> Option<Sample> {
     Some(match port.receive().ok()?? {
         AnyReceived::Optical(v) => Sample::Optical(Box::new(*v)),
         AnyReceived::Em(v) => Sample::Em(Box::new(*v)),
+        AnyReceived::Imu(v) => Sample::Imu(Box::new(*v)),
         AnyReceived::Truth(v) => Sample::Truth(Box::new(*v)),
         AnyReceived::Fused(v) => Sample::Fused(Box::new(*v)),
         AnyReceived::EngineStats(v) => Sample::Stats(Box::new(*v)),

@@ -3,8 +3,8 @@
 
 use posebus_shm_schema::services::Topic;
 use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, OpticalFrame, TruthFrame, UsFrameHeader, em_flags,
-    pixel_format, status, tool_flags,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, OpticalFrame, TruthFrame, UsFrameHeader,
+    em_flags, pixel_format, status, tool_flags,
 };
 
 use crate::foxglove::{self, View};
@@ -28,6 +28,7 @@ impl Recorded for ChannelKind {
         match self {
             ChannelKind::Optical => &layout::OPTICAL_FRAME,
             ChannelKind::Em => &layout::EM_FRAME,
+            ChannelKind::Imu => &layout::IMU_SAMPLE,
             ChannelKind::Truth => &layout::TRUTH_FRAME,
             ChannelKind::Fused => &layout::FUSED_POSE,
             ChannelKind::EngineStats => &layout::ENGINE_STATS,
@@ -41,6 +42,8 @@ impl Recorded for ChannelKind {
             ChannelKind::Fused => &[View::PoseInFrame, View::FrameTransform],
             ChannelKind::Optical | ChannelKind::Em | ChannelKind::Truth => &[View::FrameTransform],
             ChannelKind::Ultrasound => &[View::RawImage],
+            // Foxglove has no well-known IMU message: the raw layout is recorded.
+            ChannelKind::Imu => &[],
             ChannelKind::EngineStats | ChannelKind::Health => &[View::Log],
         }
     }
@@ -63,6 +66,8 @@ pub enum Sample {
     Optical(Box<OpticalFrame>),
     /// An EM frame.
     Em(Box<EmFrame>),
+    /// An IMU sample.
+    Imu(Box<ImuSample>),
     /// A ground-truth frame.
     Truth(Box<TruthFrame>),
     /// A fused pose.
@@ -81,6 +86,7 @@ impl Sample {
         match self {
             Sample::Optical(_) => ChannelKind::Optical,
             Sample::Em(_) => ChannelKind::Em,
+            Sample::Imu(_) => ChannelKind::Imu,
             Sample::Truth(_) => ChannelKind::Truth,
             Sample::Fused(_) => ChannelKind::Fused,
             Sample::Stats(_) => ChannelKind::EngineStats,
@@ -94,6 +100,7 @@ impl Sample {
         match self {
             Sample::Optical(s) => s.t_meas_ns(),
             Sample::Em(s) => s.t_meas_ns(),
+            Sample::Imu(s) => s.t_meas_ns(),
             Sample::Truth(s) => s.t_meas_ns(),
             Sample::Fused(s) => s.t_meas_ns(),
             Sample::Stats(s) => s.t_meas_ns(),
@@ -107,6 +114,7 @@ impl Sample {
         match self {
             Sample::Optical(s) => s.stamp.t_publish_ns,
             Sample::Em(s) => s.stamp.t_publish_ns,
+            Sample::Imu(s) => s.stamp.t_publish_ns,
             Sample::Truth(s) => s.stamp.t_publish_ns,
             Sample::Fused(s) => s.t_publish_ns,
             Sample::Stats(s) => s.t_publish_ns,
@@ -120,6 +128,7 @@ impl Sample {
         match self {
             Sample::Optical(s) => s.seq(),
             Sample::Em(s) => s.seq(),
+            Sample::Imu(s) => s.seq(),
             Sample::Truth(s) => s.seq(),
             Sample::Fused(s) => s.seq(),
             Sample::Stats(s) => s.seq(),
@@ -142,6 +151,7 @@ impl Sample {
         match self {
             Sample::Optical(s) => out.extend_from_slice(s.as_bytes()),
             Sample::Em(s) => out.extend_from_slice(s.as_bytes()),
+            Sample::Imu(s) => out.extend_from_slice(s.as_bytes()),
             Sample::Truth(s) => out.extend_from_slice(s.as_bytes()),
             Sample::Fused(s) => out.extend_from_slice(s.as_bytes()),
             Sample::Stats(s) => out.extend_from_slice(s.as_bytes()),
@@ -161,6 +171,7 @@ impl Sample {
         Ok(match kind {
             ChannelKind::Optical => Sample::Optical(Box::new(OpticalFrame::from_bytes(bytes)?)),
             ChannelKind::Em => Sample::Em(Box::new(EmFrame::from_bytes(bytes)?)),
+            ChannelKind::Imu => Sample::Imu(Box::new(ImuSample::from_bytes(bytes)?)),
             ChannelKind::Truth => Sample::Truth(Box::new(TruthFrame::from_bytes(bytes)?)),
             ChannelKind::Fused => Sample::Fused(Box::new(FusedPose::from_bytes(bytes)?)),
             ChannelKind::EngineStats => Sample::Stats(Box::new(EngineStats::from_bytes(bytes)?)),

@@ -43,8 +43,39 @@ pub const MT_DATA2: u8 = 0x36;
 pub const RESET: u8 = 0x40;
 /// Acknowledges [`RESET`].
 pub const RESET_ACK: u8 = 0x41;
-/// An error: one byte of error code, sometimes followed by details.
+/// An error: one byte of error code ([`error_name`]), sometimes followed by details.
 pub const ERROR: u8 = 0x42;
+/// A warning: a 4-byte code and details.
+pub const WARNING: u8 = 0x43;
+
+/// Error code 41 (`0x29`): the device produces more data than the line carries (its baud
+/// rate is too low for the output configuration).
+pub const ERROR_DATA_OVERFLOW: u8 = 0x29;
+
+/// What an error code of an [`ERROR`] message means (the codes Xsens' SDK and manuals
+/// document for the MTi family).
+pub fn error_name(code: u8) -> &'static str {
+    match code {
+        0x03 => "period invalid",
+        0x04 => "message invalid or not implemented",
+        0x1E => "timer overflow",
+        0x20 => "baud rate out of range",
+        0x21 => "invalid parameter",
+        0x28 => "device error",
+        ERROR_DATA_OVERFLOW => "data overflow: the output needs a faster line",
+        0x2A => "sample buffer full",
+        0x2B => "external trigger error",
+        0x2C => "sample stream ordering error",
+        0x2D => "power dip recovered",
+        0x2E => "over-current: the device shut down",
+        0x2F => "over-temperature",
+        0x30 => "battery low",
+        0x31 => "invalid filter profile",
+        0x32 => "stored settings invalid",
+        0x35 => "output configuration error",
+        _ => "unknown error",
+    }
+}
 
 /// The acknowledgement (or reply) id of a request id.
 pub const fn ack_of(request: u8) -> u8 {

@@ -27,10 +27,15 @@ pub mod id {
     pub const DELTA_V: u16 = 0x4010;
     /// Calibrated acceleration (gravity included), sensor frame, m/s^2.
     pub const ACCELERATION: u16 = 0x4020;
+    /// High-rate acceleration (the sensor's own rate, not through the strapdown
+    /// integration), sensor frame, m/s^2.
+    pub const ACCELERATION_HR: u16 = 0x4040;
     /// Calibrated rate of turn, sensor frame, rad/s.
     pub const RATE_OF_TURN: u16 = 0x8020;
     /// Orientation increment over the sample (strapdown integration), a quaternion.
     pub const DELTA_Q: u16 = 0x8030;
+    /// High-rate rate of turn, sensor frame, rad/s.
+    pub const RATE_OF_TURN_HR: u16 = 0x8040;
     /// Status word: u32 of flags.
     pub const STATUS_WORD: u16 = 0xE020;
 }
@@ -107,6 +112,10 @@ pub struct Mtdata2 {
     pub acceleration: Option<[f64; 3]>,
     /// [`id::RATE_OF_TURN`], rad/s.
     pub rate_of_turn: Option<[f64; 3]>,
+    /// [`id::ACCELERATION_HR`], m/s^2.
+    pub acceleration_hr: Option<[f64; 3]>,
+    /// [`id::RATE_OF_TURN_HR`], rad/s.
+    pub rate_of_turn_hr: Option<[f64; 3]>,
     /// [`id::DELTA_Q`], `[w, x, y, z]`.
     pub delta_q: Option<[f64; 4]>,
     /// [`id::STATUS_WORD`].
@@ -221,6 +230,8 @@ pub fn decode(data: &[u8]) -> Result<Mtdata2, Mtdata2Error> {
             id::DELTA_V => out.delta_v = Some(values(data_id, bytes)?),
             id::ACCELERATION => out.acceleration = Some(values(data_id, bytes)?),
             id::RATE_OF_TURN => out.rate_of_turn = Some(values(data_id, bytes)?),
+            id::ACCELERATION_HR => out.acceleration_hr = Some(values(data_id, bytes)?),
+            id::RATE_OF_TURN_HR => out.rate_of_turn_hr = Some(values(data_id, bytes)?),
             _ => out.unknown_items += 1,
         }
     }
@@ -261,6 +272,12 @@ pub fn encode(sample: &Mtdata2, out: &mut Vec<u8>) {
     }
     if let Some(q) = sample.delta_q {
         item(id::DELTA_Q, &floats(&q));
+    }
+    if let Some(a) = sample.acceleration_hr {
+        item(id::ACCELERATION_HR, &floats(&a));
+    }
+    if let Some(w) = sample.rate_of_turn_hr {
+        item(id::RATE_OF_TURN_HR, &floats(&w));
     }
     if let Some(status) = sample.status_word {
         item(id::STATUS_WORD, &status.to_be_bytes());
@@ -343,10 +360,12 @@ mod tests {
             rate_of_turn in arb_vector::<3>(),
             delta_q in arb_vector::<4>(),
             delta_v in arb_vector::<3>(),
+            acceleration_hr in arb_vector::<3>(),
+            rate_of_turn_hr in arb_vector::<3>(),
         ) {
             let sample = Mtdata2 {
                 packet_counter, sample_time_fine, quaternion, delta_v, acceleration,
-                rate_of_turn, delta_q, status_word,
+                rate_of_turn, delta_q, status_word, acceleration_hr, rate_of_turn_hr,
                 coordinates: quaternion.is_some().then_some(Coordinates::Enu),
                 unknown_items: 0,
             };

@@ -110,6 +110,98 @@ pub fn message_bytes(data_len: usize) -> usize {
     header + data_len + 1
 }
 
+/// The highest rate of an MTi 100-series' strapdown outputs (rate of turn, acceleration,
+/// their increments, orientation), Hz; lower rates are its integer divisions.
+pub const STRAPDOWN_BASE_HZ: u16 = 400;
+
+/// The fixed rate of its high-rate outputs ([`crate::mtdata2::id::RATE_OF_TURN_HR`],
+/// [`crate::mtdata2::id::ACCELERATION_HR`]), Hz.
+pub const HIGH_RATE_HZ: u16 = 1000;
+
+/// Why posebus cannot ask an MTi for an output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Error)]
+pub enum RateError {
+    /// Neither an integer division of 400 Hz nor the 1000 Hz of the high-rate outputs.
+    #[error(
+        "{0} Hz is not an MTi output rate: 400 Hz divided by a whole number (400, 200, 100, 80, 50, 40, 25, ...) or 1000 Hz (the high-rate outputs)"
+    )]
+    NotARate(u16),
+    /// The device's orientation comes at up to 400 Hz, not with the 1000 Hz outputs.
+    #[error("the MTi's orientation comes at up to 400 Hz: drop orientation or lower the rate")]
+    OrientationTooFast,
+}
+
+/// The output configuration posebus asks an MTi for at `rate_hz` messages per second: the
+/// packet counter, the 10 kHz sample time and the status word with every message; rate of
+/// turn and acceleration, with their increments (delta-q, delta-v) and optionally the
+/// orientation quaternion, at `rate_hz` (an integer division of 400 Hz); or at 1000 Hz the
+/// high-rate rate of turn and acceleration (the increments come at up to 400 Hz only).
+/// Every value as float32, orientation in ENU.
+///
+/// # Errors
+/// [`RateError`].
+///
+/// ```
+/// use posebus_xbus::output::{imu_outputs, mtdata2_len};
+/// let outputs = imu_outputs(400, false).unwrap();
+/// // counter 2, time 4, rate of turn 12, acceleration 12, delta-q 16, delta-v 12, status 4,
+/// // each after a 3-byte item header.
+/// assert_eq!(mtdata2_len(&outputs), 62 + 7 * 3);
+/// assert!(imu_outputs(300, false).is_err());
+/// assert_eq!(mtdata2_len(&imu_outputs(1000, false).unwrap()), 34 + 5 * 3);
+/// ```
+pub fn imu_outputs(rate_hz: u16, orientation: bool) -> Result<Vec<OutputSetting>, RateError> {
+    use crate::mtdata2::id;
+    let every = |data_id| OutputSetting {
+        data_id,
+        rate_hz: MAX_RATE,
+    };
+    let at = |data_id| OutputSetting { data_id, rate_hz };
+    let mut settings = vec![every(id::PACKET_COUNTER), every(id::SAMPLE_TIME_FINE)];
+    if rate_hz == HIGH_RATE_HZ {
+        if orientation {
+            return Err(RateError::OrientationTooFast);
+        }
+        settings.extend([at(id::RATE_OF_TURN_HR), at(id::ACCELERATION_HR)]);
+    } else if rate_hz > 0 && STRAPDOWN_BASE_HZ.is_multiple_of(rate_hz) {
+        settings.extend([
+            at(id::RATE_OF_TURN),
+            at(id::ACCELERATION),
+            at(id::DELTA_Q),
+            at(id::DELTA_V),
+        ]);
+        if orientation {
+            settings.push(at(id::QUATERNION));
+        }
+    } else {
+        return Err(RateError::NotARate(rate_hz));
+    }
+    settings.push(every(id::STATUS_WORD));
+    Ok(settings)
+}
+
+/// The data length of an `MTData2` message holding every item of `settings` (float32
+/// values, 3 bytes of item header each); items this crate does not know count as empty.
+pub fn mtdata2_len(settings: &[OutputSetting]) -> usize {
+    use crate::mtdata2::id;
+    settings
+        .iter()
+        .map(|s| {
+            3 + match s.data_id & 0xFFF0 {
+                id::PACKET_COUNTER => 2,
+                id::SAMPLE_TIME_FINE | id::SAMPLE_TIME_COARSE | id::STATUS_WORD => 4,
+                id::QUATERNION | id::DELTA_Q => 16,
+                id::ACCELERATION
+                | id::ACCELERATION_HR
+                | id::RATE_OF_TURN
+                | id::RATE_OF_TURN_HR
+                | id::DELTA_V => 12,
+                _ => 0,
+            }
+        })
+        .sum()
+}
+
 /// Why a line cannot carry an output.
 #[derive(Debug, Clone, Copy, PartialEq, Error)]
 #[error(

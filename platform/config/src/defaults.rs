@@ -68,6 +68,15 @@ pub const NDI_MARKER_POSITIONS: bool = true;
 /// `devices[].ndi.realtime.fifo_priority` when the table is absent.
 pub const NDI_FIFO_PRIORITY: i32 = 60;
 
+/// `devices[].rate_hz` of an IMU, Hz (the MTi 100-series' highest strapdown rate).
+pub const IMU_RATE_HZ: f64 = 400.0;
+/// `devices[].xsens.baud`: the line rate an MTi is set to, bit/s (the highest standard
+/// RS-232 rate; an MTi leaves the factory at 115200, which carries 100 Hz only).
+pub const XSENS_BAUD: u32 = 921_600;
+/// `devices[].xsens.reply_timeout_ms`: how long an acknowledgement, or the next sample
+/// beyond its period, may keep the driver waiting, ms.
+pub const XSENS_REPLY_TIMEOUT_MS: f64 = 500.0;
+
 /// `tools[].marker_sigma_mm`: marker noise per axis, mm.
 pub const MARKER_SIGMA_MM: f64 = 0.25;
 /// `tools[].em_calibration.em_sigma_mm`: EM position noise per axis, mm.

@@ -144,16 +144,19 @@ pub enum DeviceKind {
     Em,
     /// An ultrasound scanner's video (or any video source): frames.
     Ultrasound,
+    /// An inertial measurement unit on a tool: angular rate and specific force samples.
+    Imu,
 }
 
 impl DeviceKind {
-    /// The kind of the device's frame channel.
+    /// The kind of the device's channel.
     pub fn channel_kind(self) -> posebus_shm_schema::services::ChannelKind {
         use posebus_shm_schema::services::ChannelKind;
         match self {
             Self::Optical => ChannelKind::Optical,
             Self::Em => ChannelKind::Em,
             Self::Ultrasound => ChannelKind::Ultrasound,
+            Self::Imu => ChannelKind::Imu,
         }
     }
 }
@@ -161,7 +164,8 @@ impl DeviceKind {
 /// A tracking device.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Device {
-    /// Its name; its frames go to `posebus/<name>/frames`.
+    /// Its name; its frames go to `posebus/<name>/frames` (an IMU's samples to
+    /// `posebus/<name>/samples`).
     pub name: String,
     /// What it measures.
     pub kind: DeviceKind,
@@ -181,9 +185,12 @@ pub struct Device {
 }
 
 impl Device {
-    /// The service its frames are published on.
+    /// The service its frames (an IMU: its samples) are published on.
     pub fn service(&self) -> String {
-        posebus_shm_schema::services::device_frames(&self.name)
+        match self.kind {
+            DeviceKind::Imu => posebus_shm_schema::services::device_samples(&self.name),
+            _ => posebus_shm_schema::services::device_frames(&self.name),
+        }
     }
 }
 
@@ -196,6 +203,26 @@ pub enum Driver {
     Ndi(NdiDevice),
     /// `posebus-us` grabs video frames through OpenCV.
     Us(UsDevice),
+    /// `posebus-imu` reads an Xsens MTi over a serial line (the Xbus protocol).
+    Xsens(XsensDevice),
+}
+
+/// An Xsens MTi inertial measurement unit on a serial line, read by `posebus-imu`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct XsensDevice {
+    /// The serial device (`/dev/ttyUSB0`, or the link an emulator makes). A relative path is
+    /// relative to [`runtime_dir`].
+    pub port: PathBuf,
+    /// The line rate the device is set to, bits per second (an MTi keeps its rate across
+    /// power cycles; the driver opens the line at it and checks that the output fits).
+    pub baud: u32,
+    /// Also ask for the device's own orientation estimate (at rates up to 400 Hz).
+    pub orientation: bool,
+    /// How long the driver waits for an acknowledgement during configuration, and for the
+    /// next sample while measuring (beyond its period), ns.
+    pub reply_timeout_ns: u64,
+    /// The driver's scheduling (default: `SCHED_FIFO` 60 and locked memory when permitted).
+    pub realtime: RealtimeRequest,
 }
 
 /// A video source read by `posebus-us`.
@@ -423,6 +450,116 @@ fn runtime_base() -> PathBuf {
         .unwrap_or_else(std::env::temp_dir)
 }
 
+/// The device an emulator plays on its wire protocol.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EmulatedModel {
+    /// An NDI Combined API tracker.
+    Ndi(NdiModel),
+    /// An Xsens MTi inertial measurement unit.
+    Mti(MtiModel),
+}
+
+impl EmulatedModel {
+    /// The name in configuration files and on the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Ndi(model) => model.as_str(),
+            Self::Mti(model) => model.as_str(),
+        }
+    }
+}
+
+/// The Xsens MTi an emulator plays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MtiModel {
+    /// MTi-300 (the MTi 100-series: strapdown outputs up to 400 Hz, high-rate outputs at
+    /// 1000 Hz), with the error figures of its datasheet ([`ImuErrorModel::MTI_300`]).
+    Mti300,
+}
+
+impl MtiModel {
+    /// The name in configuration files and on the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Mti300 => "mti-300",
+        }
+    }
+
+    /// The model of a name.
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "mti-300" => Some(Self::Mti300),
+            _ => None,
+        }
+    }
+
+    /// The product code the device reports (`ReqProductCode`).
+    pub fn product_code(self) -> &'static str {
+        match self {
+            Self::Mti300 => "MTi-300-2A8G4",
+        }
+    }
+
+    /// The error figures of its datasheet.
+    pub fn errors(self) -> ImuErrorModel {
+        match self {
+            Self::Mti300 => ImuErrorModel::MTI_300,
+        }
+    }
+}
+
+/// How a simulated IMU errs, per sensor axis, one standard deviation.
+///
+/// The gyroscope and accelerometer each read `(1 + scale) * truth + bias + noise`: white
+/// noise of the given density (its standard deviation per sample is the density times the
+/// square root of the sample rate), a bias that starts at a random turn-on value and then
+/// walks so that its spread over 100 s is the in-run bias instability, and a fixed scale
+/// factor error.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuErrorModel {
+    /// Gyroscope noise density, rad/s per sqrt(Hz).
+    pub gyro_noise_rad_s_rt_hz: f64,
+    /// Gyroscope in-run bias instability, rad/s.
+    pub gyro_bias_instability_rad_s: f64,
+    /// Gyroscope turn-on bias, rad/s.
+    pub gyro_turn_on_bias_rad_s: f64,
+    /// Accelerometer noise density, mm/s^2 per sqrt(Hz).
+    pub accel_noise_mm_s2_rt_hz: f64,
+    /// Accelerometer in-run bias instability, mm/s^2.
+    pub accel_bias_instability_mm_s2: f64,
+    /// Accelerometer turn-on bias, mm/s^2.
+    pub accel_turn_on_bias_mm_s2: f64,
+    /// Scale factor error of both sensors (a fraction: 0.001 is 0.1 %).
+    pub scale_factor: f64,
+}
+
+impl ImuErrorModel {
+    /// No error at all (`errors = "none"`): the perfect IMU.
+    pub const NONE: Self = Self {
+        gyro_noise_rad_s_rt_hz: 0.0,
+        gyro_bias_instability_rad_s: 0.0,
+        gyro_turn_on_bias_rad_s: 0.0,
+        accel_noise_mm_s2_rt_hz: 0.0,
+        accel_bias_instability_mm_s2: 0.0,
+        accel_turn_on_bias_mm_s2: 0.0,
+        scale_factor: 0.0,
+    };
+
+    /// The MTi-300 (Movella datasheet, 2023): gyroscope 0.01 deg/s/sqrt(Hz) and 10 deg/h
+    /// in-run bias stability, accelerometer 60 ug/sqrt(Hz) and 15 ug. The datasheet gives no
+    /// turn-on bias or scale factor figure: 0.2 deg/s (Xsens quotes a gyroscope bias
+    /// repeatability of 0.5 deg/s over a year for the series), 2 mg and 0.1 % are assumed.
+    pub const MTI_300: Self = Self {
+        gyro_noise_rad_s_rt_hz: 0.01 * std::f64::consts::PI / 180.0,
+        gyro_bias_instability_rad_s: 10.0 / 3600.0 * std::f64::consts::PI / 180.0,
+        gyro_turn_on_bias_rad_s: 0.2 * std::f64::consts::PI / 180.0,
+        accel_noise_mm_s2_rt_hz: 60e-6 * posebus_shm_schema::STANDARD_GRAVITY_MM_S2,
+        accel_bias_instability_mm_s2: 15e-6 * posebus_shm_schema::STANDARD_GRAVITY_MM_S2,
+        accel_turn_on_bias_mm_s2: 2e-3 * posebus_shm_schema::STANDARD_GRAVITY_MM_S2,
+        scale_factor: 1e-3,
+    };
+}
+
 /// The simulated device model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimDevice {
@@ -433,8 +570,11 @@ pub struct SimDevice {
     /// How much faster the device's frame clock runs than the host clock, ppm.
     pub clock_drift_ppm: f64,
     /// The device an emulator plays on the wire (`model` in the file; devices with
-    /// `driver = "ndi"` only).
-    pub emulate: Option<NdiModel>,
+    /// `driver = "ndi"` or `driver = "xsens"`).
+    pub emulate: Option<EmulatedModel>,
+    /// How a simulated IMU errs (`errors = "datasheet"`, the default, or `"none"`); `None`
+    /// for the other kinds.
+    pub imu_errors: Option<ImuErrorModel>,
 }
 
 /// A tracked tool.
@@ -465,6 +605,8 @@ pub struct Tool {
     /// How long its pose stays valid on EM data alone, without optical markers since
     /// (`em_only_valid_ms`), ns.
     pub em_only_valid_ns: u64,
+    /// The IMU mounted on the tool (`imu_device`), if any.
+    pub imu_device: Option<String>,
 }
 
 impl Tool {
@@ -658,6 +800,8 @@ pub struct SceneTool {
     pub rotation_amplitude_rad: f64,
     /// Pose of the EM coil in the tool frame (X).
     pub tool_from_coil: PoseConfig,
+    /// Pose of the IMU's sensor frame in the tool frame (where the simulator mounts it).
+    pub tool_from_imu: PoseConfig,
     /// The tool tip in the tool frame, mm (the pivot point of the `pivot` trajectory).
     pub tip_mm: [f64; 3],
 }
@@ -943,11 +1087,11 @@ impl Deployment {
     }
 
     /// The devices the simulator emulates on their wire protocol, with the model it plays.
-    pub fn emulated_devices(&self) -> impl Iterator<Item = (&Device, NdiModel)> {
+    pub fn emulated_devices(&self) -> impl Iterator<Item = (&Device, EmulatedModel)> {
         self.devices
             .iter()
             .filter_map(|d| Some((d, d.sim.as_ref()?.emulate?)))
-            .filter(|(d, _)| matches!(d.driver, Driver::Ndi(_)))
+            .filter(|(d, _)| matches!(d.driver, Driver::Ndi(_) | Driver::Xsens(_)))
     }
 }
 

@@ -3,7 +3,7 @@
 use serde::Deserialize;
 use toml::Spanned;
 
-use crate::{DeviceKind, EstimatorKind, NdiModel, NdiReply, PixelFormat, TrajectoryKind};
+use crate::{DeviceKind, EstimatorKind, NdiReply, PixelFormat, TrajectoryKind};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -117,6 +117,7 @@ pub struct Device {
     pub sim: Option<SimDevice>,
     pub ndi: Option<NdiDevice>,
     pub us: Option<UsDevice>,
+    pub xsens: Option<XsensDevice>,
 }
 
 /// Which driver process reads a device.
@@ -126,6 +127,17 @@ pub enum DriverName {
     Sim,
     Ndi,
     Us,
+    Xsens,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct XsensDevice {
+    pub port: Spanned<String>,
+    pub baud: Option<Spanned<i64>>,
+    pub orientation: Option<bool>,
+    pub reply_timeout_ms: Option<Spanned<f64>>,
+    pub realtime: Option<Realtime>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -160,7 +172,8 @@ pub struct SimDevice {
     pub noise_mm: Option<Spanned<Vec<f64>>>,
     pub noise_deg: Option<Spanned<f64>>,
     pub clock_drift_ppm: Option<Spanned<f64>>,
-    pub model: Option<Spanned<NdiModel>>,
+    pub model: Option<Spanned<String>>,
+    pub errors: Option<Spanned<String>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -181,6 +194,7 @@ pub struct Tool {
     pub port_location: Option<Spanned<String>>,
     pub em_serial: Option<Spanned<String>>,
     pub em_port_location: Option<Spanned<String>>,
+    pub imu_device: Option<Spanned<String>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -234,6 +248,7 @@ pub struct SceneTool {
     pub center_mm: Option<Spanned<Vec<f64>>>,
     pub rotation_amplitude_deg: Option<Spanned<f64>>,
     pub tool_from_coil: Option<Pose>,
+    pub tool_from_imu: Option<Pose>,
     pub tip_mm: Option<Spanned<Vec<f64>>>,
 }
 

@@ -626,6 +626,7 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             DeviceKind::Optical => defaults::OPTICAL_RATE_HZ,
             DeviceKind::Em => defaults::EM_RATE_HZ,
             DeviceKind::Ultrasound => defaults::VIDEO_RATE_HZ,
+            DeviceKind::Imu => defaults::IMU_RATE_HZ,
         };
         let rate_hz = c.optional(
             &d.rate_hz,
@@ -647,26 +648,7 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
             Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
         )?;
         let emulate = match d.sim.as_ref().and_then(|s| s.model.as_ref()) {
-            Some(model) if model.get_ref().kind() != kind => {
-                return Err(c.at(
-                    model.span(),
-                    format!(
-                        "{key}.sim.model {:?} does not measure what kind says",
-                        model.get_ref().as_str()
-                    ),
-                ));
-            }
-            Some(model) if rate_hz > model.get_ref().max_rate_hz() => {
-                return Err(c.at(
-                    model.span(),
-                    format!(
-                        "{key}.sim.model {:?} tracks at up to {} Hz, the device says rate_hz = {rate_hz}",
-                        model.get_ref().as_str(),
-                        model.get_ref().max_rate_hz()
-                    ),
-                ));
-            }
-            Some(model) => Some(*model.get_ref()),
+            Some(model) => Some(resolve_emulated_model(c, model, kind, rate_hz, &key)?),
             None => None,
         };
         let is_video = kind == DeviceKind::Ultrasound;
@@ -707,7 +689,13 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                 if emulate.is_some() {
                     return Err(c.at(
                         d.driver.span(),
-                        format!("{key}.sim.model is for devices with driver = \"ndi\" that the simulator emulates"),
+                        format!("{key}.sim.model is for devices with driver = \"ndi\" or \"xsens\" that the simulator emulates"),
+                    ));
+                }
+                if kind == DeviceKind::Imu {
+                    return Err(c.at(
+                        d.driver.span(),
+                        format!("{key}: the simulator plays an IMU on its wire only: driver = \"xsens\" with [devices.sim] model = \"mti-300\""),
                     ));
                 }
                 Driver::Sim
@@ -721,11 +709,40 @@ fn resolve_devices(c: &Checker, raw_devices: &[raw::Device]) -> Result<Vec<Devic
                         ),
                     ));
                 };
+                if kind == DeviceKind::Imu {
+                    return Err(c.at(
+                        d.driver.span(),
+                        format!("{key}: kind = \"imu\" goes with driver = \"xsens\""),
+                    ));
+                }
                 Driver::Ndi(resolve_ndi(c, ndi, &key, d.driver.span())?)
             }
+            raw::DriverName::Xsens => {
+                let Some(xsens) = &d.xsens else {
+                    return Err(c.at(
+                        d.driver.span(),
+                        format!(
+                            "{key} has driver = \"xsens\" but no [devices.xsens] table with its port"
+                        ),
+                    ));
+                };
+                if kind != DeviceKind::Imu {
+                    return Err(c.at(
+                        d.kind.span(),
+                        format!("{key}: driver = \"xsens\" reads an IMU: kind = \"imu\""),
+                    ));
+                }
+                Driver::Xsens(resolve_xsens(c, xsens, &key, rate_hz, d.driver.span())?)
+            }
         };
+        if let (Some(xsens), false) = (&d.xsens, matches!(driver, Driver::Xsens(_))) {
+            return Err(c.at(
+                xsens.port.span(),
+                format!("{key}.xsens is for driver = \"xsens\""),
+            ));
+        }
         let sim = match (&d.sim, &driver) {
-            (None, Driver::Ndi(_) | Driver::Us(_)) => None,
+            (None, Driver::Ndi(_) | Driver::Us(_) | Driver::Xsens(_)) => None,
             (sim, _) => Some(resolve_sim_model(c, sim.as_ref(), kind, &key, emulate)?),
         };
         devices.push(Device {
@@ -746,7 +763,7 @@ fn resolve_sim_model(
     sim: Option<&raw::SimDevice>,
     kind: DeviceKind,
     key: &str,
-    emulate: Option<NdiModel>,
+    emulate: Option<EmulatedModel>,
 ) -> Result<SimDevice, ConfigError> {
     let noise_mm = match sim.and_then(|s| s.noise_mm.as_ref()) {
         Some(n) => {
@@ -758,8 +775,34 @@ fn resolve_sim_model(
         }
         None => match kind {
             DeviceKind::Optical => defaults::SIM_OPTICAL_NOISE_MM,
-            DeviceKind::Em | DeviceKind::Ultrasound => defaults::SIM_EM_NOISE_MM,
+            DeviceKind::Em | DeviceKind::Ultrasound | DeviceKind::Imu => defaults::SIM_EM_NOISE_MM,
         },
+    };
+    let errors = sim.and_then(|s| s.errors.as_ref());
+    let imu_errors = match (kind, errors) {
+        (DeviceKind::Imu, None) => Some(match emulate {
+            Some(EmulatedModel::Mti(model)) => model.errors(),
+            _ => ImuErrorModel::MTI_300,
+        }),
+        (DeviceKind::Imu, Some(e)) => Some(match e.get_ref().as_str() {
+            "datasheet" => match emulate {
+                Some(EmulatedModel::Mti(model)) => model.errors(),
+                _ => ImuErrorModel::MTI_300,
+            },
+            "none" => ImuErrorModel::NONE,
+            other => {
+                return Err(c.at(
+                    e.span(),
+                    format!(
+                        "{key}.sim.errors {other:?} is unknown: \"datasheet\" (the model's noise, bias and scale errors) or \"none\" (a perfect IMU)"
+                    ),
+                ));
+            }
+        }),
+        (_, Some(e)) => {
+            return Err(c.at(e.span(), format!("{key}.sim.errors is for IMU devices")));
+        }
+        (_, None) => None,
     };
     let noise_deg = c.optional(
         &sim.and_then(|s| s.noise_deg.clone()),
@@ -778,6 +821,128 @@ fn resolve_sim_model(
         noise_rad: noise_deg.to_radians(),
         clock_drift_ppm,
         emulate,
+        imu_errors,
+    })
+}
+
+/// `[devices.sim] model`: the device an emulator plays, which must measure what the device's
+/// kind says and reach its rate.
+fn resolve_emulated_model(
+    c: &Checker,
+    model: &Spanned<String>,
+    kind: DeviceKind,
+    rate_hz: f64,
+    key: &str,
+) -> Result<EmulatedModel, ConfigError> {
+    let name = model.get_ref().as_str();
+    let (emulated, model_kind, max_rate_hz) = if let Some(ndi) = NdiModel::parse(name) {
+        (EmulatedModel::Ndi(ndi), ndi.kind(), ndi.max_rate_hz())
+    } else if let Some(mti) = MtiModel::parse(name) {
+        (
+            EmulatedModel::Mti(mti),
+            DeviceKind::Imu,
+            f64::from(posebus_xbus::output::HIGH_RATE_HZ),
+        )
+    } else {
+        return Err(c.at(
+            model.span(),
+            format!(
+                "{key}.sim.model {name:?} is unknown (known: polaris, vega, vega-xt, lyra, aurora, mti-300)"
+            ),
+        ));
+    };
+    if model_kind != kind {
+        return Err(c.at(
+            model.span(),
+            format!("{key}.sim.model {name:?} does not measure what kind says"),
+        ));
+    }
+    if rate_hz > max_rate_hz {
+        return Err(c.at(
+            model.span(),
+            format!(
+                "{key}.sim.model {name:?} tracks at up to {max_rate_hz} Hz, the device says rate_hz = {rate_hz}"
+            ),
+        ));
+    }
+    Ok(emulated)
+}
+
+/// Line rates an MTi can be set to that Linux can set on a serial port.
+const XSENS_HOST_RATES: [u32; 7] = [9600, 19200, 38400, 57600, 115_200, 230_400, 460_800];
+
+fn resolve_xsens(
+    c: &Checker,
+    xsens: &raw::XsensDevice,
+    key: &str,
+    rate_hz: f64,
+    table: Range<usize>,
+) -> Result<XsensDevice, ConfigError> {
+    let path = PathBuf::from(xsens.port.get_ref());
+    if path.as_os_str().is_empty() {
+        return Err(c.at(
+            xsens.port.span(),
+            format!("{key}.xsens.port must not be empty"),
+        ));
+    }
+    let port = if path.is_relative() {
+        runtime_dir().join(path)
+    } else {
+        path
+    };
+    let (baud, baud_span) = match &xsens.baud {
+        None => (defaults::XSENS_BAUD, table.clone()),
+        Some(b) => {
+            let settable = u32::try_from(*b.get_ref())
+                .ok()
+                .filter(|r| XSENS_HOST_RATES.contains(r) || [921_600, 2_000_000].contains(r));
+            match settable {
+                Some(r) => (r, b.span()),
+                None => {
+                    return Err(c.at(
+                        b.span(),
+                        format!(
+                            "{key}.xsens.baud {} is not a rate an MTi and a Linux serial port share (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600, 2000000)",
+                            b.get_ref()
+                        ),
+                    ));
+                }
+            }
+        }
+    };
+    let orientation = xsens.orientation.unwrap_or(false);
+    let rate = rate_hz as u16;
+    if f64::from(rate) != rate_hz {
+        return Err(c.at(
+            table,
+            format!("{key}.rate_hz {rate_hz}: an MTi's output rate is a whole number of Hz"),
+        ));
+    }
+    let outputs = posebus_xbus::output::imu_outputs(rate, orientation)
+        .map_err(|e| c.at(table.clone(), format!("{key}.rate_hz: {e}")))?;
+    let data_len = posebus_xbus::output::mtdata2_len(&outputs);
+    posebus_xbus::output::check_line(data_len, u32::from(rate), baud)
+        .map_err(|e| c.at(baud_span, format!("{key}.xsens.baud: {e}")))?;
+    let reply_timeout_ms = c.optional(
+        &xsens.reply_timeout_ms,
+        defaults::XSENS_REPLY_TIMEOUT_MS,
+        &format!("{key}.xsens.reply_timeout_ms"),
+        Bounds::above(0.0, 60_000.0, "positive and at most 60000 ms"),
+    )?;
+    let realtime = match &xsens.realtime {
+        Some(_) => c.realtime(&xsens.realtime, &format!("{key}.xsens.realtime"))?,
+        None => RealtimeRequest {
+            fifo_priority: Some(defaults::NDI_FIFO_PRIORITY),
+            lock_memory: true,
+            ..RealtimeRequest::default()
+        },
+    };
+    Ok(XsensDevice {
+        port,
+        baud,
+        orientation,
+        reply_timeout_ns: defaults::ns_from_ms(reply_timeout_ms),
+        realtime,
     })
 }
 
@@ -1135,6 +1300,7 @@ fn resolve_tools(
             tip_mm,
             em_only_valid_ns: defaults::ns_from_ms(em_only_valid_ms),
             identity: resolve_identity(c, t.serial.as_ref(), t.port_location.as_ref(), &key, "")?,
+            imu_device: resolve_tool_imu(c, t, &key, devices)?,
         });
     }
     for device in devices {
@@ -1150,8 +1316,21 @@ fn resolve_tools(
                     .count(),
                 MAX_EM_SENSORS,
             ),
+            DeviceKind::Imu => (
+                tools
+                    .iter()
+                    .filter(|t| t.imu_device.as_deref() == Some(&device.name))
+                    .count(),
+                1,
+            ),
             DeviceKind::Ultrasound => continue,
         };
+        if device.kind == DeviceKind::Imu && count > max {
+            return Err(c.whole(format!(
+                "IMU {:?} is the imu_device of {count} tools; an IMU is mounted on one",
+                device.name
+            )));
+        }
         if count > max {
             return Err(c.whole(format!(
                 "device {:?} has {count} tools; a frame holds at most {max}",
@@ -1160,6 +1339,30 @@ fn resolve_tools(
         }
     }
     Ok(tools)
+}
+
+/// The IMU mounted on a tool (`imu_device`): an IMU of the deployment.
+fn resolve_tool_imu(
+    c: &Checker,
+    t: &raw::Tool,
+    key: &str,
+    devices: &[Device],
+) -> Result<Option<String>, ConfigError> {
+    let Some(imu) = &t.imu_device else {
+        return Ok(None);
+    };
+    let name = c.name(imu, &format!("{key}.imu_device"))?;
+    match devices.iter().find(|d| d.name == name) {
+        Some(d) if d.kind == DeviceKind::Imu => Ok(Some(name)),
+        Some(_) => Err(c.at(
+            imu.span(),
+            format!("{key}.imu_device {name:?} is not an IMU (kind = \"imu\")"),
+        )),
+        None => Err(c.at(
+            imu.span(),
+            format!("{key}.imu_device {name:?} is not a device of this deployment"),
+        )),
+    }
 }
 
 /// The EM sensor of a tool (`em_device`, `em_sensor`, `em_dof`, `em_calibration` and the
@@ -1361,6 +1564,7 @@ fn resolve_em_only_tool(
         tip_mm,
         em_only_valid_ns: 0,
         identity: ToolIdentity::default(),
+        imu_device: resolve_tool_imu(c, t, key, devices)?,
     })
 }
 
@@ -1716,6 +1920,10 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
                     Bounds::within(0.0, 90.0, "between 0 and 90 degrees"),
                 )?
                 .to_radians(),
+            tool_from_imu: match &s.tool_from_imu {
+                Some(p) => c.pose(p, &format!("{key}.tool_from_imu"))?,
+                None => PoseConfig::IDENTITY,
+            },
             tool_from_coil: match &s.tool_from_coil {
                 Some(p) => c.pose(p, &format!("{key}.tool_from_coil"))?,
                 // An EM-only tool's frame is its sensor's.

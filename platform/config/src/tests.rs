@@ -274,7 +274,10 @@ fn an_ndi_device_resolves_with_defaults_and_an_emulation_model() {
     );
     assert_eq!((ndi.reply, ndi.marker_positions), (NdiReply::Bx, true));
     assert_eq!(ndi.realtime.fifo_priority, Some(60));
-    assert_eq!(device.sim.as_ref().unwrap().emulate, Some(NdiModel::Vega));
+    assert_eq!(
+        device.sim.as_ref().unwrap().emulate,
+        Some(EmulatedModel::Ndi(NdiModel::Vega))
+    );
     assert_eq!(d.emulated_devices().count(), 1);
     assert!(!d.has_simulated_devices());
     // A relative port lives in the namespace's runtime directory.
@@ -388,7 +391,7 @@ fn bad_ndi_settings_are_refused_with_what_to_use_instead() {
                 "port = \"/dev/ttyS0\"",
                 "[devices.sim]\nmodel = \"spectra\"",
             ),
-            "unknown variant `spectra`, expected one of `polaris`, `vega`, `vega-xt`, `lyra`, `aurora`",
+            "devices[0].sim.model \"spectra\" is unknown (known: polaris, vega, vega-xt, lyra, aurora, mti-300)",
         ),
         (
             ndi_device("port = \"/dev/ttyS0\"\nbauds = 9600", ""),
@@ -1055,4 +1058,109 @@ fn em_only_tools_that_cannot_be_fused_are_refused_with_the_reason() {
     }
     // A 6-DoF sensor off the origin is fine: its roll is measured.
     resolve(&em_deployment(false, &format!("{sensor}{x_off_axis}"))).unwrap();
+}
+
+/// The minimal deployment with an MTi on the pointer: `device` goes into the IMU's
+/// `[[devices]]` table after its kind and driver, `xsens` into `[devices.xsens]`.
+fn imu_device(device: &str, xsens: &str, sim: &str) -> String {
+    let tool = minimal().replace(
+        "markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\n",
+        "markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\nimu_device = \"imu\"\n",
+    );
+    format!(
+        "[[devices]]\nname = \"imu\"\nkind = \"imu\"\ndriver = \"xsens\"\n{device}\n[devices.xsens]\nport = \"mti\"\n{xsens}\n{sim}\n{tool}"
+    )
+}
+
+#[test]
+fn an_imu_resolves_with_its_line_rate_checked_and_an_emulation_model() {
+    let d = resolve(&imu_device(
+        "rate_hz = 1000",
+        "",
+        "[devices.sim]\nmodel = \"mti-300\"\nclock_drift_ppm = 40",
+    ))
+    .unwrap();
+    let imu = d.device("imu").unwrap();
+    assert_eq!(imu.kind, DeviceKind::Imu);
+    assert_eq!(imu.service(), "posebus/imu/samples");
+    let Driver::Xsens(xsens) = &imu.driver else {
+        panic!("{:?}", imu.driver)
+    };
+    assert_eq!(xsens.baud, defaults::XSENS_BAUD);
+    assert!(xsens.port.ends_with("mti") && xsens.port.is_absolute());
+    let sim = imu.sim.as_ref().unwrap();
+    assert_eq!(sim.emulate, Some(EmulatedModel::Mti(MtiModel::Mti300)));
+    assert_eq!(sim.imu_errors, Some(ImuErrorModel::MTI_300));
+    assert_eq!(d.tools[0].imu_device.as_deref(), Some("imu"));
+    assert_eq!(d.emulated_devices().count(), 1);
+    // A perfect IMU for tests, at the default 400 Hz.
+    let d = resolve(&imu_device(
+        "",
+        "orientation = true",
+        "[devices.sim]\nmodel = \"mti-300\"\nerrors = \"none\"",
+    ))
+    .unwrap();
+    let imu = d.device("imu").unwrap();
+    assert_eq!(imu.rate_hz, 400.0);
+    assert_eq!(
+        imu.sim.as_ref().unwrap().imu_errors,
+        Some(ImuErrorModel::NONE)
+    );
+}
+
+#[test]
+fn bad_imu_settings_are_refused_with_the_reason() {
+    let cases = [
+        (
+            imu_device("rate_hz = 300", "", ""),
+            "300 Hz is not an MTi output rate",
+        ),
+        (
+            imu_device("rate_hz = 1000", "orientation = true", ""),
+            "orientation comes at up to 400 Hz",
+        ),
+        (
+            imu_device("rate_hz = 1000", "baud = 115200", ""),
+            "1000 messages/s of 54 bytes need 600000 baud",
+        ),
+        (
+            imu_device("", "baud = 1000000", ""),
+            "not a rate an MTi and a Linux serial port share",
+        ),
+        (
+            imu_device("", "", "[devices.sim]\nmodel = \"polaris\""),
+            "does not measure what kind says",
+        ),
+        (
+            imu_device(
+                "",
+                "",
+                "[devices.sim]\nmodel = \"mti-300\"\nerrors = \"some\"",
+            ),
+            "devices[0].sim.errors \"some\" is unknown",
+        ),
+        (
+            imu_device("", "", "").replace("driver = \"xsens\"", "driver = \"sim\""),
+            "the simulator plays an IMU on its wire only",
+        ),
+        (
+            imu_device("", "", "").replace("kind = \"imu\"", "kind = \"em\""),
+            "driver = \"xsens\" reads an IMU",
+        ),
+        (
+            imu_device("", "", "").replace("imu_device = \"imu\"", "imu_device = \"optical\""),
+            "tools[0].imu_device \"optical\" is not an IMU",
+        ),
+        (
+            format!(
+                "{}[[tools]]\nname = \"probe\"\noptical_device = \"optical\"\nmarkers_mm = [[0, 0, 0], [0, 40, 0], [30, 90, 0]]\nimu_device = \"imu\"\n",
+                imu_device("", "", "").replace("[scene]\n", "")
+            ),
+            "IMU \"imu\" is the imu_device of 2 tools",
+        ),
+    ];
+    for (text, expected) in cases {
+        let err = resolve(&text).unwrap_err().to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+    }
 }

@@ -4,13 +4,14 @@
 //! (the coil on the same tool, noise, an optional static distortion field).
 //!
 //! The scene knows nothing of channels, processes or wire protocols: a device model turns
-//! the truth at an instant into what that device would measure, and [`frames`] puts a
+//! the truth at an instant into what that device would measure (an IMU on a tool: [`imu`]), and [`frames`] puts a
 //! measurement into the schema's sample slots as a driver would. The simulator process
 //! (`posebus-sim`) publishes them or speaks a device's wire protocol with them; the
 //! evaluation, the benchmarks and the tests use the scene without any of that.
 #![deny(missing_docs)]
 
 pub mod frames;
+pub mod imu;
 pub mod trajectory;
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -23,6 +24,7 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 
+use crate::imu::{ImuErrors, ImuReading};
 use crate::trajectory::{Motion, Trajectory};
 
 /// One simulated tool.
@@ -43,6 +45,10 @@ pub struct SimTool {
     /// Its EM sensor is a 5-DoF coil: the EM tracker measures its position and axis and
     /// reports no roll (see [`without_roll`]).
     pub five_dof: bool,
+    /// Its IMU device, if one is mounted on it.
+    pub imu_device: Option<String>,
+    /// Where the IMU sits on the tool: the pose of its sensor frame in the tool frame.
+    pub tool_from_imu: Isometry3<f64>,
 }
 
 /// What an optical tracker measures of one tool.
@@ -91,6 +97,8 @@ pub struct SimDeviceModel {
     /// The noise and clock model.
     pub model: SimDevice,
     rng: StdRng,
+    /// An IMU's errors and their state.
+    imu: Option<ImuErrors>,
 }
 
 impl SimDeviceModel {
@@ -166,6 +174,10 @@ impl Scene {
                         .as_ref()
                         .map(|e| (e.device.clone(), e.sensor.clone())),
                     five_dof: tool.em.as_ref().is_some_and(|e| e.five_dof),
+                    imu_device: tool.imu_device.clone(),
+                    tool_from_imu: scene_tool
+                        .map(|s| pose(&s.tool_from_imu))
+                        .unwrap_or_else(Isometry3::identity),
                 }
             })
             .collect();
@@ -184,6 +196,9 @@ impl Scene {
                     direct: matches!(d.driver, Driver::Sim),
                     model: model.clone(),
                     rng: StdRng::seed_from_u64(scene.seed.wrapping_mul(31).wrapping_add(i as u64)),
+                    imu: model.imu_errors.map(|errors| {
+                        ImuErrors::new(errors, scene.seed.wrapping_mul(37).wrapping_add(i as u64))
+                    }),
                 })
             })
             .collect();
@@ -203,6 +218,38 @@ impl Scene {
             .trajectory
             .as_ref()
             .map(|t| t.motion_at(t_s))
+    }
+
+    /// The tool IMU device `device` rides on, if the scene moves one.
+    pub fn imu_tool(&self, device: usize) -> Option<usize> {
+        let name = &self.devices[device].name;
+        self.tools
+            .iter()
+            .position(|t| t.imu_device.as_ref() == Some(name) && t.trajectory.is_some())
+    }
+
+    /// What IMU device `device` reads at `t_s`, `interval_s` after its previous sample
+    /// (`None` when it rides on no moving tool, or the device is not an IMU).
+    pub fn measure_imu(&mut self, device: usize, t_s: f64, interval_s: f64) -> Option<ImuReading> {
+        let tool = &self.tools[self.imu_tool(device)?];
+        let truth = imu::true_reading(
+            tool.trajectory.as_ref()?,
+            &tool.tool_from_imu,
+            t_s,
+            interval_s,
+        );
+        Some(
+            self.devices[device]
+                .imu
+                .as_mut()?
+                .measure(&truth, interval_s),
+        )
+    }
+
+    /// The biases of IMU device `device` now: gyroscope (rad/s) and accelerometer (mm/s^2).
+    pub fn imu_biases(&self, device: usize) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let errors = self.devices[device].imu.as_ref()?;
+        Some((errors.gyro_bias(), errors.accel_bias()))
     }
 
     /// Markers of tool `tool` hidden by the occlusion schedule at `t_s`.

@@ -229,6 +229,7 @@ mod tests {
             center_mm: [0.0, 0.0, -1500.0],
             rotation_amplitude_rad: 0.2,
             tool_from_coil: PoseConfig::IDENTITY,
+            tool_from_imu: PoseConfig::IDENTITY,
             tip_mm: [0.0, -100.0, 0.0],
         }
     }

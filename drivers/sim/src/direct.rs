@@ -84,8 +84,9 @@ impl DirectSim {
             let publisher = match model.kind {
                 DeviceKind::Optical => DevicePublisher::Optical(Publisher::open(node, &service)?),
                 DeviceKind::Em => DevicePublisher::Em(Publisher::open(node, &service)?),
-                // Video devices have no simulator model (the configuration refuses one).
-                DeviceKind::Ultrasound => continue,
+                // Video devices have no simulator model (the configuration refuses one), and an
+                // IMU is only emulated on its wire.
+                DeviceKind::Ultrasound | DeviceKind::Imu => continue,
             };
             info!(device = model.name, %service, rate_hz = model.rate_hz, "simulating device");
             devices.push(DeviceState {

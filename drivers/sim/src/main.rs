@@ -9,10 +9,12 @@ use std::process::ExitCode;
 
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
-use posebus_config::{Deployment, DeploymentArgs, Driver, NdiModel};
+use posebus_config::{Deployment, DeploymentArgs, Driver, EmulatedModel, MtiModel, NdiModel};
 use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_sim::direct::{DirectSim, PROCESS};
+use posebus_sim::mti::device::MtiClock;
+use posebus_sim::mti::{self, MtiOptions};
 use posebus_sim::ndi::{self, EmulatorOptions, Endpoint, Fault};
 use posebus_sim::watertank::WaterTank;
 use posebus_sim::watertank_files::write_session;
@@ -33,6 +35,8 @@ enum Command {
     /// Emulate one NDI device (Polaris, Vega, Vega XT, Lyra, Aurora) on a pseudo-terminal
     /// or a TCP port.
     Ndi(NdiArgs),
+    /// Emulate one Xsens MTi inertial unit (on its deployment tool) on a pseudo-terminal.
+    Mti(MtiArgs),
     /// Write an NDI tool definition (.rom) for a marker geometry, for the emulator (which
     /// recognizes an uploaded tool by its file); a real device's tools come with NDI's
     /// files.
@@ -41,6 +45,30 @@ enum Command {
     /// video latency) as PLUS sequence files and an FFV1 video, then print what it wrote
     /// as JSON.
     Watertank(WatertankArgs),
+}
+
+#[derive(clap::Args)]
+struct MtiArgs {
+    /// Make this path a link to the terminal (the driver's `port`; default: the
+    /// deployment device's).
+    #[arg(long)]
+    link: Option<PathBuf>,
+    /// The deployment device it plays (default: the first emulated MTi).
+    #[arg(long)]
+    device: Option<String>,
+    /// The deployment whose scene drives it (same as --config).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// The first packet counter (e.g. 65000 to see it wrap).
+    #[arg(long, default_value_t = 0)]
+    counter_start: u16,
+    /// The first 10 kHz sample time (e.g. 863990000 to see it wrap after a day).
+    #[arg(long, default_value_t = 0)]
+    time_start: u32,
+    /// Inject a line fault: KIND@START_S+DURATION_S, KIND one of bit-flip, drop-byte,
+    /// truncate, silence, hang-up, garbage (repeatable).
+    #[arg(long = "fault")]
+    faults: Vec<Fault>,
 }
 
 #[derive(clap::Args)]
@@ -182,9 +210,14 @@ fn main() -> ExitCode {
         return posebus_rt::exit::from_run(write_rom(rom));
     }
     let mut deployment_args = args.deployment.clone();
-    if let Some(Command::Ndi(NdiArgs {
-        scene: Some(scene), ..
-    })) = &args.command
+    if let Some(
+        Command::Ndi(NdiArgs {
+            scene: Some(scene), ..
+        })
+        | Command::Mti(MtiArgs {
+            scene: Some(scene), ..
+        }),
+    ) = &args.command
     {
         deployment_args.config = Some(scene.clone());
     }
@@ -195,6 +228,7 @@ fn main() -> ExitCode {
     let until = args.deployment.until_ns(clock::now_ns());
     posebus_rt::exit::from_run(match args.command {
         Some(Command::Ndi(ndi)) => emulate_one(&deployment, ndi, until),
+        Some(Command::Mti(mti)) => emulate_mti(&deployment, mti, until),
         Some(Command::Watertank(_) | Command::Rom(_)) => unreachable!("handled above"),
         None => run(&deployment, until),
     })
@@ -209,26 +243,38 @@ fn run(deployment: &Deployment, until: Option<u64>) -> anyhow::Result<()> {
     let emulators: Vec<_> = deployment
         .emulated_devices()
         .map(|(device, model)| {
-            let Driver::Ndi(ndi) = &device.driver else {
-                unreachable!("emulated devices have an NDI driver")
-            };
-            let options = EmulatorOptions {
-                model,
-                device: device.name.clone(),
-                endpoint: Endpoint::of(&ndi.link),
-                frame_start: 0,
-                faults: Vec::new(),
-                late_plugs: Vec::new(),
-                swapped: None,
-                scene_t0_ns: t0,
-            };
-            let (deployment, shutdown) = (deployment.clone(), shutdown.clone());
+            let (deployment, stop) = (deployment.clone(), shutdown.clone());
+            let name = device.name.clone();
+            let emulate: Box<dyn FnOnce() -> anyhow::Result<()> + Send> =
+                match (model, &device.driver) {
+                    (EmulatedModel::Ndi(model), Driver::Ndi(ndi)) => {
+                        let options = EmulatorOptions {
+                            model,
+                            device: device.name.clone(),
+                            endpoint: Endpoint::of(&ndi.link),
+                            frame_start: 0,
+                            faults: Vec::new(),
+                            late_plugs: Vec::new(),
+                            swapped: None,
+                            scene_t0_ns: t0,
+                        };
+                        Box::new(move || ndi::run(&deployment, &options, &stop, until).map(drop))
+                    }
+                    (EmulatedModel::Mti(model), _) => {
+                        let options = MtiOptions::of(&deployment, &device.name, model, t0)?;
+                        Box::new(move || mti::run(&deployment, &options, &stop, until).map(drop))
+                    }
+                    (EmulatedModel::Ndi(_), _) => {
+                        unreachable!("an NDI model goes with an NDI driver")
+                    }
+                };
+            let shutdown = shutdown.clone();
             std::thread::Builder::new()
-                .name(format!("emulate-{}", device.name))
+                .name(format!("emulate-{name}"))
                 .spawn(move || {
-                    let result = ndi::run(&deployment, &options, &shutdown, until);
+                    let result = emulate();
                     if let Err(e) = &result {
-                        error!(device = options.device, "emulator failed: {e:#}");
+                        error!(device = name, "emulator failed: {e:#}");
                         shutdown.request();
                     }
                     result
@@ -278,6 +324,41 @@ fn emulate_one(deployment: &Deployment, args: NdiArgs, until: Option<u64>) -> an
         scene_t0_ns: clock::now_ns(),
     };
     ndi::run(deployment, &options, &shutdown, until)?;
+    Ok(())
+}
+
+fn emulate_mti(deployment: &Deployment, args: MtiArgs, until: Option<u64>) -> anyhow::Result<()> {
+    let shutdown = Shutdown::install()?;
+    let (device, model) = match &args.device {
+        Some(name) => {
+            let model = deployment
+                .emulated_devices()
+                .find_map(|(d, m)| match m {
+                    EmulatedModel::Mti(m) if d.name == *name => Some(m),
+                    _ => None,
+                })
+                .unwrap_or(MtiModel::Mti300);
+            (name.clone(), model)
+        }
+        None => deployment
+            .emulated_devices()
+            .find_map(|(d, m)| match m {
+                EmulatedModel::Mti(m) => Some((d.name.clone(), m)),
+                EmulatedModel::Ndi(_) => None,
+            })
+            .with_context(|| format!("no emulated MTi in {}", deployment.origin))?,
+    };
+    let mut options = MtiOptions::of(deployment, &device, model, clock::now_ns())?;
+    if let Some(link) = args.link {
+        options.link = link;
+    }
+    options.clock = MtiClock {
+        counter_start: args.counter_start,
+        time_start: args.time_start,
+        ..options.clock
+    };
+    options.faults = args.faults;
+    mti::run(deployment, &options, &shutdown, until)?;
     Ok(())
 }
 

@@ -135,7 +135,7 @@ impl Pty {
 
     /// Waits up to `timeout_ms` for bytes from the driver.
     pub fn wait_readable(&self, timeout: std::time::Duration) {
-        super::wait_readable(&[self.master.as_raw_fd()], timeout);
+        wait_readable(&[self.master.as_raw_fd()], timeout);
     }
 }
 
@@ -146,6 +146,33 @@ impl Drop for Pty {
         if std::fs::read_link(&self.link).is_ok_and(|target| target == self.slave_path) {
             let _ = std::fs::remove_file(&self.link);
         }
+    }
+}
+
+/// Waits up to `timeout` for one of `fds` to be readable (a negative descriptor is
+/// ignored).
+pub fn wait_readable(fds: &[RawFd], timeout: std::time::Duration) {
+    let mut polled: Vec<libc::pollfd> = fds
+        .iter()
+        .map(|&fd| libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        })
+        .collect();
+    let timeout = libc::timespec {
+        tv_sec: timeout.as_secs() as libc::time_t,
+        tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
+    };
+    // SAFETY: `polled` is a valid array of pollfd for the call's duration; the timeout is a
+    // valid timespec and no signal mask is given.
+    unsafe {
+        libc::ppoll(
+            polled.as_mut_ptr(),
+            polled.len() as libc::nfds_t,
+            &timeout,
+            std::ptr::null(),
+        );
     }
 }
 

@@ -9,7 +9,6 @@
 //! one connection at a time, replies at once, and injects the network's faults.
 
 pub mod device;
-pub mod pty;
 pub mod tcp;
 
 use std::collections::VecDeque;
@@ -26,9 +25,9 @@ use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use tracing::{info, warn};
 
+use crate::pty::Pty;
 use device::{EmulatedDevice, LatePlug};
 use posebus_scene::Scene;
-use pty::Pty;
 
 /// A fault the emulator injects on the line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -302,15 +301,15 @@ struct Emulation<'a> {
 }
 
 /// The faults of a run, by time since the emulator started.
-struct Schedule<'a> {
-    faults: &'a [Fault],
-    start_ns: u64,
-    jumps_made: usize,
+pub(crate) struct Schedule<'a> {
+    pub(crate) faults: &'a [Fault],
+    pub(crate) start_ns: u64,
+    pub(crate) jumps_made: usize,
 }
 
 impl Schedule<'_> {
     /// Whether a fault of `kind` is active at `now_ns`.
-    fn active(&self, kind: FaultKind, now_ns: u64) -> bool {
+    pub(crate) fn active(&self, kind: FaultKind, now_ns: u64) -> bool {
         let t_s = now_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
         self.faults.iter().any(|f| f.kind == kind && f.active(t_s))
     }
@@ -516,33 +515,6 @@ fn serve_terminal(
     Ok(())
 }
 
-/// Waits up to `timeout` for one of `fds` to be readable (a negative descriptor is
-/// ignored).
-pub(crate) fn wait_readable(fds: &[std::os::fd::RawFd], timeout: std::time::Duration) {
-    let mut polled: Vec<libc::pollfd> = fds
-        .iter()
-        .map(|&fd| libc::pollfd {
-            fd,
-            events: libc::POLLIN,
-            revents: 0,
-        })
-        .collect();
-    let timeout = libc::timespec {
-        tv_sec: timeout.as_secs() as libc::time_t,
-        tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
-    };
-    // SAFETY: `polled` is a valid array of pollfd for the call's duration; the timeout is a
-    // valid timespec and no signal mask is given.
-    unsafe {
-        libc::ppoll(
-            polled.as_mut_ptr(),
-            polled.len() as libc::nfds_t,
-            &timeout,
-            std::ptr::null(),
-        );
-    }
-}
-
 /// How long a runner may sleep: `limit`, or less when a stream's next frame is due sooner.
 fn idle_wait(
     device: &EmulatedDevice,
@@ -557,7 +529,7 @@ fn idle_wait(
 }
 
 /// Applies the line faults active now to one reply.
-fn corrupt(
+pub(crate) fn corrupt(
     bytes: &mut Vec<u8>,
     active: &impl Fn(FaultKind) -> bool,
     rng: &mut StdRng,

@@ -244,7 +244,7 @@ fn accept(stream: TcpStream) -> io::Result<Client> {
 
 /// Waits up to `timeout` for a connection to accept or bytes to read.
 fn wait_readable(listener: &TcpListener, stream: Option<&TcpStream>, timeout: Duration) {
-    super::wait_readable(
+    crate::pty::wait_readable(
         &[listener.as_raw_fd(), stream.map_or(-1, AsRawFd::as_raw_fd)],
         timeout,
     );

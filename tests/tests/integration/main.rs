@@ -8,6 +8,7 @@ mod cli;
 mod display;
 mod faults;
 mod igtl;
+mod imu;
 mod layers;
 mod monitor;
 mod ndi;

@@ -53,6 +53,7 @@ pub fn plan(
         let driver = match device.driver {
             Driver::Ndi(_) => Some(("ndi", "posebus-ndi")),
             Driver::Us(_) => Some(("us", "posebus-us")),
+            Driver::Xsens(_) => Some(("imu", "posebus-imu")),
             Driver::Sim => None,
         };
         if let Some((prefix, exe)) = driver {

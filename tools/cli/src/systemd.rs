@@ -208,6 +208,7 @@ fn realtime_of(deployment: &Deployment, planned: &Planned) -> Option<RealtimeReq
             .and_then(|d| match &d.driver {
                 Driver::Ndi(ndi) => Some(ndi.realtime),
                 Driver::Us(us) => Some(us.realtime),
+                Driver::Xsens(xsens) => Some(xsens.realtime),
                 Driver::Sim => None,
             })
     };

@@ -317,17 +317,28 @@ const EMULATOR_START_NS: u64 = 10_000_000_000;
 /// port accepts a connection), the simulator exits or [`EMULATOR_START_NS`] passes (then
 /// the drivers start anyway and report what they find).
 fn wait_for_emulated_links(deployment: &Deployment, simulator: &mut std::process::Child) {
-    let links: Vec<&NdiLink> = deployment
+    /// Where an emulated device is reached.
+    enum Reach<'a> {
+        /// A terminal's link.
+        Terminal(&'a Path),
+        /// A TCP port.
+        Tcp(&'a str, u16),
+    }
+    let endpoints: Vec<Reach<'_>> = deployment
         .emulated_devices()
         .filter_map(|(device, _)| match &device.driver {
-            Driver::Ndi(ndi) => Some(&ndi.link),
-            _ => None,
+            Driver::Ndi(ndi) => Some(match &ndi.link {
+                NdiLink::Serial { port, .. } => Reach::Terminal(port),
+                NdiLink::Tcp { host, port } => Reach::Tcp(host, *port),
+            }),
+            Driver::Xsens(xsens) => Some(Reach::Terminal(&xsens.port)),
+            Driver::Sim | Driver::Us(_) => None,
         })
         .collect();
-    let reachable = |link: &NdiLink| match link {
-        NdiLink::Serial { port, .. } => port.exists(),
+    let reachable = |endpoint: &Reach<'_>| match *endpoint {
+        Reach::Terminal(port) => port.exists(),
         // The emulator serves one connection at a time: this one closes at once.
-        NdiLink::Tcp { host, port } => (host.as_str(), *port)
+        Reach::Tcp(host, port) => (host, port)
             .to_socket_addrs()
             .ok()
             .and_then(|mut addresses| addresses.next())
@@ -340,7 +351,7 @@ fn wait_for_emulated_links(deployment: &Deployment, simulator: &mut std::process
             }),
     };
     let deadline = clock::now_ns() + EMULATOR_START_NS;
-    while !links.iter().all(|link| reachable(link))
+    while !endpoints.iter().all(reachable)
         && clock::now_ns() < deadline
         && simulator.try_wait().ok().flatten().is_none()
     {

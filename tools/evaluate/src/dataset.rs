@@ -174,6 +174,7 @@ pub fn record(setup: &Setup, class: TrajectoryKind, index: usize, seed: u64) -> 
         center_mm: center.into(),
         rotation_amplitude_rad: rng.random_range(8.0f64..20.0).to_radians(),
         tool_from_coil: setup.tool_from_coil,
+        tool_from_imu: PoseConfig::IDENTITY,
         tip_mm: [0.0, -100.0, 0.0],
     };
     let trajectory = Trajectory::new(&tool, rng.random());

@@ -1,0 +1,226 @@
+//! The IMU driver (`posebus-imu`) against the simulator's MTi emulator on a pseudo-terminal:
+//! the whole Xbus handshake from a device that is already measuring, then every sample at
+//! 100, 400 and 1000 Hz, across the wraps of the packet counter and the sample time, with
+//! the device's drifting clock measured; and line faults counted without a bad sample
+//! published.
+
+use std::time::Duration;
+
+use posebus_shm_schema::{ImuSample, imu_flags};
+use posebus_tests::{Namespace, Proc, Watchdog, summary_on_stop};
+use posebus_transport::Subscriber;
+use serde_json::Value;
+
+/// The injected drift of the MTi's clock, ppm.
+const DRIFT_PPM: f64 = 1000.0;
+
+/// An optical tracker and an MTi on the moving pointer, emulated at `rate_hz`.
+fn deployment(ns: &Namespace, rate_hz: u32) -> String {
+    let link = posebus_config::runtime_dir_for(&ns.prefix).join("mti");
+    format!(
+        r#"
+[[devices]]
+name = "optical"
+kind = "optical"
+driver = "sim"
+
+[[devices]]
+name = "imu"
+kind = "imu"
+driver = "xsens"
+rate_hz = {rate_hz}
+latency_ms = 1
+[devices.xsens]
+port = "{link}"
+baud = 921600
+[devices.sim]
+model = "mti-300"
+clock_drift_ppm = {DRIFT_PPM}
+
+[[tools]]
+name = "pointer"
+optical_device = "optical"
+markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0], [-25, 135, 10]]
+imu_device = "imu"
+
+[scene]
+[[scene.tools]]
+tool = "pointer"
+trajectory = "eight-shaped"
+period_s = 8
+amplitude_mm = 100
+center_mm = [0, 0, -1500]
+rotation_amplitude_deg = 15
+tool_from_imu = {{ position_mm = [10, 40, -5], orientation_wxyz = [0.9962, 0, 0.0872, 0] }}
+"#,
+        link = link.display()
+    )
+}
+
+/// What a subscriber saw of the IMU channel.
+#[derive(Default)]
+struct Seen {
+    samples: Vec<ImuSample>,
+    invalid: u64,
+}
+
+fn watch(subscriber: &mut Subscriber<ImuSample>, seen: &mut Seen, for_how_long: Duration) {
+    let end = std::time::Instant::now() + for_how_long;
+    while std::time::Instant::now() < end {
+        while let Ok(Some(sample)) = subscriber.receive_copy() {
+            if sample.validate().is_ok() {
+                seen.samples.push(sample);
+            } else {
+                seen.invalid += 1;
+            }
+        }
+        let _ = subscriber.wait(Duration::from_millis(5));
+    }
+}
+
+fn number(summary: &Value, key: &str) -> f64 {
+    summary[key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{key} in {summary}"))
+}
+
+/// Starts the emulator (counters just before their wraps) and, after its power-up (it is
+/// measuring with its factory configuration by then), the driver; watches for `seconds`.
+fn run(ns: &Namespace, rate_hz: u32, faults: &[&str], seconds: f64) -> (Seen, Value, Proc) {
+    let config = ns.file("deployment.toml", &deployment(ns, rate_hz));
+    let config = config.to_str().unwrap();
+    let mut args = vec![
+        "mti",
+        "--config",
+        config,
+        "--counter-start",
+        "65000",
+        "--time-start",
+        "863990000",
+    ];
+    for fault in faults {
+        args.extend(["--fault", fault]);
+    }
+    let emulator = ns.spawn("posebus-sim", &args);
+    std::thread::sleep(Duration::from_millis(800));
+    let node = ns.node("test");
+    let mut subscriber: Subscriber<ImuSample> =
+        Subscriber::open(&node, "posebus/imu/samples", 1024).expect("the IMU channel");
+    let mut driver = ns.spawn(
+        "posebus-imu",
+        &["--config", config, "--device", "imu", "--summary"],
+    );
+    let mut seen = Seen::default();
+    watch(&mut subscriber, &mut seen, Duration::from_secs_f64(seconds));
+    let summary = summary_on_stop(&mut driver);
+    watch(&mut subscriber, &mut seen, Duration::from_millis(100));
+    (seen, summary, emulator)
+}
+
+#[test]
+fn the_driver_configures_an_mti_and_publishes_every_sample_at_100_400_and_1000_hz() {
+    let _watchdog = Watchdog::start("imu rates", Duration::from_secs(120));
+    for rate_hz in [100u32, 400, 1000] {
+        let ns = Namespace::new(&format!("imu{rate_hz}"));
+        let (seen, summary, mut emulator) = run(&ns, rate_hz, &[], 7.0);
+        assert!(emulator.terminate().success(), "{}", emulator.stderr());
+        let what = format!("{rate_hz} Hz: {summary}");
+        assert_eq!(
+            summary["identity"]["product_code"], "MTi-300-2A8G4",
+            "{what}"
+        );
+        assert_eq!(summary["identity"]["firmware"], "1.8.2", "{what}");
+        for key in [
+            "samples_missed",
+            "rejected_samples",
+            "checksum_failures",
+            "reconnects",
+            "device_errors",
+        ] {
+            assert_eq!(number(&summary, key), 0.0, "{key}, {what}");
+        }
+        let rate = number(&summary, "rate_hz");
+        assert!((rate / f64::from(rate_hz) - 1.0).abs() < 0.05, "{what}");
+        // The emulator sends late by up to its half-millisecond wake-up: each of the two
+        // envelopes the drift rests on (a second of device time each, at least 3 s apart)
+        // may be off by that much, 1 ms over 4 s.
+        let drift = number(&summary, "device_clock_drift_ppm");
+        assert!((drift - DRIFT_PPM).abs() < 250.0, "{what}");
+        assert_eq!(seen.invalid, 0, "{what}");
+        let samples = &seen.samples;
+        assert_eq!(
+            samples.len() as f64,
+            number(&summary, "samples_published") - samples[0].stamp.seq as f64,
+            "every published sample was seen, {what}"
+        );
+        let ticks_ns = 1_000_000_000 / u64::from(rate_hz);
+        for pair in samples.windows(2) {
+            let (a, b) = (&pair[0], &pair[1]);
+            assert_eq!(b.stamp.seq, a.stamp.seq + 1, "{what}");
+            // Every packet, across the 16-bit counter's wrap and the day's wrap of the
+            // sample time.
+            assert_eq!(b.stamp.device_frame, a.stamp.device_frame + 1, "{what}");
+            assert_eq!(b.device_time_ns, a.device_time_ns + ticks_ns, "{what}");
+            assert!(b.stamp.t_meas_ns > a.stamp.t_meas_ns, "{what}");
+            assert!(b.stamp.t_meas_ns <= b.stamp.t_arrival_ns, "{what}");
+        }
+        let last = samples.last().unwrap();
+        assert!(
+            last.stamp.device_frame > 65_536,
+            "the counter wrapped, {what}"
+        );
+        assert!(
+            last.device_time_ns > 86_400_000_000_000,
+            "the sample time wrapped, {what}"
+        );
+        let expected = if rate_hz == 1000 {
+            imu_flags::RATE_VALID | imu_flags::ACCELERATION_VALID | imu_flags::HIGH_RATE
+        } else {
+            imu_flags::RATE_VALID | imu_flags::ACCELERATION_VALID | imu_flags::DELTA_VALID
+        };
+        assert!(samples.iter().all(|s| s.flags == expected), "{what}");
+        // The pointer moves: its rate of turn is no constant.
+        let spread = samples
+            .iter()
+            .map(|s| s.angular_velocity_rad_s[0])
+            .fold((f64::MAX, f64::MIN), |(lo, hi), w| (lo.min(w), hi.max(w)));
+        assert!(spread.1 - spread.0 > 0.05, "{what}");
+    }
+}
+
+#[test]
+fn line_faults_are_counted_and_no_bad_sample_is_published() {
+    let _watchdog = Watchdog::start("imu faults", Duration::from_secs(60));
+    let ns = Namespace::new("imufault");
+    let (seen, summary, mut emulator) = run(
+        &ns,
+        400,
+        &["bit-flip@2.5+1", "garbage@4+1", "silence@5.5+1.2"],
+        10.0,
+    );
+    assert!(emulator.terminate().success(), "{}", emulator.stderr());
+    assert_eq!(seen.invalid, 0, "{summary}");
+    assert!(number(&summary, "checksum_failures") > 0.0, "{summary}");
+    assert!(number(&summary, "skipped_bytes") > 0.0, "{summary}");
+    assert!(number(&summary, "samples_missed") > 0.0, "{summary}");
+    // The silence outlasts the reply timeout: the driver starts a new session.
+    assert!(number(&summary, "reconnects") >= 1.0, "{summary}");
+    // Samples flow again after the faults: over the last 1.5 s, at the rate.
+    let end = seen.samples.last().unwrap().stamp.t_meas_ns;
+    let recent = seen
+        .samples
+        .iter()
+        .filter(|s| s.stamp.t_meas_ns + 1_500_000_000 > end)
+        .count();
+    assert!(
+        recent > 540,
+        "{recent} samples in the last 1.5 s: {summary}"
+    );
+    for pair in seen.samples.windows(2) {
+        assert_eq!(pair[1].stamp.seq, pair[0].stamp.seq + 1, "{summary}");
+        assert!(
+            pair[1].stamp.t_meas_ns > pair[0].stamp.t_meas_ns,
+            "{summary}"
+        );
+    }
+}

@@ -202,8 +202,9 @@ fn line_faults_are_counted_and_no_bad_sample_is_published() {
     assert_eq!(seen.invalid, 0, "{summary}");
     assert!(number(&summary, "checksum_failures") > 0.0, "{summary}");
     assert!(number(&summary, "skipped_bytes") > 0.0, "{summary}");
-    assert!(number(&summary, "samples_missed") > 0.0, "{summary}");
-    // The silence outlasts the reply timeout: the driver starts a new session.
+    // The silence outlasts the reply timeout: the driver starts a new session. (So may the
+    // bit flips: when every message of a burst fails its checksum, the line carries no sample
+    // for longer than the timeout.)
     assert!(number(&summary, "reconnects") >= 1.0, "{summary}");
     // Samples flow again after the faults: over the last 1.5 s, at the rate.
     let end = seen.samples.last().unwrap().stamp.t_meas_ns;

@@ -84,6 +84,15 @@ fn number(summary: &Value, key: &str) -> f64 {
         .unwrap_or_else(|| panic!("{key} in {summary}"))
 }
 
+fn vector(value: &Value) -> Vec<f64> {
+    value
+        .as_array()
+        .unwrap_or_else(|| panic!("an array: {value}"))
+        .iter()
+        .map(|v| v.as_f64().expect("a number"))
+        .collect()
+}
+
 /// Starts the emulator (counters just before their wraps) and, after its power-up (it is
 /// measuring with its factory configuration by then), the driver; watches for `seconds`.
 fn run(ns: &Namespace, rate_hz: u32, faults: &[&str], seconds: f64) -> (Seen, Value, Proc) {
@@ -222,6 +231,98 @@ fn line_faults_are_counted_and_no_bad_sample_is_published() {
         assert!(
             pair[1].stamp.t_meas_ns > pair[0].stamp.t_meas_ns,
             "{summary}"
+        );
+    }
+}
+
+#[test]
+fn imu_to_tool_calibration_from_a_recording_recovers_the_emulators_mount() {
+    let _watchdog = Watchdog::start("imu calibration", Duration::from_secs(90));
+    let ns = Namespace::new("imucal");
+    // A quicker motion than the default (3 s period, 30 degrees) so that half a second
+    // turns the tool by 10 degrees or more and the lever arm shows in the accelerations.
+    let text = deployment(&ns, 400)
+        .replace("period_s = 8", "period_s = 3")
+        .replace("rotation_amplitude_deg = 15", "rotation_amplitude_deg = 30");
+    let config = ns.file("deployment.toml", &text);
+    let config = config.to_str().unwrap();
+    let recording = posebus_tests::bin_dir()
+        .join("test-files")
+        .join(format!("{}imu.mcap", ns.prefix));
+    let mut sim = ns.spawn("posebus-sim", &["--config", config]);
+    std::thread::sleep(Duration::from_millis(800));
+    let mut driver = ns.spawn("posebus-imu", &["--config", config, "--device", "imu"]);
+    let mut record = ns.spawn(
+        "posebus",
+        &[
+            "record",
+            "-o",
+            recording.to_str().unwrap(),
+            "--services",
+            "posebus/optical/frames",
+            "posebus/imu/samples",
+            "--no-views",
+            "--duration",
+            "15",
+        ],
+    );
+    let recorded = record.wait_timeout(Duration::from_secs(40));
+    assert!(
+        recorded.is_some_and(|status| status.success()),
+        "{}",
+        record.stderr()
+    );
+    assert!(driver.terminate().success(), "{}", driver.stderr());
+    assert!(sim.terminate().success(), "{}", sim.stderr());
+    let out = ns
+        .command("posebus")
+        .args(["calibrate", "imu", "--recording"])
+        .arg(&recording)
+        .args(["--tool", "pointer"])
+        .output()
+        .expect("posebus calibrate imu");
+    let _ = std::fs::remove_file(&recording);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let c: Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let q = vector(&c["tool_from_imu"]["orientation_wxyz"]);
+    let found = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        q[0], q[1], q[2], q[3],
+    ));
+    let truth = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        0.9962, 0.0, 0.0872, 0.0,
+    ));
+    // Bounds from the emulator's errors: optical orientation noise (0.25 mm markers about
+    // 100 mm apart: about 3 mrad per pose, averaged over some 50 motions), the gyroscope's
+    // 0.2 deg/s turn-on bias (estimated and removed; before, 2 mrad per motion) and its
+    // 0.1 % scale factor (0.5 mrad on a half-radian motion): well within 10 mrad.
+    assert!(found.angle_to(&truth) < 0.01, "{c}");
+    // The driver subtracts the 1 ms latency the deployment states, which is the emulator's
+    // processing time: what is left is the IMU frame clock's wander (under 1 ms measured),
+    // the 1 ms grid of the lag search and the NCC peak's spread on 15 s of noisy optical
+    // rates (runs here found -1.3 and +3.3 ms): within 5 ms.
+    assert!(number(&c, "imu_lag_s").abs() < 0.005, "{c}");
+    assert!(number(&c, "lag_quality") > 0.9, "{c}");
+    // Gravity: 9806.65 mm/s^2 down the tracker's y axis, within the accelerometer's 2 mg
+    // turn-on bias and 0.1 % scale error (about 30 mm/s^2) and the fit's noise.
+    let g = vector(&c["gravity_tracker_mm_s2"]);
+    let gravity = nalgebra::Vector3::new(g[0], g[1], g[2]);
+    assert!(
+        (gravity - nalgebra::Vector3::new(0.0, -9806.65, 0.0)).norm() < 60.0,
+        "{c}"
+    );
+    // The lever arm, when the fit says it is observable: within four of its standard
+    // deviations (at most 3 mm) of where the scene mounts the IMU.
+    if c["lever_arm_observable"] == true {
+        let p = vector(&c["tool_from_imu"]["position_mm"]);
+        let lever = nalgebra::Vector3::new(p[0], p[1], p[2]);
+        let sigma = number(&c, "lever_arm_sigma_mm");
+        assert!(
+            (lever - nalgebra::Vector3::new(10.0, 40.0, -5.0)).norm() < 4.0 * sigma + 1.0,
+            "{c}"
         );
     }
 }

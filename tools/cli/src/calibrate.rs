@@ -34,6 +34,9 @@ pub enum Calibration {
     HandEye(HandEyeArgs),
     /// Pivot calibration of a tool's tip.
     Pivot(PivotArgs),
+    /// An IMU on a tool from a posebus recording: its rotation (and lever arm where
+    /// observable), its time offset, gravity and its biases; prints JSON.
+    Imu(crate::calibrate_imu::ImuArgs),
     /// The time offset between two streams (tracker and ultrasound video, or two pose
     /// streams) from PLUS sequence files; prints JSON with `lag_s`.
     Temporal(crate::temporal::TemporalArgs),
@@ -135,6 +138,7 @@ pub fn run(calibration: &Calibration) -> ExitCode {
     let result = match calibration {
         Calibration::HandEye(args) => hand_eye(args),
         Calibration::Pivot(args) => pivot_calibration(args),
+        Calibration::Imu(args) => crate::calibrate_imu::run(args).map_err(Failure::Input),
         Calibration::Temporal(args) => crate::temporal::run(args).map_err(|f| match f {
             crate::temporal::Failure::Input(message) => Failure::Input(message),
             crate::temporal::Failure::Runtime(e) => Failure::Runtime(e),

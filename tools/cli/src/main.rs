@@ -12,6 +12,7 @@
 //! - `posebus record`, `replay`, `fuse-offline` and `inspect` work with MCAP recordings.
 
 mod calibrate;
+mod calibrate_imu;
 mod echo;
 mod evaluate;
 mod fuse_offline;

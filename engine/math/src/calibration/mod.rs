@@ -1,6 +1,7 @@
 //! Spatial calibration: the OTS-EM calibration `A X = Y B` ([`ax_yb`]), hand-eye `A X = X B`
-//! ([`hand_eye`]) and pivot calibration of a tool tip ([`pivot`]); temporal calibration:
-//! the lag between two streams of the same motion ([`temporal`]).
+//! ([`hand_eye`]), an IMU on a tool ([`imu`]) and pivot calibration of a tool tip
+//! ([`pivot`]); temporal calibration: the lag between two streams of the same motion
+//! ([`temporal`]).
 //!
 //! Pure math on rigid transforms (millimetres, radians): no I/O, no clock. Calibration runs
 //! at setup, never in a tick, so these functions may allocate. Every solver checks its input
@@ -9,6 +10,7 @@
 
 pub mod ax_yb;
 pub mod hand_eye;
+pub mod imu;
 pub mod pivot;
 pub mod temporal;
 

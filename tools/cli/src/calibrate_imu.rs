@@ -1,0 +1,140 @@
+//! `posebus calibrate imu --recording F.mcap`: the IMU-to-tool calibration
+//! ([`posebus_math::calibration::imu`]) from a posebus recording of the tool moving freely:
+//! the tool's optical poses from its tracker's frames, the IMU's samples from its channel.
+//! Prints the calibration as JSON.
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::Vector3;
+use posebus_math::calibration::imu::{self, ImuReading, ToolPose};
+use posebus_math::geometry::isometry_from_parts;
+use posebus_record::reader::{Strictness, scan};
+use posebus_record::sample::{ChannelKind, Sample};
+use posebus_shm_schema::{imu_flags, tool_flags};
+use serde_json::json;
+
+/// Arguments of `posebus calibrate imu`.
+#[derive(clap::Args)]
+pub struct ImuArgs {
+    /// A posebus MCAP recording (`posebus record`) with the tool's optical frames and the
+    /// IMU's samples.
+    #[arg(long)]
+    recording: PathBuf,
+    /// The tool the IMU is mounted on (its name in the optical frames).
+    #[arg(long)]
+    tool: String,
+    /// The IMU's channel (default: the recording's only IMU channel).
+    #[arg(long)]
+    imu: Option<String>,
+}
+
+/// Runs the calibration; `Err` holds what to tell the user (bad input).
+pub fn run(args: &ImuArgs) -> Result<(), String> {
+    let (poses, readings, imu_topic) = read(&args.recording, &args.tool, args.imu.as_deref())?;
+    let c = imu::calibrate(&poses, &readings).map_err(|e| e.to_string())?;
+    let q = c.tool_from_imu;
+    let v = |v: Vector3<f64>| json!([v.x, v.y, v.z]);
+    let out = json!({
+        "tool": args.tool,
+        "imu": imu_topic,
+        "poses": poses.len(),
+        "imu_samples": readings.len(),
+        "imu_lag_s": c.imu_lag_s,
+        "lag_quality": c.lag_quality,
+        "tool_from_imu": {
+            "orientation_wxyz": [q.w, q.i, q.j, q.k],
+            "position_mm": c.lever_arm_mm.map(v),
+        },
+        "lever_arm_observable": c.lever_arm_mm.is_some(),
+        "lever_arm_sigma_mm": if c.lever_arm_sigma_mm.is_finite() { json!(c.lever_arm_sigma_mm) } else { json!(null) },
+        "gyro_bias_rad_s": v(c.gyro_bias_rad_s),
+        "accel_bias_mm_s2": v(c.accel_bias_mm_s2),
+        "gravity_tracker_mm_s2": v(c.gravity_tracker_mm_s2),
+        "rate_residual_rad_s": c.rate_residual_rad_s,
+        "force_residual_mm_s2": c.force_residual_mm_s2,
+        "motions_used": c.motions_used,
+    });
+    println!("{out}");
+    Ok(())
+}
+
+/// The tool's poses and the IMU's samples of a recording, times in seconds from the first
+/// pose.
+fn read(
+    path: &Path,
+    tool: &str,
+    imu_topic: Option<&str>,
+) -> Result<(Vec<ToolPose>, Vec<ImuReading>, String), String> {
+    let mut poses = Vec::new();
+    let mut readings = Vec::new();
+    let mut imu_topics = std::collections::BTreeSet::new();
+    let mut t0: Option<u64> = None;
+    let seconds = |t: u64, t0: u64| (t as f64 - t0 as f64) * 1e-9;
+    scan(path, Strictness::Strict, |m| {
+        match m.channel.kind {
+            Some(ChannelKind::Optical) => {
+                if let Ok(Sample::Optical(frame)) = Sample::from_raw(ChannelKind::Optical, m.data) {
+                    let found = frame.tools().iter().find(|t| {
+                        t.name.as_str() == Some(tool) && t.flags & tool_flags::TRANSFORM_VALID != 0
+                    });
+                    if let Some(t) = found {
+                        let start = *t0.get_or_insert(frame.stamp.t_meas_ns);
+                        poses.push(ToolPose {
+                            t_s: seconds(frame.stamp.t_meas_ns, start),
+                            tracker_from_tool: isometry_from_parts(
+                                &t.tracker_from_tool.position_mm,
+                                &t.tracker_from_tool.orientation_wxyz,
+                            ),
+                        });
+                    }
+                }
+            }
+            Some(ChannelKind::Imu) => {
+                imu_topics.insert(m.channel.topic.clone());
+                if imu_topic.is_some_and(|wanted| wanted != m.channel.topic) {
+                    return true;
+                }
+                if let Ok(Sample::Imu(s)) = Sample::from_raw(ChannelKind::Imu, m.data) {
+                    let both = imu_flags::RATE_VALID | imu_flags::ACCELERATION_VALID;
+                    if s.flags & both == both {
+                        readings.push((m.channel.topic.clone(), s.stamp.t_meas_ns, *s));
+                    }
+                }
+            }
+            _ => {}
+        }
+        true
+    })
+    .map_err(|e| e.to_string())?;
+    let topic = match (imu_topic, imu_topics.len()) {
+        (Some(wanted), _) => wanted.to_string(),
+        (None, 1) => imu_topics.into_iter().next().expect("one"),
+        (None, 0) => return Err(format!("{}: no IMU channel", path.display())),
+        (None, _) => {
+            return Err(format!(
+                "{}: several IMU channels ({}): name one with --imu",
+                path.display(),
+                imu_topics.into_iter().collect::<Vec<_>>().join(", ")
+            ));
+        }
+    };
+    let Some(t0) = t0 else {
+        return Err(format!(
+            "{}: no optical frame with a pose of tool {tool:?}",
+            path.display()
+        ));
+    };
+    let mut imu: Vec<ImuReading> = readings
+        .into_iter()
+        .filter(|(t, _, _)| *t == topic)
+        .map(|(_, t, s)| ImuReading {
+            t_s: seconds(t, t0),
+            angular_velocity_rad_s: Vector3::from(s.angular_velocity_rad_s),
+            specific_force_mm_s2: Vector3::from(s.specific_force_mm_s2),
+        })
+        .collect();
+    // A recording's messages are in log order: sort by measurement time.
+    imu.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+    poses.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+    Ok((poses, imu, topic))
+}

@@ -12,6 +12,9 @@ use rand::{RngExt, SeedableRng};
 
 /// Step of the central differences that give velocities, s.
 const DIFF_STEP_S: f64 = 1e-4;
+/// How long the velocity step of [`TrajectoryKind::VelocityStep`] takes to reach its
+/// velocity (and to stop), s.
+const STEP_RAMP_S: f64 = 0.02;
 
 /// The true state of a tool at one instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -99,6 +102,19 @@ impl Trajectory {
                 let x = a * phase.sin();
                 Vector3::new(x, 0.3 * a * (3.0 * PI * x / a.max(1e-9)).sin(), 0.0)
             }
+            TrajectoryKind::VelocityStep => {
+                let period = 2.0 * PI / w;
+                Vector3::new(velocity_step(a, period, t_s.rem_euclid(period)), 0.0, 0.0)
+            }
+            TrajectoryKind::Tremor => {
+                // No drift in depth: the tremor alone.
+                return self.center_mm
+                    + a * Vector3::new(
+                        phase.sin(),
+                        0.6 * (phase + 1.0).sin(),
+                        0.3 * (phase + 2.0).sin(),
+                    );
+            }
             // Their poses come from `pose_at` directly.
             TrajectoryKind::Stations | TrajectoryKind::Pivot => {
                 return self.pose_at(t_s).translation.vector;
@@ -106,7 +122,10 @@ impl Trajectory {
         };
         // Every class also drifts a little in depth, as a hand does.
         let depth = Vector3::new(0.0, 0.0, 0.1 * a * (0.5 * phase + 1.0).sin());
-        let depth = if self.kind == TrajectoryKind::Random {
+        let depth = if matches!(
+            self.kind,
+            TrajectoryKind::Random | TrajectoryKind::VelocityStep
+        ) {
             Vector3::zeros()
         } else {
             depth
@@ -117,6 +136,10 @@ impl Trajectory {
     /// Orientation of the tool at `t_s` for the periodic classes: a bounded oscillation
     /// about the mean orientation (tool z axis towards the optical tracker).
     fn orientation_at(&self, t_s: f64) -> UnitQuaternion<f64> {
+        if self.kind == TrajectoryKind::VelocityStep {
+            // A jolt of the position alone.
+            return UnitQuaternion::identity();
+        }
         let (r, w) = (self.rotation_amplitude_rad, self.omega);
         let rotvec = Vector3::new(
             r * (w * t_s).sin(),
@@ -200,6 +223,35 @@ impl Trajectory {
             velocity_mm_s: velocity,
             angular_velocity_rad_s: angular,
         }
+    }
+}
+
+/// The position along the step's axis `tau` into a period of [`TrajectoryKind::VelocityStep`]:
+/// still at 0 for half the period; a quarter period at a constant velocity that carries it
+/// to `a`, reached and left in [`STEP_RAMP_S`] (a smoothstep of the velocity, integrated in
+/// closed form); a smoothstep back to 0 over the last quarter.
+fn velocity_step(a: f64, period: f64, tau: f64) -> f64 {
+    let (quarter, d) = (period / 4.0, STEP_RAMP_S.min(period / 16.0));
+    // The integral of smoothstep(s / d) from 0 to s.
+    let ramp = |s: f64| {
+        if s <= 0.0 {
+            0.0
+        } else if s < d {
+            let x = s / d;
+            d * (x * x * x - 0.5 * x * x * x * x)
+        } else {
+            s - 0.5 * d
+        }
+    };
+    let v = a / (quarter - d);
+    if tau < 2.0 * quarter {
+        0.0
+    } else if tau < 3.0 * quarter {
+        let u = tau - 2.0 * quarter;
+        v * (ramp(u) - ramp(u - (quarter - d)))
+    } else {
+        let u = ((tau - 3.0 * quarter) / quarter).clamp(0.0, 1.0);
+        a * (1.0 - u * u * (3.0 - 2.0 * u))
     }
 }
 
@@ -304,6 +356,21 @@ mod tests {
             let tip = pose * nalgebra::Point3::from(Vector3::from(t.tip_mm));
             assert!((tip.coords - Vector3::from(t.center_mm)).norm() < 1e-9);
         }
+    }
+
+    #[test]
+    fn a_velocity_step_is_still_then_sudden_then_steady() {
+        let t = Trajectory::new(&tool(TrajectoryKind::VelocityStep), 1);
+        // Period 4 s: still until 2 s, at speed from 2.02 s to 2.98 s, back by 4 s.
+        assert!(t.motion_at(1.0).velocity_mm_s.norm() < 1e-6);
+        let steady = 100.0 / (1.0 - STEP_RAMP_S);
+        let moving = t.motion_at(2.5).velocity_mm_s;
+        assert!((moving.x - steady).abs() < 1e-3 && moving.yz().norm() < 1e-9, "{moving}");
+        // The step: from still to full speed within the ramp.
+        assert!(t.motion_at(2.0).velocity_mm_s.norm() < 1.0);
+        assert!((t.motion_at(2.0 + STEP_RAMP_S).velocity_mm_s.x - steady).abs() < 1.0);
+        let at = |s: f64| t.pose_at(s).translation.vector.x;
+        assert!((at(3.0) - 100.0).abs() < 1e-9 && at(4.0).abs() < 1e-9 && at(1.5).abs() < 1e-9);
     }
 
     #[test]

@@ -756,11 +756,19 @@ pub enum TrajectoryKind {
     /// Pivoting about the tool tip (`tip_mm`) held at the centre, sweeping a cone (for pivot
     /// calibration).
     Pivot,
+    /// Sudden motion (an awake patient): still for half of each period, then a step to a
+    /// constant velocity (reached in 20 ms) that carries the tool `amplitude_mm` along the
+    /// tracker's x axis in a quarter period, a stop as sudden, and a smooth return.
+    VelocityStep,
+    /// A tremor: an oscillation of `amplitude_mm` and `rotation_amplitude_deg` at
+    /// `1 / period_s` Hz about the centre (a physiological tremor is 4 to 12 Hz, a fraction
+    /// of a millimetre to a few).
+    Tremor,
 }
 
 impl TrajectoryKind {
     /// Every class with its name in the file.
-    pub const ALL: [(Self, &'static str); 10] = [
+    pub const ALL: [(Self, &'static str); 12] = [
         (Self::Arcs, "arcs"),
         (Self::Circles, "circles"),
         (Self::CurveLines, "curve-lines"),
@@ -771,6 +779,8 @@ impl TrajectoryKind {
         (Self::Sinusoids, "sinusoids"),
         (Self::Stations, "stations"),
         (Self::Pivot, "pivot"),
+        (Self::VelocityStep, "velocity-step"),
+        (Self::Tremor, "tremor"),
     ];
 
     /// The name in the file.

@@ -365,7 +365,10 @@ mod tests {
         assert!(t.motion_at(1.0).velocity_mm_s.norm() < 1e-6);
         let steady = 100.0 / (1.0 - STEP_RAMP_S);
         let moving = t.motion_at(2.5).velocity_mm_s;
-        assert!((moving.x - steady).abs() < 1e-3 && moving.yz().norm() < 1e-9, "{moving}");
+        assert!(
+            (moving.x - steady).abs() < 1e-3 && moving.yz().norm() < 1e-9,
+            "{moving}"
+        );
         // The step: from still to full speed within the ramp.
         assert!(t.motion_at(2.0).velocity_mm_s.norm() < 1.0);
         assert!((t.motion_at(2.0 + STEP_RAMP_S).velocity_mm_s.x - steady).abs() < 1.0);

@@ -326,3 +326,72 @@ fn imu_to_tool_calibration_from_a_recording_recovers_the_emulators_mount() {
         );
     }
 }
+
+#[test]
+fn temporal_calibration_reads_a_posebus_recording() {
+    let _watchdog = Watchdog::start("temporal from a recording", Duration::from_secs(90));
+    let ns = Namespace::new("temporalrec");
+    // The coil at the tool's origin: both trackers see the very same motion (a coil off the
+    // origin adds the tool's rotation to its path, which shifts the correlation's peak).
+    let moved = posebus_config::DEFAULT_DEPLOYMENT.replace(
+        "tool_from_coil = { position_mm = [0, 20, -10], orientation_wxyz = [1, 0, 0, 0] }",
+        "tool_from_coil = { position_mm = [0, 0, 0], orientation_wxyz = [1, 0, 0, 0] }",
+    );
+    assert_ne!(
+        moved,
+        posebus_config::DEFAULT_DEPLOYMENT,
+        "the scene's coil is moved"
+    );
+    let text = posebus_tests::direct(&moved);
+    let config = ns.file("deployment.toml", &text);
+    let config = config.to_str().unwrap();
+    let recording = posebus_tests::bin_dir()
+        .join("test-files")
+        .join(format!("{}trackers.mcap", ns.prefix));
+    let mut sim = ns.spawn("posebus-sim", &["--config", config]);
+    let mut record = ns.spawn(
+        "posebus",
+        &[
+            "record",
+            "-o",
+            recording.to_str().unwrap(),
+            "--services",
+            "posebus/optical/frames",
+            "posebus/em/frames",
+            "--no-views",
+            "--duration",
+            "14",
+        ],
+    );
+    let recorded = record.wait_timeout(Duration::from_secs(40));
+    assert!(recorded.is_some_and(|s| s.success()), "{}", record.stderr());
+    assert!(sim.terminate().success(), "{}", sim.stderr());
+    let calibrate = |second: &[&str]| {
+        let out = ns
+            .command("posebus")
+            .args(["calibrate", "temporal", "--recording"])
+            .arg(&recording)
+            .args(["--tool", "pointer"])
+            .args(second)
+            .output()
+            .expect("posebus calibrate temporal");
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout).to_string(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
+    };
+    let (code, stdout, stderr) = calibrate(&["--poses-tool", "pointer-coil"]);
+    // A name the recording does not hold is refused with the reason.
+    let (refused, _, refusal) = calibrate(&["--poses-tool", "needle"]);
+    let _ = std::fs::remove_file(&recording);
+    assert_eq!(code, Some(0), "{stderr}");
+    let c: Value = serde_json::from_str(&stdout).expect("JSON");
+    // The simulator stamps both trackers' frames with their true measurement times: no lag
+    // is left beyond the search's 1 ms grid and the EM noise.
+    assert!(number(&c, "lag_s").abs() < 0.004, "{c}");
+    assert!(number(&c, "quality") > 0.95, "{c}");
+    assert_eq!(c["polarity"], "same", "{c}");
+    assert_eq!(refused, Some(2), "{refusal}");
+    assert!(refusal.contains("no pose of \"needle\""), "{refusal}");
+}

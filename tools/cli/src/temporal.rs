@@ -1,6 +1,7 @@
 //! `posebus calibrate temporal`: the time offset between two streams, from PLUS sequence
-//! files: a tracked probe against its ultrasound video (the water-tank method), or two pose
-//! streams of one motion (e.g. an optical against an EM tracker, for the EM latency).
+//! files or a posebus recording (`--recording F.mcap`): a tracked probe against its
+//! ultrasound video (the water-tank method), or two pose streams of one motion (e.g. an
+//! optical against an EM tracker, for the EM latency).
 //!
 //! The tracker signal is the probe's position on its principal motion axis; the video
 //! signal is the depth of the tank bottom, detected in every frame. `lag_s` is how much
@@ -23,9 +24,17 @@ use serde_json::json;
 #[derive(clap::Args)]
 pub struct TemporalArgs {
     /// The first stream: a tracker sequence file (.igs.mha / .seq.mha).
-    #[arg(long)]
-    tracker: PathBuf,
-    /// Its transform, as named in the file (`ProbeToTracker` or `ProbeToTrackerTransform`).
+    #[arg(long, required_unless_present = "recording")]
+    tracker: Option<PathBuf>,
+    /// Both streams from a posebus recording instead: `--tool` and `--poses-tool` name tools
+    /// (or EM sensors) of its optical and EM frames, `--video-channel` its ultrasound channel.
+    #[arg(long, conflicts_with_all = ["tracker", "video", "poses", "relative_to"])]
+    recording: Option<PathBuf>,
+    /// The recording's ultrasound channel (e.g. `posebus/us/frames`): the second stream.
+    #[arg(long, requires = "recording", conflicts_with = "poses_tool")]
+    video_channel: Option<String>,
+    /// Its transform, as named in the file (`ProbeToTracker` or `ProbeToTrackerTransform`);
+    /// in a recording, the tool's (or EM sensor's) name.
     #[arg(long)]
     tool: String,
     /// Express the tool relative to this transform of the same file (e.g.
@@ -33,7 +42,7 @@ pub struct TemporalArgs {
     #[arg(long)]
     relative_to: Option<String>,
     /// The second stream: an ultrasound sequence file whose images show the tank bottom.
-    #[arg(long, conflicts_with_all = ["poses", "poses_tool"], required_unless_present = "poses")]
+    #[arg(long, conflicts_with_all = ["poses", "poses_tool"])]
     video: Option<PathBuf>,
     /// Look for the line only here: X,Y,WIDTH,HEIGHT in pixels.
     #[arg(long, requires = "video", value_parser = parse_roi)]
@@ -41,8 +50,9 @@ pub struct TemporalArgs {
     /// The second stream: another pose sequence file (e.g. the EM tracker's).
     #[arg(long, requires = "poses_tool")]
     poses: Option<PathBuf>,
-    /// Its transform.
-    #[arg(long, requires = "poses")]
+    /// Its transform (with `--poses`), or the second tool's or EM sensor's name (with
+    /// `--recording`).
+    #[arg(long)]
     poses_tool: Option<String>,
     /// Search lags within +-this, s.
     #[arg(long, default_value_t = 0.5)]
@@ -112,9 +122,6 @@ pub enum Failure {
 /// # Errors
 /// [`Failure`].
 pub fn run(args: &TemporalArgs) -> Result<(), Failure> {
-    let tracker = read(&args.tracker)?;
-    let (first, first_dropped) = pose_signal(&tracker, &args.tool, args.relative_to.as_deref())
-        .map_err(|why| Failure::Input(format!("{}: {why}", args.tracker.display())))?;
     let mut options = LagOptions {
         max_lag_s: args.max_lag_s,
         metric: args.metric,
@@ -123,6 +130,76 @@ pub fn run(args: &TemporalArgs) -> Result<(), Failure> {
         keep_curve: args.plot.is_some(),
         ..LagOptions::default()
     };
+    let (first, first_dropped, first_file, second, second_report, second_unit) =
+        match (&args.recording, &args.tracker) {
+            (Some(recording), _) => {
+                let (first, dropped, second, report, unit) = recording_signals(args, recording)?;
+                options.min_swing_second = if unit == "px" {
+                    args.min_swing_px
+                } else {
+                    args.min_swing_mm
+                };
+                (first, dropped, recording.clone(), second, report, unit)
+            }
+            (None, Some(tracker_file)) => {
+                let (first, dropped, second, report, unit) =
+                    sequence_signals(args, tracker_file, &mut options)?;
+                (first, dropped, tracker_file.clone(), second, report, unit)
+            }
+            (None, None) => unreachable!("clap requires --tracker or --recording"),
+        };
+    let estimate = temporal::estimate_lag(&first, &second, &options).map_err(|e| {
+        Failure::Input(format!(
+            "{e} (the first stream is {}, the second {})",
+            first_file.display(),
+            args.video
+                .as_ref()
+                .or(args.poses.as_ref())
+                .map_or_else(|| second_name(args), |p| p.display().to_string())
+        ))
+    })?;
+    if let Some(plot) = &args.plot {
+        draw(plot, &first, &second, &estimate, second_unit).map_err(Failure::Runtime)?;
+    }
+    let summary = json!({
+        "lag_s": estimate.lag_s,
+        "lag_ms": estimate.lag_s * 1e3,
+        "quality": estimate.quality,
+        "metric": match args.metric { LagMetric::Ncc => "ncc", LagMetric::Ssd => "ssd" },
+        "polarity": match estimate.polarity { Polarity::Same => "same", Polarity::Inverted => "inverted" },
+        "other_polarity_quality": estimate.other_polarity_quality,
+        "samples_used": estimate.overlap_samples,
+        "overlap_s": estimate.overlap_s,
+        "first": { "file": first_file, "transform": args.tool, "samples": first.len(), "samples_dropped": first_dropped },
+        "second": {
+            "file": args.video.as_ref().or(args.poses.as_ref()).cloned().unwrap_or(first_file),
+            "stream": second_name(args),
+            "samples": second.len(),
+            "details": second_report,
+        },
+        "plot": args.plot,
+    });
+    println!("{summary}");
+    Ok(())
+}
+
+/// The second stream's name in a recording: its video channel or its tool.
+fn second_name(args: &TemporalArgs) -> String {
+    args.video_channel
+        .clone()
+        .or_else(|| args.poses_tool.clone())
+        .unwrap_or_default()
+}
+
+/// The two signals of PLUS sequence files.
+fn sequence_signals(
+    args: &TemporalArgs,
+    tracker_file: &Path,
+    options: &mut LagOptions,
+) -> Result<(Signal, usize, Signal, serde_json::Value, &'static str), Failure> {
+    let tracker = read(tracker_file)?;
+    let (first, first_dropped) = pose_signal(&tracker, &args.tool, args.relative_to.as_deref())
+        .map_err(|why| Failure::Input(format!("{}: {why}", tracker_file.display())))?;
     let (second, second_report, second_unit) = match (&args.video, &args.poses, &args.poses_tool) {
         (Some(video), _, _) => {
             let sequence = read(video)?;
@@ -144,38 +221,149 @@ pub fn run(args: &TemporalArgs) -> Result<(), Failure> {
             ));
         }
     };
-    let estimate = temporal::estimate_lag(&first, &second, &options).map_err(|e| {
-        Failure::Input(format!(
-            "{e} (the first stream is {}, the second {})",
-            args.tracker.display(),
-            args.video
-                .as_ref()
-                .or(args.poses.as_ref())
-                .map_or(String::new(), |p| p.display().to_string())
-        ))
-    })?;
-    if let Some(plot) = &args.plot {
-        draw(plot, &first, &second, &estimate, second_unit).map_err(Failure::Runtime)?;
+    Ok((first, first_dropped, second, second_report, second_unit))
+}
+
+/// The two signals of a posebus recording: the tool's positions (from its optical or EM
+/// frames, at their measurement times) on their principal axis, and either another tool's
+/// or the line depth of every frame of an ultrasound channel.
+fn recording_signals(
+    args: &TemporalArgs,
+    path: &Path,
+) -> Result<(Signal, usize, Signal, serde_json::Value, &'static str), Failure> {
+    use posebus_record::reader::{Strictness, scan};
+    use posebus_record::sample::{ChannelKind, Sample};
+    use posebus_shm_schema::{em_flags, pixel_format, tool_flags};
+
+    let second_tool = args.poses_tool.as_deref();
+    if second_tool.is_none() && args.video_channel.is_none() {
+        return Err(Failure::Input(
+            "with --recording, give --video-channel SERVICE or --poses-tool NAME".into(),
+        ));
     }
-    let summary = json!({
-        "lag_s": estimate.lag_s,
-        "lag_ms": estimate.lag_s * 1e3,
-        "quality": estimate.quality,
-        "metric": match args.metric { LagMetric::Ncc => "ncc", LagMetric::Ssd => "ssd" },
-        "polarity": match estimate.polarity { Polarity::Same => "same", Polarity::Inverted => "inverted" },
-        "other_polarity_quality": estimate.other_polarity_quality,
-        "samples_used": estimate.overlap_samples,
-        "overlap_s": estimate.overlap_s,
-        "first": { "file": args.tracker, "transform": args.tool, "samples": first.len(), "samples_dropped": first_dropped },
-        "second": {
-            "file": args.video.as_ref().or(args.poses.as_ref()),
-            "samples": second.len(),
-            "details": second_report,
-        },
-        "plot": args.plot,
-    });
-    println!("{summary}");
-    Ok(())
+    let params = LineParams::default();
+    let (mut first, mut second_poses, mut depths) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut frames, mut no_line, mut not_gray) = (0usize, 0usize, 0usize);
+    let mut roi_error = None;
+    let s = |t_ns: u64| t_ns as f64 * 1e-9;
+    scan(path, Strictness::Strict, |m| {
+        let Some(kind) = m.channel.kind else {
+            return true;
+        };
+        let sample = match Sample::from_raw(kind, m.data) {
+            Ok(sample) => sample,
+            Err(_) => return true,
+        };
+        let mut poses = |name: &str, t: f64, p: &posebus_shm_schema::Pose| {
+            let v = Vector3::from(p.position_mm);
+            if name == args.tool {
+                first.push((t, v));
+            } else if Some(name) == second_tool {
+                second_poses.push((t, v));
+            }
+        };
+        match (&sample, kind) {
+            (Sample::Optical(f), _) => {
+                for tool in f
+                    .tools()
+                    .iter()
+                    .filter(|t| t.flags & tool_flags::TRANSFORM_VALID != 0)
+                {
+                    poses(
+                        tool.name.as_str().unwrap_or(""),
+                        s(f.stamp.t_meas_ns),
+                        &tool.tracker_from_tool,
+                    );
+                }
+            }
+            (Sample::Em(f), _) => {
+                for sensor in f
+                    .sensors()
+                    .iter()
+                    .filter(|c| c.flags & em_flags::POSE_VALID != 0)
+                {
+                    poses(
+                        sensor.name.as_str().unwrap_or(""),
+                        s(f.stamp.t_meas_ns),
+                        &sensor.tracker_from_sensor,
+                    );
+                }
+            }
+            (Sample::Us(header, pixels), ChannelKind::Ultrasound)
+                if args.video_channel.as_deref() == Some(m.channel.topic.as_str()) =>
+            {
+                frames += 1;
+                if header.format != pixel_format::GRAY8 {
+                    not_gray += 1;
+                    return true;
+                }
+                let (w, h) = (header.width as usize, header.height as usize);
+                let Ok(image) = GrayImage::new(w, h, header.stride_bytes as usize, pixels) else {
+                    not_gray += 1;
+                    return true;
+                };
+                if let Some(roi) = args.roi
+                    && !roi.fits(&image)
+                {
+                    roi_error = Some(format!(
+                        "the region of interest does not fit in {w} x {h} images"
+                    ));
+                    return false;
+                }
+                match temporal::detect_line(image, args.roi, &params) {
+                    Some(line) => depths.push((s(header.stamp.t_meas_ns), line.depth_px)),
+                    None => no_line += 1,
+                }
+            }
+            _ => {}
+        }
+        true
+    })
+    .map_err(|e| Failure::Input(e.to_string()))?;
+    if let Some(why) = roi_error {
+        return Err(Failure::Input(format!("{}: {why}", path.display())));
+    }
+    let positions = |samples: Vec<(f64, Vector3<f64>)>, name: &str| {
+        if samples.is_empty() {
+            return Err(Failure::Input(format!(
+                "{}: no pose of {name:?} in its optical or EM frames",
+                path.display()
+            )));
+        }
+        let mut dropped = 0;
+        let (t, p) = in_time_order(samples, &mut dropped);
+        let signal = temporal::principal_axis_positions(&t, &p)
+            .map_err(|e| Failure::Input(format!("{}: {name}: {e}", path.display())))?;
+        Ok((signal, dropped))
+    };
+    let (first_signal, first_dropped) = positions(first, &args.tool)?;
+    match (second_tool, &args.video_channel) {
+        (Some(tool), _) => {
+            let (signal, dropped) = positions(second_poses, tool)?;
+            Ok((
+                first_signal,
+                first_dropped,
+                signal,
+                json!({ "samples_dropped": dropped }),
+                "mm",
+            ))
+        }
+        (None, Some(channel)) => {
+            if frames == 0 {
+                return Err(Failure::Input(format!(
+                    "{}: no frame on {channel}",
+                    path.display()
+                )));
+            }
+            let mut dropped = 0;
+            let (t, depth) = in_time_order(depths, &mut dropped);
+            let signal = Signal::new(t, depth)
+                .map_err(|e| Failure::Input(format!("{}: {channel}: {e}", path.display())))?;
+            let report = json!({ "frames": frames, "frames_without_line": no_line, "frames_not_gray": not_gray, "duplicate_times": dropped });
+            Ok((first_signal, first_dropped, signal, report, "px"))
+        }
+        (None, None) => unreachable!("checked above"),
+    }
 }
 
 fn read(path: &Path) -> Result<Sequence, Failure> {

@@ -281,13 +281,53 @@ fn imu_to_tool_calibration_from_a_recording_recovers_the_emulators_mount() {
         .args(["--tool", "pointer"])
         .output()
         .expect("posebus calibrate imu");
+    // The recording replays: every IMU sample is published again, as a replay.
+    let replay_ns = Namespace::new("imureplay");
+    let node = replay_ns.node("test");
+    let mut replayed: Subscriber<ImuSample> =
+        Subscriber::open(&node, "posebus/imu/samples", 1024).expect("the IMU channel");
+    // Ten times faster than recorded, read while it runs.
+    let mut replay = replay_ns.spawn(
+        "posebus",
+        &[
+            "replay",
+            recording.to_str().unwrap(),
+            "--speed",
+            "10",
+            "--services",
+            "posebus/imu/samples",
+        ],
+    );
+    let mut seen = Seen::default();
+    while replay.running() {
+        watch(&mut replayed, &mut seen, Duration::from_millis(50));
+    }
     let _ = std::fs::remove_file(&recording);
+    let replay_status = replay.wait_timeout(Duration::from_secs(5));
+    assert!(
+        replay_status.is_some_and(|s| s.success()),
+        "{}",
+        replay.stderr()
+    );
+
+    assert_eq!(seen.invalid, 0);
+    assert!(
+        seen.samples
+            .iter()
+            .all(|s| s.stamp.provenance == posebus_shm_schema::provenance::REPLAY),
+        "replayed samples say so"
+    );
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
     let c: Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let replay_summary: Value = serde_json::from_str(replay.stdout().trim()).expect("replay JSON");
+    // Every sample replayed reached the reader (its queue holds a second of them).
+    let published = number(&replay_summary["published"], "posebus/imu/samples");
+    assert_eq!(published, number(&c, "imu_samples"), "{replay_summary}");
+    assert_eq!(seen.samples.len() as f64, published, "{replay_summary}");
     let q = vector(&c["tool_from_imu"]["orientation_wxyz"]);
     let found = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
         q[0], q[1], q[2], q[3],

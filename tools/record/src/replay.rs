@@ -23,7 +23,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use posebus_shm_schema::clock;
 use posebus_shm_schema::services::ENGINE_STATS;
 use posebus_shm_schema::{
-    EmFrame, EngineStats, OpticalFrame, Stamp, TruthFrame, UsFrameHeader, provenance, rt_flags,
+    EmFrame, EngineStats, ImuSample, OpticalFrame, Stamp, TruthFrame, UsFrameHeader, provenance,
+    rt_flags,
 };
 use posebus_transport::{FramePublisher, Node, Publisher, Subscriber, TransportError};
 
@@ -155,6 +156,7 @@ pub struct ReplayProgress {
 enum Out {
     Optical(Publisher<OpticalFrame>),
     Em(Publisher<EmFrame>),
+    Imu(Publisher<ImuSample>),
     Truth(Publisher<TruthFrame>),
     Us(FramePublisher<UsFrameHeader>),
 }
@@ -231,6 +233,7 @@ impl<'a> Player<'a> {
         let out = match kind {
             ChannelKind::Optical => Out::Optical(Publisher::open(self.node, service)?),
             ChannelKind::Em => Out::Em(Publisher::open(self.node, service)?),
+            ChannelKind::Imu => Out::Imu(Publisher::open(self.node, service)?),
             ChannelKind::Truth => Out::Truth(Publisher::open(self.node, service)?),
             ChannelKind::Ultrasound => {
                 Out::Us(FramePublisher::open(self.node, service, max_frame_bytes)?)
@@ -250,6 +253,7 @@ impl<'a> Player<'a> {
                 let subscribers = match out {
                     Out::Optical(p) => p.subscribers(),
                     Out::Em(p) => p.subscribers(),
+                    Out::Imu(p) => p.subscribers(),
                     Out::Truth(p) => p.subscribers(),
                     Out::Us(p) => p.subscribers(),
                 };
@@ -376,6 +380,8 @@ impl<'a> Player<'a> {
         match &mut sample {
             Sample::Optical(f) => self.retime_stamp(&mut f.stamp),
             Sample::Em(f) => self.retime_stamp(&mut f.stamp),
+            // The device's own time (`device_time_ns`) stays as the device counted it.
+            Sample::Imu(s) => self.retime_stamp(&mut s.stamp),
             Sample::Truth(f) => self.retime_stamp(&mut f.stamp),
             Sample::Us(h, _) => self.retime_stamp(&mut h.stamp),
             _ => return Ok(true),
@@ -386,6 +392,7 @@ impl<'a> Player<'a> {
                 p.publish(f).map(|_| ()).map_err(|e| e.to_string())
             }
             (Out::Em(p), Sample::Em(f)) => p.publish(f).map(|_| ()).map_err(|e| e.to_string()),
+            (Out::Imu(p), Sample::Imu(s)) => p.publish(s).map(|_| ()).map_err(|e| e.to_string()),
             (Out::Truth(p), Sample::Truth(f)) => {
                 p.publish(f).map(|_| ()).map_err(|e| e.to_string())
             }

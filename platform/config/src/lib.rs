@@ -19,6 +19,7 @@
 mod args;
 pub mod calibration_file;
 pub mod defaults;
+pub mod imu_calibration_file;
 mod raw;
 mod resolve;
 
@@ -607,6 +608,9 @@ pub struct Tool {
     pub em_only_valid_ns: u64,
     /// The IMU mounted on the tool (`imu_device`), if any.
     pub imu_device: Option<String>,
+    /// Its calibration (`[tools.imu_calibration] file`, written by `posebus calibrate
+    /// imu`), checked at load; `None` until calibrated.
+    pub imu_calibration: Option<imu_calibration_file::ImuCalibration>,
 }
 
 impl Tool {

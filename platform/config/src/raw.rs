@@ -195,6 +195,13 @@ pub struct Tool {
     pub em_serial: Option<Spanned<String>>,
     pub em_port_location: Option<Spanned<String>>,
     pub imu_device: Option<Spanned<String>>,
+    pub imu_calibration: Option<ImuCalibration>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImuCalibration {
+    pub file: Spanned<String>,
 }
 
 #[derive(Debug, Deserialize)]

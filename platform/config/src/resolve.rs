@@ -1301,6 +1301,7 @@ fn resolve_tools(
             em_only_valid_ns: defaults::ns_from_ms(em_only_valid_ms),
             identity: resolve_identity(c, t.serial.as_ref(), t.port_location.as_ref(), &key, "")?,
             imu_device: resolve_tool_imu(c, t, &key, devices)?,
+            imu_calibration: resolve_imu_calibration(c, t, &key)?,
         });
     }
     for device in devices {
@@ -1363,6 +1364,25 @@ fn resolve_tool_imu(
             format!("{key}.imu_device {name:?} is not a device of this deployment"),
         )),
     }
+}
+
+/// The IMU calibration of a tool (`[tools.imu_calibration] file`), loaded and checked.
+fn resolve_imu_calibration(
+    c: &Checker,
+    t: &raw::Tool,
+    key: &str,
+) -> Result<Option<crate::imu_calibration_file::ImuCalibration>, ConfigError> {
+    let Some(calibration) = &t.imu_calibration else {
+        return Ok(None);
+    };
+    if t.imu_device.is_none() {
+        return Err(c.at(
+            calibration.file.span(),
+            format!("{key}.imu_calibration needs {key}.imu_device"),
+        ));
+    }
+    let path = c.beside_file(calibration.file.get_ref());
+    crate::imu_calibration_file::ImuCalibrationFile::load(&path, t.name.get_ref()).map(Some)
 }
 
 /// The EM sensor of a tool (`em_device`, `em_sensor`, `em_dof`, `em_calibration` and the
@@ -1565,6 +1585,7 @@ fn resolve_em_only_tool(
         em_only_valid_ns: 0,
         identity: ToolIdentity::default(),
         imu_device: resolve_tool_imu(c, t, key, devices)?,
+        imu_calibration: resolve_imu_calibration(c, t, key)?,
     })
 }
 

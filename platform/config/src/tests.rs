@@ -1164,3 +1164,74 @@ fn bad_imu_settings_are_refused_with_the_reason() {
         assert!(err.contains(expected), "{expected:?} not in {err}");
     }
 }
+
+/// What `posebus calibrate imu --out` writes for the pointer, with `change` applied.
+fn imu_calibration_text(change: impl Fn(&mut imu_calibration_file::ImuCalibrationFile)) -> String {
+    let mut file = imu_calibration_file::ImuCalibrationFile {
+        tool: "pointer".into(),
+        imu: Some("posebus/imu/samples".into()),
+        tool_from_imu: imu_calibration_file::Mount {
+            orientation_wxyz: [0.9962, 0.0, 0.0872, 0.0],
+            position_mm: Some([10.0, 40.0, -5.0]),
+        },
+        imu_lag_s: 0.002,
+        lag_quality: 0.98,
+        gyro_bias_rad_s: [0.001, -0.002, 0.003],
+        accel_bias_mm_s2: [10.0, -5.0, 2.0],
+        gravity_tracker_mm_s2: [0.0, -9806.0, 0.0],
+    };
+    change(&mut file);
+    file.to_toml()
+}
+
+fn with_imu_calibration(name: &str, contents: &str) -> std::path::PathBuf {
+    let dir =
+        std::env::temp_dir().join(format!("posebus-config-test-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("imu.toml"), contents).unwrap();
+    let deployment = imu_device("", "", "").replace(
+        "imu_device = \"imu\"\n",
+        "imu_device = \"imu\"\n[tools.imu_calibration]\nfile = \"imu.toml\"\n",
+    );
+    let path = dir.join("deployment.toml");
+    std::fs::write(&path, &deployment).unwrap();
+    path
+}
+
+#[test]
+fn an_imu_calibration_file_is_loaded_and_checked() {
+    let path = with_imu_calibration("imu-ok", &imu_calibration_text(|_| {}));
+    let d = Deployment::load(&path).unwrap();
+    let cal = d.tools[0].imu_calibration.unwrap();
+    assert_eq!(cal.position_mm, Some([10.0, 40.0, -5.0]));
+    assert!((cal.orientation_wxyz.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-12);
+    let refused = [
+        (
+            imu_calibration_text(|f| f.tool = "probe".into()),
+            "for tool \"probe\", not \"pointer\"",
+        ),
+        (
+            imu_calibration_text(|f| f.gravity_tracker_mm_s2 = [0.0, -5000.0, 0.0]),
+            "magnitude of 5000 mm/s^2",
+        ),
+        (
+            imu_calibration_text(|f| f.tool_from_imu.orientation_wxyz = [0.5, 0.0, 0.0, 0.0]),
+            "not a unit quaternion",
+        ),
+        (
+            imu_calibration_text(|f| f.lag_quality = 0.3),
+            "lag_quality 0.300 is below 0.8",
+        ),
+        (
+            imu_calibration_text(|f| f.imu_lag_s = f64::NAN),
+            "not a finite number",
+        ),
+        ("tool = 3\n".to_string(), "imu.toml:1:8"),
+    ];
+    for (i, (text, expected)) in refused.iter().enumerate() {
+        let path = with_imu_calibration(&format!("imu-bad-{i}"), text);
+        let err = Deployment::load(&path).unwrap_err().to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+        assert!(err.contains("imu.toml"), "{err}");
+    }
+}

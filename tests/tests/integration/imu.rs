@@ -249,6 +249,9 @@ fn imu_to_tool_calibration_from_a_recording_recovers_the_emulators_mount() {
     let recording = posebus_tests::bin_dir()
         .join("test-files")
         .join(format!("{}imu.mcap", ns.prefix));
+    let calibration = posebus_tests::bin_dir()
+        .join("test-files")
+        .join(format!("{}imu-calibration.toml", ns.prefix));
     let mut sim = ns.spawn("posebus-sim", &["--config", config]);
     std::thread::sleep(Duration::from_millis(800));
     let mut driver = ns.spawn("posebus-imu", &["--config", config, "--device", "imu"]);
@@ -278,9 +281,22 @@ fn imu_to_tool_calibration_from_a_recording_recovers_the_emulators_mount() {
         .command("posebus")
         .args(["calibrate", "imu", "--recording"])
         .arg(&recording)
-        .args(["--tool", "pointer"])
+        .args(["--tool", "pointer", "--out"])
+        .arg(&calibration)
         .output()
         .expect("posebus calibrate imu");
+    // The file it wrote is what a deployment references, and loads.
+    let referencing = text.replace(
+        "imu_device = \"imu\"\n",
+        &format!(
+            "imu_device = \"imu\"\n[tools.imu_calibration]\nfile = \"{}\"\n",
+            calibration.display()
+        ),
+    );
+    let loaded = posebus_config::Deployment::from_toml(&referencing, "referencing.toml");
+    let _ = std::fs::remove_file(&calibration);
+    let loaded = loaded.unwrap_or_else(|e| panic!("{e}"));
+    assert!(loaded.tools[0].imu_calibration.is_some());
     // The recording replays: every IMU sample is published again, as a replay.
     let replay_ns = Namespace::new("imureplay");
     let node = replay_ns.node("test");

@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector3;
+use posebus_config::imu_calibration_file::{ImuCalibrationFile, Mount};
 use posebus_math::calibration::imu::{self, ImuReading, ToolPose};
 use posebus_math::geometry::isometry_from_parts;
 use posebus_record::reader::{Strictness, scan};
@@ -26,6 +27,9 @@ pub struct ImuArgs {
     /// The IMU's channel (default: the recording's only IMU channel).
     #[arg(long)]
     imu: Option<String>,
+    /// Also write the calibration here (TOML, for `[tools.imu_calibration] file = ...`).
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 /// Runs the calibration; `Err` holds what to tell the user (bad input).
@@ -54,6 +58,26 @@ pub fn run(args: &ImuArgs) -> Result<(), String> {
         "force_residual_mm_s2": c.force_residual_mm_s2,
         "motions_used": c.motions_used,
     });
+    if let Some(path) = &args.out {
+        let file = ImuCalibrationFile {
+            tool: args.tool.clone(),
+            imu: Some(imu_topic.clone()),
+            tool_from_imu: Mount {
+                orientation_wxyz: [q.w, q.i, q.j, q.k],
+                position_mm: c.lever_arm_mm.map(Into::into),
+            },
+            imu_lag_s: c.imu_lag_s,
+            lag_quality: c.lag_quality,
+            gyro_bias_rad_s: c.gyro_bias_rad_s.into(),
+            accel_bias_mm_s2: c.accel_bias_mm_s2.into(),
+            gravity_tracker_mm_s2: c.gravity_tracker_mm_s2.into(),
+        };
+        // What a deployment will refuse is refused now, before anything is written.
+        file.check(&args.tool)
+            .map_err(|why| format!("the calibration is not usable: {why}"))?;
+        posebus_rt::files::write_atomically(path, file.to_toml().as_bytes())
+            .map_err(|e| format!("writing {}: {e}", path.display()))?;
+    }
     println!("{out}");
     Ok(())
 }

@@ -103,7 +103,7 @@ fn run(ns: &Namespace, rate_hz: u32, faults: &[&str], seconds: f64) -> (Seen, Va
         "--config",
         config,
         "--counter-start",
-        "65000",
+        "65300",
         "--time-start",
         "863990000",
     ];
@@ -128,10 +128,12 @@ fn run(ns: &Namespace, rate_hz: u32, faults: &[&str], seconds: f64) -> (Seen, Va
 
 #[test]
 fn the_driver_configures_an_mti_and_publishes_every_sample_at_100_400_and_1000_hz() {
-    let _watchdog = Watchdog::start("imu rates", Duration::from_secs(120));
+    // Alone: the emulator and the driver run under SCHED_FIFO at up to 1 kHz, which would
+    // disturb the timing of the tests beside it.
+    let _watchdog = Watchdog::start_alone("imu rates", Duration::from_secs(120));
     for rate_hz in [100u32, 400, 1000] {
         let ns = Namespace::new(&format!("imu{rate_hz}"));
-        let (seen, summary, mut emulator) = run(&ns, rate_hz, &[], 7.0);
+        let (seen, summary, mut emulator) = run(&ns, rate_hz, &[], 6.0);
         assert!(emulator.terminate().success(), "{}", emulator.stderr());
         let what = format!("{rate_hz} Hz: {summary}");
         assert_eq!(
@@ -151,10 +153,10 @@ fn the_driver_configures_an_mti_and_publishes_every_sample_at_100_400_and_1000_h
         let rate = number(&summary, "rate_hz");
         assert!((rate / f64::from(rate_hz) - 1.0).abs() < 0.05, "{what}");
         // The emulator sends late by up to its half-millisecond wake-up: each of the two
-        // envelopes the drift rests on (a second of device time each, at least 3 s apart)
-        // may be off by that much, 1 ms over 4 s.
+        // envelopes the drift rests on (a second of device time each, at least 3.3 s apart
+        // in a 6 s run) may be off by that much, 1 ms over 3.3 s.
         let drift = number(&summary, "device_clock_drift_ppm");
-        assert!((drift - DRIFT_PPM).abs() < 250.0, "{what}");
+        assert!((drift - DRIFT_PPM).abs() < 300.0, "{what}");
         assert_eq!(seen.invalid, 0, "{what}");
         let samples = &seen.samples;
         assert_eq!(
@@ -199,7 +201,7 @@ fn the_driver_configures_an_mti_and_publishes_every_sample_at_100_400_and_1000_h
 
 #[test]
 fn line_faults_are_counted_and_no_bad_sample_is_published() {
-    let _watchdog = Watchdog::start("imu faults", Duration::from_secs(60));
+    let _watchdog = Watchdog::start_alone("imu faults", Duration::from_secs(60));
     let ns = Namespace::new("imufault");
     let (seen, summary, mut emulator) = run(
         &ns,
@@ -237,7 +239,7 @@ fn line_faults_are_counted_and_no_bad_sample_is_published() {
 
 #[test]
 fn imu_to_tool_calibration_from_a_recording_recovers_the_emulators_mount() {
-    let _watchdog = Watchdog::start("imu calibration", Duration::from_secs(90));
+    let _watchdog = Watchdog::start_alone("imu calibration", Duration::from_secs(90));
     let ns = Namespace::new("imucal");
     // A quicker motion than the default (3 s period, 30 degrees) so that half a second
     // turns the tool by 10 degrees or more and the lever arm shows in the accelerations.

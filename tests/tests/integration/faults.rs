@@ -491,8 +491,12 @@ fn a_cpu_hog_beside_the_fusion_is_counted_and_never_doubles_a_tick() {
     }
     let skipped = after.skipped_periods - before.skipped_periods;
     let ticks = after.ticks - before.ticks;
+    // Only the gaps the two statistics samples bracket: a gap before `before` was published
+    // (poses still queued when it was read) or after `after` was (the 10 Hz statistics lag
+    // the poses) is counted in neither.
     let missing_ticks = poses
         .windows(2)
+        .filter(|w| w[0].t_tick_ns >= before.t_publish_ns && w[1].t_tick_ns < after.t_publish_ns)
         .map(|w| (w[1].t_tick_ns - w[0].t_tick_ns) / period - 1)
         .sum::<u64>();
     eprintln!(

@@ -8,8 +8,8 @@
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
 
-use crate::validate::{InvalidSample, check_finite, check_name};
-use crate::{Name, Stamp, UNIT_QUATERNION_TOLERANCE};
+use crate::validate::{InvalidSample, check_bounded, check_name, check_unit_quaternion};
+use crate::{Name, Stamp};
 
 /// Standard gravity, mm/s^2 (the unit IMUs quote their accelerometers' noise in: g).
 pub const STANDARD_GRAVITY_MM_S2: f64 = 9_806.65;
@@ -133,32 +133,13 @@ impl ImuSample {
             )?;
         }
         if has(imu_flags::DELTA_VALID) {
-            check_unit(&self.delta_q_wxyz, "delta_q_wxyz")?;
+            check_unit_quaternion(&self.delta_q_wxyz, "delta_q_wxyz")?;
             check_bounded(&self.delta_v_mm_s, MAX_SPECIFIC_FORCE_MM_S2, "delta_v_mm_s")?;
         }
         if has(imu_flags::ORIENTATION_VALID) {
-            check_unit(&self.orientation_wxyz, "orientation_wxyz")?;
+            check_unit_quaternion(&self.orientation_wxyz, "orientation_wxyz")?;
         }
         Ok(())
-    }
-}
-
-fn check_bounded(values: &[f64], bound: f64, field: &'static str) -> Result<(), InvalidSample> {
-    check_finite(values, field)?;
-    if values.iter().all(|v| v.abs() <= bound) {
-        Ok(())
-    } else {
-        Err(InvalidSample::OutOfRange { field })
-    }
-}
-
-fn check_unit(q: &[f64; 4], field: &'static str) -> Result<(), InvalidSample> {
-    check_finite(q, field)?;
-    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-    if (norm - 1.0).abs() <= UNIT_QUATERNION_TOLERANCE {
-        Ok(())
-    } else {
-        Err(InvalidSample::NotUnitQuaternion { field })
     }
 }
 

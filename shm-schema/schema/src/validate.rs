@@ -76,18 +76,29 @@ pub(crate) fn check_finite(values: &[f64], field: &'static str) -> Result<(), In
     }
 }
 
-pub(crate) fn check_point(p: &[f64; 3], field: &'static str) -> Result<(), InvalidSample> {
-    check_finite(p, field)?;
-    if p.iter().all(|v| v.abs() <= MAX_COORDINATE_MM) {
+/// Finite values, each of magnitude at most `bound`.
+pub(crate) fn check_bounded(
+    values: &[f64],
+    bound: f64,
+    field: &'static str,
+) -> Result<(), InvalidSample> {
+    check_finite(values, field)?;
+    if values.iter().all(|v| v.abs() <= bound) {
         Ok(())
     } else {
         Err(InvalidSample::OutOfRange { field })
     }
 }
 
-pub(crate) fn check_pose(pose: &Pose, field: &'static str) -> Result<(), InvalidSample> {
-    check_point(&pose.position_mm, field)?;
-    let q = &pose.orientation_wxyz;
+pub(crate) fn check_point(p: &[f64; 3], field: &'static str) -> Result<(), InvalidSample> {
+    check_bounded(p, MAX_COORDINATE_MM, field)
+}
+
+/// A finite quaternion whose norm is 1 within [`UNIT_QUATERNION_TOLERANCE`].
+pub(crate) fn check_unit_quaternion(
+    q: &[f64; 4],
+    field: &'static str,
+) -> Result<(), InvalidSample> {
     check_finite(q, field)?;
     let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
     if (norm - 1.0).abs() <= UNIT_QUATERNION_TOLERANCE {
@@ -95,6 +106,11 @@ pub(crate) fn check_pose(pose: &Pose, field: &'static str) -> Result<(), Invalid
     } else {
         Err(InvalidSample::NotUnitQuaternion { field })
     }
+}
+
+pub(crate) fn check_pose(pose: &Pose, field: &'static str) -> Result<(), InvalidSample> {
+    check_point(&pose.position_mm, field)?;
+    check_unit_quaternion(&pose.orientation_wxyz, field)
 }
 
 pub(crate) fn check_count(

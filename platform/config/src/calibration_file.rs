@@ -17,7 +17,7 @@ use posebus_math::calibration::{check_rigid, to_row_major};
 use posebus_math::geometry::parts_from_isometry;
 use serde::{Deserialize, Serialize};
 
-use crate::{ConfigError, PoseConfig, line_column};
+use crate::{ConfigError, PoseConfig, read_toml};
 
 /// The contents of a calibration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -113,22 +113,7 @@ impl CalibrationFile {
     /// be read, is malformed, holds a non-rigid matrix or belongs to another tool.
     pub fn load(path: &Path, tool: &str) -> Result<LoadedCalibration, ConfigError> {
         let origin = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: origin.clone(),
-            source,
-        })?;
-        let file: Self = toml::from_str(&text).map_err(|e| {
-            let (line, column) = e
-                .span()
-                .map(|s| line_column(&text, s.start))
-                .unwrap_or((1, 1));
-            ConfigError::At {
-                origin: origin.clone(),
-                line,
-                column,
-                message: e.message().trim().to_string(),
-            }
-        })?;
+        let file: Self = read_toml(path)?;
         let invalid = |message: String| ConfigError::Whole {
             origin: origin.clone(),
             message: format!("{message} (calibrate again: posebus calibrate hand-eye)"),

@@ -18,7 +18,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::{ConfigError, line_column};
+use crate::{ConfigError, read_toml};
 
 /// Standard gravity, mm/s^2.
 const G: f64 = posebus_shm_schema::STANDARD_GRAVITY_MM_S2;
@@ -169,25 +169,9 @@ impl ImuCalibrationFile {
     /// [`ConfigError`] naming the file (and line and column for syntax errors) when it cannot
     /// be read, is malformed, holds implausible values or belongs to another tool.
     pub fn load(path: &Path, tool: &str) -> Result<ImuCalibration, ConfigError> {
-        let origin = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: origin.clone(),
-            source,
-        })?;
-        let file: Self = toml::from_str(&text).map_err(|e| {
-            let (line, column) = e
-                .span()
-                .map(|s| line_column(&text, s.start))
-                .unwrap_or((1, 1));
-            ConfigError::At {
-                origin: origin.clone(),
-                line,
-                column,
-                message: e.message().trim().to_string(),
-            }
-        })?;
+        let file: Self = read_toml(path)?;
         file.check(tool).map_err(|message| ConfigError::Whole {
-            origin,
+            origin: path.display().to_string(),
             message: format!("{message} (calibrate again: posebus calibrate imu)"),
         })
     }

@@ -1061,18 +1061,7 @@ impl Deployment {
     /// # Errors
     /// [`ConfigError`] naming `origin`, line and column of the first problem.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let file: raw::File = toml::from_str(text).map_err(|e| {
-            let (line, column) = e
-                .span()
-                .map(|s| line_column(text, s.start))
-                .unwrap_or((1, 1));
-            ConfigError::At {
-                origin: origin.to_string(),
-                line,
-                column,
-                message: e.message().trim().to_string(),
-            }
-        })?;
+        let file: raw::File = parse_toml(text, origin)?;
         resolve::resolve(file, text, origin)
     }
 
@@ -1107,6 +1096,37 @@ impl Deployment {
             .filter_map(|d| Some((d, d.sim.as_ref()?.emulate?)))
             .filter(|(d, _)| matches!(d.driver, Driver::Ndi(_) | Driver::Xsens(_)))
     }
+}
+
+/// Parses TOML text into `T`; a syntax error, unknown key or wrong type is a
+/// [`ConfigError::At`] naming `origin`, line and column.
+pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    origin: &str,
+) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| {
+        let (line, column) = e
+            .span()
+            .map(|s| line_column(text, s.start))
+            .unwrap_or((1, 1));
+        ConfigError::At {
+            origin: origin.to_string(),
+            line,
+            column,
+            message: e.message().trim().to_string(),
+        }
+    })
+}
+
+/// Reads and parses a TOML file into `T` ([`parse_toml`]; an unreadable file is a
+/// [`ConfigError::Io`]).
+pub(crate) fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
+    let origin = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        path: origin.clone(),
+        source,
+    })?;
+    parse_toml(&text, &origin)
 }
 
 /// 1-based line and column (in characters) of byte `offset` in `text`.

@@ -57,9 +57,7 @@ fn cpu_s(pid: u32) -> f64 {
 /// (steady CPU %, whole-run CPU % from the report, samples received, fusion lateness p50 us)
 fn run(seconds: u64) -> (f64, f64, u64, f64) {
     let ns = Namespace::new("bench_monitor");
-    let dir = posebus_tests::bin_dir()
-        .join("test-files")
-        .join(format!("{}report", ns.prefix));
+    let dir = ns.path("report");
     let _ = std::fs::remove_dir_all(&dir);
     let mut up = ns.spawn("posebus", &["up"]);
     {

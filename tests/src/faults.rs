@@ -25,7 +25,7 @@ use posebus_config::Deployment;
 use posebus_shm_schema::{FusedPose, Health, HealthState, clock, services, status};
 use posebus_transport::{Node, Subscriber};
 
-use crate::{Namespace, Proc, bin_dir};
+use crate::{Namespace, Proc};
 
 /// How a process is hurt.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -209,9 +209,7 @@ impl Suite {
 
     /// Starts the suite's deployment under `posebus up` in `ns`.
     pub fn start(ns: &Namespace) -> Self {
-        let recordings = bin_dir()
-            .join("test-files")
-            .join(format!("{}recordings", ns.prefix));
+        let recordings = ns.path("recordings");
         let _ = std::fs::remove_dir_all(&recordings);
         let text = deployment(crate::free_port(), &recordings);
         let deployment =

@@ -167,11 +167,17 @@ impl Namespace {
         Proc::spawn(binary, command)
     }
 
-    /// A file under the target directory for this test (deployment files and the like).
-    pub fn file(&self, name: &str, contents: &str) -> PathBuf {
+    /// The path of this test's file `name` under the target directory (where
+    /// [`Namespace::file`] writes, and where a process may write a recording).
+    pub fn path(&self, name: &str) -> PathBuf {
         let dir = bin_dir().join("test-files");
         std::fs::create_dir_all(&dir).expect("test file directory");
-        let path = dir.join(format!("{}{name}", self.prefix));
+        dir.join(format!("{}{name}", self.prefix))
+    }
+
+    /// A file under the target directory for this test (deployment files and the like).
+    pub fn file(&self, name: &str, contents: &str) -> PathBuf {
+        let path = self.path(name);
         std::fs::write(&path, contents).expect("test file");
         path
     }

@@ -179,9 +179,7 @@ fn echo_prints_fused_poses_as_json_lines_and_list_shows_services_and_dead_nodes(
 fn evaluate_occlusion_writes_results_report_and_plots() {
     let _watchdog = Watchdog::start("posebus evaluate", Duration::from_secs(120));
     let ns = Namespace::new("eval");
-    let out = posebus_tests::bin_dir()
-        .join("test-files")
-        .join(format!("{}evaluation", ns.prefix));
+    let out = ns.path("evaluation");
     let _ = std::fs::remove_dir_all(&out);
     let mut evaluate = ns.spawn(
         "posebus",

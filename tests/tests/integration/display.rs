@@ -175,9 +175,7 @@ fn a_display_started_first_waits_then_draws_the_tool_where_it_projects_then_show
     let tip_tool_mm = deployment.tools[0].tip_mm.unwrap();
     let config = ns.file("still.toml", &text);
     let config = config.to_str().unwrap();
-    let snapshot_path = posebus_tests::bin_dir()
-        .join("test-files")
-        .join(format!("{}snapshot.png", ns.prefix));
+    let snapshot_path = ns.path("snapshot.png");
     let _ = std::fs::remove_file(&snapshot_path);
     let snapshot_arg = snapshot_path.to_str().unwrap();
 

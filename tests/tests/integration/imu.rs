@@ -248,12 +248,8 @@ fn imu_to_tool_calibration_from_a_recording_recovers_the_emulators_mount() {
         .replace("rotation_amplitude_deg = 15", "rotation_amplitude_deg = 30");
     let config = ns.file("deployment.toml", &text);
     let config = config.to_str().unwrap();
-    let recording = posebus_tests::bin_dir()
-        .join("test-files")
-        .join(format!("{}imu.mcap", ns.prefix));
-    let calibration = posebus_tests::bin_dir()
-        .join("test-files")
-        .join(format!("{}imu-calibration.toml", ns.prefix));
+    let recording = ns.path("imu.mcap");
+    let calibration = ns.path("imu-calibration.toml");
     let mut sim = ns.spawn("posebus-sim", &["--config", config]);
     std::thread::sleep(Duration::from_millis(800));
     let mut driver = ns.spawn("posebus-imu", &["--config", config, "--device", "imu"]);
@@ -403,9 +399,7 @@ fn temporal_calibration_reads_a_posebus_recording() {
     let text = posebus_tests::direct(&moved);
     let config = ns.file("deployment.toml", &text);
     let config = config.to_str().unwrap();
-    let recording = posebus_tests::bin_dir()
-        .join("test-files")
-        .join(format!("{}trackers.mcap", ns.prefix));
+    let recording = ns.path("trackers.mcap");
     let mut sim = ns.spawn("posebus-sim", &["--config", config]);
     let mut record = ns.spawn(
         "posebus",

@@ -16,9 +16,7 @@ use serde_json::Value;
 const OPTICAL_DRIFT_PPM: f64 = 300.0;
 
 fn report_dir(ns: &Namespace, name: &str) -> PathBuf {
-    let dir = posebus_tests::bin_dir()
-        .join("test-files")
-        .join(format!("{}{name}", ns.prefix));
+    let dir = ns.path(name);
     let _ = std::fs::remove_dir_all(&dir);
     dir
 }

@@ -54,9 +54,7 @@ fn the_units_of_the_default_and_of_a_file_deployment_pass_systemd_analyze_verify
     let ns = Namespace::new("sdverify");
     let config = ns.file("deployment.toml", posebus_config::DEFAULT_DEPLOYMENT);
     for (case, config) in [("embedded", None), ("file", Some(config.as_path()))] {
-        let out = bin_dir()
-            .join("test-files")
-            .join(format!("{}{case}-units", ns.prefix));
+        let out = ns.path(&format!("{case}-units"));
         let _ = std::fs::remove_dir_all(&out);
         let written = write_units(&out, config);
         assert!(

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use posebus_seqfile::Sequence;
 use posebus_shm_schema::{Health, HealthState, UsFrameHeader, pixel_format, services};
-use posebus_tests::{Namespace, Proc, ReferenceLoop, Watchdog, bin_dir, wait_until};
+use posebus_tests::{Namespace, Proc, ReferenceLoop, Watchdog, wait_until};
 use posebus_transport::FrameSubscriber;
 use posebus_us::source::synthetic_frame_number;
 use serde_json::Value;
@@ -385,9 +385,7 @@ fn receive_until_exit(
 /// folder named `name`, within `timeout_s`; returns the folder and what the simulator
 /// says it wrote.
 fn water_tank(ns: &Namespace, name: &str, args: &[&str], timeout_s: u64) -> (PathBuf, Value) {
-    let dir = bin_dir()
-        .join("test-files")
-        .join(format!("{}{name}", ns.prefix));
+    let dir = ns.path(name);
     let _ = std::fs::remove_dir_all(&dir);
     let mut command = vec!["watertank", "--out", dir.to_str().unwrap()];
     command.extend_from_slice(args);

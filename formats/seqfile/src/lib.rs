@@ -53,6 +53,7 @@ mod inflate;
 mod metaio;
 mod nrrd;
 mod rigid;
+pub mod volume;
 mod write;
 
 use std::path::Path;

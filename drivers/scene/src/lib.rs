@@ -552,7 +552,7 @@ mod tests {
             .unwrap();
         let mut seen = Vec::new();
         scene.measure_optical(optical, 1.0, |m| seen.push(m));
-        assert_eq!(seen.len(), 1);
+        assert_eq!(seen.len(), 2, "the pointer and the patient reference");
         let m = seen[0];
         assert_eq!(m.visible, 0b1111, "nothing hidden at t = 1 s");
         let truth = scene.truth(0, 1.0).unwrap().tracker_from_tool;
@@ -575,10 +575,12 @@ mod tests {
             .iter()
             .position(|d| d.kind == DeviceKind::Optical)
             .unwrap();
+        // The pointer's frame (the patient reference is never hidden).
         let mut at = |t: f64| {
-            let mut out = None;
-            scene.measure_optical(optical, t, |m| out = Some(m));
-            out.unwrap()
+            let mut out = Vec::new();
+            scene.measure_optical(optical, t, |m| out.push(m));
+            assert_eq!(out[1].visible, 0b1111);
+            out[0]
         };
         assert_eq!(at(4.5).visible, 0b0111, "marker 3 hidden from 4 s to 5 s");
         let all_hidden = at(7.1);
@@ -637,9 +639,10 @@ mod tests {
 
     #[test]
     fn distortion_shifts_em_poses_near_its_centre_only() {
-        let text = posebus_config::DEFAULT_DEPLOYMENT.replace(
+        let text = posebus_config::DEFAULT_DEPLOYMENT.replacen(
             "[[scene.tools]]",
             "distortion = { center_mm = [0, 0, -300], radius_mm = 80, offset_mm = [10, 0, 0] }\n\n[[scene.tools]]",
+            1,
         );
         let scene = Scene::new(&Deployment::from_toml(&text, "t").unwrap()).unwrap();
         let near = Isometry3::translation(0.0, 0.0, -300.0);

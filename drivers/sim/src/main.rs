@@ -18,7 +18,7 @@ use posebus_sim::mti::{self, MtiOptions};
 use posebus_sim::ndi::{self, EmulatorOptions, Endpoint, Fault};
 use posebus_sim::watertank::WaterTank;
 use posebus_sim::watertank_files::write_session;
-use tracing::error;
+use tracing::{error, info};
 
 /// The posebus scene simulator.
 #[derive(Parser)]
@@ -240,6 +240,17 @@ fn run(deployment: &Deployment, until: Option<u64>) -> anyhow::Result<()> {
     let node = posebus_transport::create_node("posebus-sim")?;
     let t0 = clock::now_ns();
     let mut sim = DirectSim::open(&node, deployment, t0)?;
+    if let Some(phantom) = deployment.scene.as_ref().and_then(|s| s.phantom.clone()) {
+        // Beside the streams, which must not wait for it (a volume takes a moment to make).
+        let seed = deployment.scene.as_ref().map_or(0, |s| s.seed);
+        std::thread::Builder::new()
+            .name("phantom".into())
+            .spawn(move || match posebus_sim::phantom::write(&phantom, seed) {
+                Ok(()) => info!(volume = %phantom.volume.display(), "phantom written"),
+                Err(e) => error!("cannot write the phantom: {e:#}"),
+            })
+            .context("starting the phantom's thread")?;
+    }
     let emulators: Vec<_> = deployment
         .emulated_devices()
         .map(|(device, model)| {

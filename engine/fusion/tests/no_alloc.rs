@@ -39,6 +39,9 @@ fn stamp(t_meas_ns: u64, now: u64, step: u64) -> Stamp {
 fn fuse_and_count(prefix: &str, deployment: &Deployment) {
     let node = create_node_with_prefix("no-alloc", prefix).unwrap();
     let mut scene = Scene::new(deployment).unwrap();
+    let names: Vec<Name> = (scene.tools.iter())
+        .map(|t| Name::new(&t.name).unwrap())
+        .collect();
     let index_of = |kind: DeviceKind| scene.devices.iter().position(|d| d.kind == kind);
     let optical_index = index_of(DeviceKind::Optical).unwrap();
     let em_index = index_of(DeviceKind::Em);
@@ -73,8 +76,9 @@ fn fuse_and_count(prefix: &str, deployment: &Deployment) {
             optical.stamp = stamp(now - 10_000_000, now, step);
             optical.device = Name::new("optical").unwrap();
             scene.measure_optical(optical_index, t_s - 0.01, |m| {
-                optical.tools[0] = optical_tool(Name::new("pointer").unwrap(), &m);
-                optical.tool_count = 1;
+                // Every tool the camera sees: the pointer and the patient reference.
+                optical.tools[optical.tool_count as usize] = optical_tool(names[m.tool], &m);
+                optical.tool_count += 1;
             });
             optical_pub.publish(&mut optical).unwrap();
             published_inputs += 1;

@@ -24,6 +24,9 @@ fn the_input_driven_poll_allocates_nothing_while_fusing_and_publishing() {
     let node = create_node_with_prefix("no-alloc-id", &prefix).unwrap();
     let deployment = Deployment::embedded_default();
     let mut scene = Scene::new(&deployment).unwrap();
+    let names: Vec<Name> = (scene.tools.iter())
+        .map(|t| Name::new(&t.name).unwrap())
+        .collect();
     let device = |kind| scene.devices.iter().position(|d| d.kind == kind).unwrap();
     let (optical_index, em_index) = (device(DeviceKind::Optical), device(DeviceKind::Em));
     let mut optical_pub = Publisher::<OpticalFrame>::open(&node, "posebus/optical/frames").unwrap();
@@ -55,8 +58,9 @@ fn the_input_driven_poll_allocates_nothing_while_fusing_and_publishing() {
             frame.stamp = stamp(t, step);
             frame.device = Name::new("optical").unwrap();
             scene.measure_optical(optical_index, t_s, |m| {
-                frame.tools[0] = optical_tool(Name::new("pointer").unwrap(), &m);
-                frame.tool_count = 1;
+                // Every tool the camera sees: the pointer and the patient reference.
+                frame.tools[frame.tool_count as usize] = optical_tool(names[m.tool], &m);
+                frame.tool_count += 1;
             });
             optical_pub.publish(&mut frame).unwrap();
         }

@@ -145,6 +145,11 @@ pub const DISPLAY_VOLUME_MIN_MM: [f64; 3] = [-500.0, -500.0, -2400.0];
 pub const DISPLAY_VOLUME_MAX_MM: [f64; 3] = [500.0, 500.0, -950.0];
 /// `display.trail_s`: how much of the tip's path is drawn, s.
 pub const DISPLAY_TRAIL_S: f64 = 1.5;
+/// The simulated phantom's voxel size, mm.
+pub const PHANTOM_SPACING_MM: f64 = 1.5;
+/// The noise of each landmark touched for the simulated phantom's registration (per axis),
+/// mm: a careful touch with a calibrated stylus.
+pub const PHANTOM_FLE_MM: f64 = 0.35;
 
 /// `scene.seed`.
 pub const SCENE_SEED: u64 = 1;

@@ -776,6 +776,35 @@ pub struct Scene {
     /// camera move, in the generator's frame before the move): the coils' EM poses and the
     /// generator's own optical tool (an EM device's `generator_tool`) move with it.
     pub generator_moves: Vec<CameraMove>,
+    /// The phantom the simulator writes at its start, if `[scene.phantom]` is present.
+    pub phantom: Option<Phantom>,
+}
+
+/// `[scene.phantom]`: a synthetic phantom held by a reference tool. The simulator writes,
+/// when it starts, its CT-like volume (MetaIO) with the landmarks visible as bright beads,
+/// the landmarks as model points (`posebus register landmarks --model-points`), and a
+/// registration of the volume to the reference made from the landmarks touched with
+/// `registration_fle_mm` of noise (what a careful landmark registration gives), so a
+/// display can show the tools in the image before anyone registers.
+///
+/// Relative paths are as for the display's image ([`DisplayImage`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Phantom {
+    /// The reference tool holding it.
+    pub reference: String,
+    /// Where it is on the reference (the true registration): `p_reference =
+    /// reference_from_model * p_model`.
+    pub reference_from_model: PoseConfig,
+    /// The voxel size, mm (default 1.5).
+    pub spacing_mm: f64,
+    /// The noise of each touched landmark of the simulated registration (per axis), mm.
+    pub registration_fle_mm: f64,
+    /// Where the volume goes (default `phantom.mha`).
+    pub volume: PathBuf,
+    /// Where the model points go (default `phantom-points.json`).
+    pub model_points: PathBuf,
+    /// Where the registration goes (default `phantom-registration.toml`).
+    pub registration: PathBuf,
 }
 
 /// A move of the optical tracker in the room (`[[scene.camera_moves]]`): from `start_s` it
@@ -968,8 +997,9 @@ pub struct NavigationDisplay {
     pub enabled: bool,
     /// Refresh rate, Hz (default 60: a common screen's rate).
     pub rate_hz: f64,
-    /// A target point in the tracker frame, mm: drawn in every view, with each tool tip's
-    /// distance to it.
+    /// A target point, mm: drawn in every view, with each tool tip's distance to it. In the
+    /// image's frame when `image` is set (a target planned in the volume), else in the
+    /// tracker frame.
     pub target_mm: Option<[f64; 3]>,
     /// The corner of the drawn volume with the smallest coordinates, tracker frame, mm.
     pub volume_min_mm: [f64; 3],
@@ -977,6 +1007,27 @@ pub struct NavigationDisplay {
     pub volume_max_mm: [f64; 3],
     /// How much of each tip's recent path is drawn, s (default 1.5).
     pub trail_s: f64,
+    /// The patient's image (`image`, `registration`, `window`, `level` in the file): the
+    /// views then show its slices through the tool tip instead of the tracker volume.
+    pub image: Option<DisplayImage>,
+}
+
+/// The image the navigation display shows the tools in.
+///
+/// Relative paths are relative to the deployment file's folder; the embedded default
+/// deployment has none, and its relative paths are in the [`runtime_dir`] (where its
+/// simulator writes the phantom).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DisplayImage {
+    /// The 3-D volume (MetaIO `.mha`/`.mhd` or NRRD `.nrrd`/`.nhdr`).
+    pub volume: PathBuf,
+    /// The registration file placing it in a reference tool's frame (what `posebus register
+    /// landmarks --out` writes).
+    pub registration: PathBuf,
+    /// The width of the grey-level window (default: the volume's 1st to 99th percentile).
+    pub window: Option<f64>,
+    /// The value at the window's centre (default: the middle of that range).
+    pub level: Option<f64>,
 }
 
 impl Default for NavigationDisplay {
@@ -989,6 +1040,7 @@ impl Default for NavigationDisplay {
             volume_min_mm: defaults::DISPLAY_VOLUME_MIN_MM,
             volume_max_mm: defaults::DISPLAY_VOLUME_MAX_MM,
             trail_s: defaults::DISPLAY_TRAIL_S,
+            image: None,
         }
     }
 }

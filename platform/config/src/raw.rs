@@ -57,6 +57,10 @@ pub struct Display {
     pub volume_min_mm: Option<Spanned<Vec<f64>>>,
     pub volume_max_mm: Option<Spanned<Vec<f64>>>,
     pub trail_s: Option<Spanned<f64>>,
+    pub image: Option<Spanned<String>>,
+    pub registration: Option<Spanned<String>>,
+    pub window: Option<Spanned<f64>>,
+    pub level: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -264,6 +268,19 @@ pub struct Scene {
     pub camera_moves: Vec<CameraMove>,
     #[serde(default)]
     pub generator_moves: Vec<CameraMove>,
+    pub phantom: Option<Phantom>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Phantom {
+    pub reference: Spanned<String>,
+    pub reference_from_model: Pose,
+    pub spacing_mm: Option<Spanned<f64>>,
+    pub registration_fle_mm: Option<Spanned<f64>>,
+    pub volume: Option<Spanned<String>>,
+    pub model_points: Option<Spanned<String>>,
+    pub registration: Option<Spanned<String>>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -55,6 +55,16 @@ struct Checker<'a> {
 
 impl Checker<'_> {
     /// A path given in the file: relative paths are relative to the file's folder.
+    /// A path of the display's image or the scene's phantom: beside the file, and for the
+    /// embedded default (which has no folder) in the run-time directory.
+    fn beside_file_or_runtime(&self, path: &str) -> PathBuf {
+        if self.origin == crate::DEFAULT_ORIGIN && Path::new(path).is_relative() {
+            runtime_dir().join(path)
+        } else {
+            self.beside_file(path)
+        }
+    }
+
     fn beside_file(&self, path: &str) -> PathBuf {
         let origin = Path::new(self.origin);
         match origin.parent() {
@@ -515,7 +525,58 @@ fn resolve_display(c: &Checker, d: &raw::Display) -> Result<NavigationDisplay, C
             "display.trail_s",
             Bounds::within(0.0, 10.0, "between 0 and 10 s"),
         )?,
+        image: resolve_display_image(c, d)?,
     })
+}
+
+fn resolve_display_image(
+    c: &Checker,
+    d: &raw::Display,
+) -> Result<Option<DisplayImage>, ConfigError> {
+    let Some(volume) = &d.image else {
+        let stray = (d.registration.as_ref().map(Spanned::span))
+            .or(d.window.as_ref().map(Spanned::span))
+            .or(d.level.as_ref().map(Spanned::span));
+        if let Some(span) = stray {
+            return Err(c.at(
+                span,
+                "display.registration, window and level are for an image: set display.image",
+            ));
+        }
+        return Ok(None);
+    };
+    let path = |value: &Spanned<String>, key: &str| {
+        if value.get_ref().trim().is_empty() {
+            Err(c.at(value.span(), format!("{key} must not be empty")))
+        } else {
+            Ok(c.beside_file_or_runtime(value.get_ref()))
+        }
+    };
+    let registration = d.registration.as_ref().ok_or_else(|| {
+        c.at(
+            volume.span(),
+            "display.image needs display.registration: the registration file placing it on \
+             a reference tool (posebus register landmarks --out REG.toml)",
+        )
+    })?;
+    let number = |value: &Option<Spanned<f64>>, key: &str, bounds: Bounds| match value {
+        Some(v) => c.number(v, key, bounds).map(Some),
+        None => Ok(None),
+    };
+    Ok(Some(DisplayImage {
+        volume: path(volume, "display.image")?,
+        registration: path(registration, "display.registration")?,
+        window: number(
+            &d.window,
+            "display.window",
+            Bounds::above(0.0, 1e9, "positive"),
+        )?,
+        level: number(
+            &d.level,
+            "display.level",
+            Bounds::within(-1e9, 1e9, "between -1e9 and 1e9"),
+        )?,
+    }))
 }
 
 fn resolve_engine(c: &Checker, engine: Option<&raw::Engine>) -> Result<Engine, ConfigError> {
@@ -2395,6 +2456,49 @@ fn resolve_scene(c: &Checker, scene: &raw::Scene, tools: &[Tool]) -> Result<Scen
         occlusions,
         camera_moves: resolve_camera_moves(c, &scene.camera_moves, "scene.camera_moves")?,
         generator_moves: resolve_camera_moves(c, &scene.generator_moves, "scene.generator_moves")?,
+        phantom: match &scene.phantom {
+            Some(p) => Some(resolve_phantom(c, p, tools)?),
+            None => None,
+        },
+    })
+}
+
+fn resolve_phantom(c: &Checker, p: &raw::Phantom, tools: &[Tool]) -> Result<Phantom, ConfigError> {
+    let reference = p.reference.get_ref().clone();
+    if !tools.iter().any(|t| t.name == reference) {
+        return Err(c.at(
+            p.reference.span(),
+            format!("scene.phantom.reference {reference:?} is not a tool of this deployment"),
+        ));
+    }
+    let path = |value: &Option<Spanned<String>>, key: &str, default: &str| match value {
+        Some(v) if v.get_ref().trim().is_empty() => {
+            Err(c.at(v.span(), format!("scene.phantom.{key} must not be empty")))
+        }
+        Some(v) => Ok(c.beside_file_or_runtime(v.get_ref())),
+        None => Ok(c.beside_file_or_runtime(default)),
+    };
+    Ok(Phantom {
+        reference,
+        reference_from_model: c.pose(
+            &p.reference_from_model,
+            "scene.phantom.reference_from_model",
+        )?,
+        spacing_mm: c.optional(
+            &p.spacing_mm,
+            defaults::PHANTOM_SPACING_MM,
+            "scene.phantom.spacing_mm",
+            Bounds::within(0.25, 10.0, "between 0.25 and 10 mm"),
+        )?,
+        registration_fle_mm: c.optional(
+            &p.registration_fle_mm,
+            defaults::PHANTOM_FLE_MM,
+            "scene.phantom.registration_fle_mm",
+            Bounds::within(0.0, 10.0, "between 0 and 10 mm"),
+        )?,
+        volume: path(&p.volume, "volume", "phantom.mha")?,
+        model_points: path(&p.model_points, "model_points", "phantom-points.json")?,
+        registration: path(&p.registration, "registration", "phantom-registration.toml")?,
     })
 }
 

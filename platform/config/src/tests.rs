@@ -590,11 +590,44 @@ fn a_display_resolves_with_defaults_and_the_default_deployment_has_one() {
     let embedded = Deployment::embedded_default().display.unwrap();
     assert!(embedded.enabled);
     assert_eq!(embedded.rate_hz, 60.0);
-    assert_eq!(embedded.target_mm, Some([40.0, -60.0, -1480.0]));
+    // The phantom's image, in the run-time directory where the simulator writes it, and a
+    // target planned in it.
+    assert_eq!(embedded.target_mm, Some([40.0, 0.0, -30.0]));
+    let image = embedded.image.unwrap();
+    assert_eq!(image.volume, runtime_dir().join("phantom.mha"));
+    assert_eq!(
+        image.registration,
+        runtime_dir().join("phantom-registration.toml")
+    );
+    assert_eq!((image.window, image.level), (Some(800.0), Some(200.0)));
+    let scene = Deployment::embedded_default().scene.unwrap();
+    let phantom = scene.phantom.unwrap();
+    assert_eq!(phantom.reference, "patient");
+    assert_eq!(phantom.volume, image.volume);
+    assert_eq!(phantom.registration, image.registration);
     assert_eq!(
         Deployment::embedded_default().tools[0].tip_mm,
         Some([0.0, -100.0, 0.0])
     );
+    // A file's relative paths are beside it.
+    let dir = std::env::temp_dir().join(format!("posebus-display-image-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("deployment.toml");
+    std::fs::write(
+        &file,
+        format!("{}\n[display]\nimage = \"ct.nrrd\"\nregistration = \"/abs/reg.toml\"\nwindow = 400\nlevel = 40\n", minimal()),
+    )
+    .unwrap();
+    let image = Deployment::load(&file)
+        .unwrap()
+        .display
+        .unwrap()
+        .image
+        .unwrap();
+    assert_eq!(image.volume, dir.join("ct.nrrd"));
+    assert_eq!(image.registration, PathBuf::from("/abs/reg.toml"));
+    assert_eq!((image.window, image.level), (Some(400.0), Some(40.0)));
+    let _ = std::fs::remove_dir_all(&dir);
     let off = resolve(&format!(
         "{}\n[display]\nenabled = false\nrate_hz = 30\ntarget_mm = [1, 2, 3]\n",
         minimal()
@@ -630,6 +663,22 @@ fn bad_display_settings_are_refused_with_their_location() {
             "display.volume_max_mm must exceed display.volume_min_mm",
         ),
         ("frame_rate = 60", "unknown field `frame_rate`"),
+        (
+            "registration = \"reg.toml\"",
+            "display.registration, window and level are for an image",
+        ),
+        (
+            "image = \"ct.mha\"",
+            "display.image needs display.registration",
+        ),
+        (
+            "image = \"ct.mha\"\nregistration = \"r.toml\"\nwindow = 0",
+            "display.window must be positive",
+        ),
+        (
+            "registration = \"r.toml\"\nimage = \"\"",
+            "display.image must not be empty",
+        ),
     ];
     for (extra, expected) in cases {
         let text = format!("{}\n[display]\n{extra}\n", minimal());
@@ -1402,4 +1451,40 @@ fn a_tool_may_have_its_own_motion_model_given_whole() {
     );
     let err = resolve(&half).unwrap_err().to_string();
     assert!(err.contains("give both"), "{err}");
+}
+
+#[test]
+fn a_phantom_needs_a_reference_tool_and_sane_values() {
+    let with = |table: &str| {
+        DEFAULT_DEPLOYMENT.replace(
+            "[scene.phantom]\nreference = \"patient\"\n",
+            &format!("[scene.phantom]\n{table}\n"),
+        )
+    };
+    let cases = [
+        (
+            "reference = \"nobody\"",
+            "scene.phantom.reference \"nobody\" is not a tool",
+        ),
+        (
+            "reference = \"patient\"\nspacing_mm = 0.1",
+            "scene.phantom.spacing_mm must be between 0.25 and 10 mm",
+        ),
+        (
+            "reference = \"patient\"\nregistration_fle_mm = -1",
+            "scene.phantom.registration_fle_mm must be between 0 and 10 mm",
+        ),
+        (
+            "reference = \"patient\"\nvolume = \" \"",
+            "scene.phantom.volume must not be empty",
+        ),
+    ];
+    for (table, expected) in cases {
+        let text = with(table);
+        assert_ne!(text, DEFAULT_DEPLOYMENT, "the test edits the file");
+        let err = Deployment::from_toml(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+    }
 }

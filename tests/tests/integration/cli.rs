@@ -516,7 +516,7 @@ fn evaluate_occlusion_and_imu_run_on_a_posebus_recording_with_the_optical_pose_a
             plots,
         )
     };
-    let (code, stderr, occlusion, report, plots) = evaluate("occlusion", &[]);
+    let (code, stderr, occlusion, report, plots) = evaluate("occlusion", &["--tool", "pointer"]);
     assert_eq!(code, Some(0), "{stderr}");
     let occlusion = occlusion.expect("results.json");
     let figure = |results: &serde_json::Value, case: &str, method: &str| {
@@ -563,8 +563,14 @@ fn evaluate_occlusion_and_imu_run_on_a_posebus_recording_with_the_optical_pose_a
     let (code, stderr, ..) = evaluate("occlusion", &["--tool", "needle"]);
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("no optical tool \"needle\""), "{stderr}");
+    let (code, stderr, ..) = evaluate("occlusion", &[]);
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(
+        stderr.contains("several optical tools (pointer, patient)"),
+        "{stderr}"
+    );
     std::fs::write(&recording, b"not a recording at all").unwrap();
-    let (code, stderr, results, ..) = evaluate("occlusion", &[]);
+    let (code, stderr, results, ..) = evaluate("occlusion", &["--tool", "pointer"]);
     let _ = std::fs::remove_file(&recording);
     assert_eq!(code, Some(2), "{stderr}");
     assert!(

@@ -1,4 +1,4 @@
-//! Navigation relative to a reference tool, live: the pointer's pose relative to a patient
+//! Navigation relative to a reference tool, live: the pointer's pose relative to the patient
 //! reference stays put while the camera is moved, and `posebus echo --json` and the
 //! OpenIGTLink server carry it (`pointerToReference`).
 
@@ -15,9 +15,11 @@ use posebus_transport::Subscriber;
 /// over half a second from 4 s.
 fn deployment() -> String {
     let mut file: toml::Table = direct_default_deployment().parse().unwrap();
+    // The default's pointer is tracked relative to its patient reference, held still.
     let tools = file["tools"].as_array_mut().unwrap();
+    assert_eq!(tools[1]["name"].as_str(), Some("patient"));
     let pointer = tools[0].as_table_mut().unwrap();
-    pointer.insert("reference".into(), "patient".into());
+    assert_eq!(pointer["reference"].as_str(), Some("patient"));
     // Optical alone: the EM field generator stands in the room, so after the move the
     // fixed camera-to-generator calibration is wrong (what the generator's own markers fix).
     for key in [
@@ -28,32 +30,8 @@ fn deployment() -> String {
     ] {
         pointer.remove(key);
     }
-    tools.push(toml::Value::Table(
-        r#"
-        name = "patient"
-        optical_device = "optical"
-        markers_mm = [[0, 0, 0], [100, 0, 0], [0, 120, 0], [90, 100, 30]]
-        marker_sigma_mm = 0.3
-        "#
-        .parse()
-        .unwrap(),
-    ));
     let scene = file["scene"].as_table_mut().unwrap();
     scene.remove("occlusions");
-    scene["tools"]
-        .as_array_mut()
-        .unwrap()
-        .push(toml::Value::Table(
-            r#"
-        tool = "patient"
-        trajectory = "straight-lines"
-        amplitude_mm = 0
-        rotation_amplitude_deg = 0
-        center_mm = [90, 70, -1540]
-        "#
-            .parse()
-            .unwrap(),
-        ));
     scene.insert(
         "camera_moves".into(),
         toml::Value::Array(vec![toml::Value::Table(
@@ -462,8 +440,13 @@ fn live_registration_refuses_a_tool_without_a_reference_or_a_tip() {
             String::from_utf8_lossy(&out.stderr).to_string(),
         )
     };
-    // The default deployment's pointer names no reference.
-    let (code, stderr) = run(&ns.file("plain.toml", &direct_default_deployment()));
+    // A pointer that names no reference.
+    let mut file: toml::Table = direct_default_deployment().parse().unwrap();
+    file["tools"].as_array_mut().unwrap()[0]
+        .as_table_mut()
+        .unwrap()
+        .remove("reference");
+    let (code, stderr) = run(&ns.file("plain.toml", &toml::to_string(&file).unwrap()));
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("has no reference tool"), "{stderr}");
     // With a reference but no tip.

@@ -37,6 +37,9 @@ fn stamp(t: u64, seq: u64) -> Stamp {
 fn session(seconds: f64) -> Vec<(String, u64, Sample)> {
     let deployment = Deployment::embedded_default();
     let mut scene = Scene::new(&deployment).unwrap();
+    let names: Vec<Name> = (scene.tools.iter())
+        .map(|t| Name::new(&t.name).unwrap())
+        .collect();
     let optical = scene
         .devices
         .iter()
@@ -59,8 +62,9 @@ fn session(seconds: f64) -> Vec<(String, u64, Sample)> {
             frame.stamp = stamp(t, n_opt);
             frame.device = Name::new("optical").unwrap();
             scene.measure_optical(optical, t_s, |m| {
-                frame.tools[0] = optical_tool(Name::new("pointer").unwrap(), &m);
-                frame.tool_count = 1;
+                // Every tool the camera sees: the pointer and the patient reference.
+                frame.tools[frame.tool_count as usize] = optical_tool(names[m.tool], &m);
+                frame.tool_count += 1;
             });
             n_opt += 1;
             out.push((
@@ -470,10 +474,13 @@ fn kinds_are_known_by_their_type_names() {
     assert_eq!(ChannelKind::from_type_name("posebus.FusedPose.v1"), None);
 }
 
+/// The pointer's poses the offline fusion makes of a recording, in order.
 fn fuse(path: &Path) -> Vec<FusedPose> {
     let mut poses = Vec::new();
     posebus_record::offline::fuse_recording(path, &Deployment::embedded_default(), |_, p| {
-        poses.push(*p)
+        if p.tool.as_str() == Some("pointer") {
+            poses.push(*p);
+        }
     })
     .unwrap();
     poses
@@ -524,8 +531,16 @@ fn the_offline_fusion_is_bit_identical_and_independent_of_the_interleaving() {
         .unwrap();
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
     let (poses, _) = read_back(&a);
-    assert_eq!(poses.len(), first.len());
-    assert_eq!(poses[10].2, Sample::Fused(Box::new(first[10])));
+    let pointer: Vec<_> = (poses.iter())
+        .filter(|(service, ..)| service == "posebus/fused/pointer")
+        .collect();
+    assert_eq!(pointer.len(), first.len());
+    assert_eq!(pointer[10].2, Sample::Fused(Box::new(first[10])));
+    assert_eq!(
+        poses.len(),
+        2 * first.len(),
+        "the pointer's and the patient's"
+    );
 }
 
 #[test]

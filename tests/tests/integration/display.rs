@@ -27,11 +27,28 @@ const TOOL_AT_MM: [f64; 3] = [60.0, 40.0, -1420.0];
 /// line (60 mm, under 45 px at this scale) and the name label beside the tip (about 80 px).
 const DRAWING_REACH_PX: f64 = 100.0;
 
-/// The default deployment, devices played by the simulator, the tool held still.
+/// The default deployment, devices played by the simulator, the tool held still, without
+/// the patient's image: the views show the tracker volume.
 fn still_scene() -> String {
     let mut file: toml::Table = posebus_tests::direct_default_deployment().parse().unwrap();
+    let tools = file["tools"].as_array_mut().unwrap();
+    tools.retain(|t| t["name"].as_str() != Some("patient"));
+    tools[0].as_table_mut().unwrap().remove("reference");
+    let display = file["display"].as_table_mut().unwrap();
+    for key in ["image", "registration", "window", "level"] {
+        display.remove(key);
+    }
+    display.insert(
+        "target_mm".into(),
+        toml::Value::Array(vec![40.into(), (-60).into(), (-1480).into()]),
+    );
     let scene = file["scene"].as_table_mut().unwrap();
     scene.remove("occlusions");
+    scene.remove("phantom");
+    scene["tools"]
+        .as_array_mut()
+        .unwrap()
+        .retain(|t| t["tool"].as_str() != Some("patient"));
     let tool = scene["tools"].as_array_mut().unwrap()[0]
         .as_table_mut()
         .unwrap();
@@ -334,4 +351,288 @@ fn tip_of_center(tip_tool_mm: [f64; 3]) -> [f64; 3] {
     let mut pose = FusedPose::EMPTY;
     pose.tracker_from_tool.position_mm = TOOL_AT_MM;
     tip_of(&pose, tip_tool_mm)
+}
+
+/// Where the pointer's tip is held in the image test, model frame, mm: in the phantom's rod,
+/// which no plane through it shows symmetrically (a flipped or swapped axis shows).
+const TIP_IN_MODEL_MM: [f64; 3] = [-55.0, 12.0, -20.0];
+/// When the patient reference is hidden for good in the image test, s into the scene.
+const REFERENCE_HIDDEN_AT_S: f64 = 12.0;
+
+/// The default deployment (its phantom, patient reference and image), devices played by
+/// the simulator, the pointer held still with its tip at the phantom's target, and the
+/// patient reference hidden from [`REFERENCE_HIDDEN_AT_S`] on; the phantom's files in `ns`.
+fn image_scene(ns: &Namespace) -> String {
+    let mut file: toml::Table = posebus_tests::direct_default_deployment().parse().unwrap();
+    let volume = ns.path("phantom.mha").to_str().unwrap().to_string();
+    let registration = ns.path("registration.toml").to_str().unwrap().to_string();
+    let display = file["display"].as_table_mut().unwrap();
+    display.insert("image".into(), volume.clone().into());
+    display.insert("registration".into(), registration.clone().into());
+    let phantom = file["scene"]["phantom"].as_table_mut().unwrap();
+    phantom.insert("volume".into(), volume.into());
+    phantom.insert("registration".into(), registration.into());
+    phantom.insert(
+        "model_points".into(),
+        ns.path("points.json").to_str().unwrap().into(),
+    );
+    let deployment = Deployment::from_toml(&toml::to_string(&file).unwrap(), "d.toml").unwrap();
+    let phantom = deployment.scene.as_ref().unwrap().phantom.clone().unwrap();
+    let patient = &deployment.scene.as_ref().unwrap().tools[1];
+    assert_eq!(patient.tool, "patient");
+    // Held without rotation: the tool frames are the tracker's axes.
+    let model_to_reference = posebus_math::geometry::isometry_from_parts(
+        &phantom.reference_from_model.position_mm,
+        &phantom.reference_from_model.orientation_wxyz,
+    );
+    let tip_in_tracker =
+        model_to_reference * Point3::from(TIP_IN_MODEL_MM) + Vector3::from(patient.center_mm);
+    let tip_tool = deployment.tools[0].tip_mm.unwrap();
+    let pointer_at = tip_in_tracker - Vector3::from(tip_tool);
+    let scene = file["scene"].as_table_mut().unwrap();
+    scene.insert(
+        "occlusions".into(),
+        toml::Value::Array(vec![toml::Value::Table(
+            format!(
+                "tool = \"patient\"\nstart_s = {REFERENCE_HIDDEN_AT_S}\nduration_s = 1000\nhidden = \"all\""
+            )
+            .parse()
+            .unwrap(),
+        )]),
+    );
+    let pointer = scene["tools"].as_array_mut().unwrap()[0]
+        .as_table_mut()
+        .unwrap();
+    pointer.insert("amplitude_mm".into(), 0.into());
+    pointer.insert("rotation_amplitude_deg".into(), 0.into());
+    pointer.insert(
+        "center_mm".into(),
+        toml::Value::Array(pointer_at.iter().map(|v| (*v).into()).collect()),
+    );
+    toml::to_string(&file).unwrap()
+}
+
+/// The grey a value is shown with through the default deployment's window (800 wide,
+/// centred on 200), as a display shows CT values: linear, clamped.
+fn grey_of(value: f32) -> u8 {
+    ((f64::from(value) - (200.0 - 400.0)) / 800.0 * 255.0)
+        .clamp(0.0, 255.0)
+        .round() as u8
+}
+
+/// The screen's directions in the model frame (LPS) for each view, radiological: the
+/// patient's left to the right and anterior up in the axial view, superior up and left to
+/// the right in the coronal one, anterior to the right and superior up in the sagittal one.
+/// As a point of the screen frame `S = (x, z, -y)` the views' axes pick.
+fn screen_of(p_model: Vector3<f64>) -> [f64; 3] {
+    [p_model.x, p_model.z, -p_model.y]
+}
+
+#[test]
+fn the_display_shows_the_tool_in_the_slices_of_the_patients_image_and_not_as_current_once_the_reference_is_lost()
+ {
+    use posebus_sim::phantom::grey_level;
+    let _watchdog = Watchdog::start("display image", Duration::from_secs(180));
+    let ns = Namespace::new("display-image");
+    let text = image_scene(&ns);
+    let config = ns.file("image.toml", &text);
+    let config = config.to_str().unwrap();
+    let deployment = Deployment::load(Path::new(config)).unwrap();
+    let image = deployment.display.as_ref().unwrap().image.clone().unwrap();
+    assert_eq!(
+        image.volume,
+        ns.path("phantom.mha"),
+        "beside the deployment"
+    );
+    let tip_tool_mm = deployment.tools[0].tip_mm.unwrap();
+    let snapshot_path = ns.path("image.png");
+    let snapshot_arg = snapshot_path.to_str().unwrap();
+    let started = SystemTime::now();
+    let mut display = ns.spawn(
+        "posebus-display",
+        &[
+            "--config",
+            config,
+            "--headless",
+            "--snapshot",
+            snapshot_arg,
+            "--after",
+            "0.5",
+            "--every",
+            "0.25",
+        ],
+    );
+    // Before the simulator writes the phantom the display says what it waits for.
+    assert!(
+        wait_until(Duration::from_secs(30), || display
+            .stderr()
+            .contains("waiting for the image")),
+        "{}",
+        display.stderr()
+    );
+    let node = ns.node("test");
+    let mut reader = PoseReader::open(&node, "pointer")
+        .unwrap()
+        .accepting(posebus_shm_schema::provenance::ALL);
+    let _sim = ns.spawn("posebus-sim", &["--config", config]);
+    let _fusion = ns.spawn("posebus-fusion", &["--config", config]);
+    assert!(
+        wait_until(Duration::from_secs(60), || display
+            .stderr()
+            .contains("image loaded")),
+        "{}",
+        display.stderr()
+    );
+    // What the simulator wrote, read independently of the display: the volume's box and
+    // the registration the display places it with.
+    let volume = posebus_seqfile::volume::Volume::read(&image.volume).unwrap();
+    let registration =
+        posebus_config::registration_file::RegistrationFile::load(&image.registration).unwrap();
+    assert_eq!(registration.reference, "patient");
+    let p = &registration.reference_from_model;
+    let model_from_reference =
+        posebus_math::geometry::isometry_from_parts(&p.position_mm, &p.orientation_wxyz).inverse();
+    let (min, max) = volume.bounds_mm();
+    let corners = (0..8).map(|c| {
+        screen_of(Vector3::from_fn(|r, _| {
+            if c & (1 << r) == 0 { min[r] } else { max[r] }
+        }))
+    });
+    let (mut s_min, mut s_max) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for corner in corners {
+        for r in 0..3 {
+            s_min[r] = s_min[r].min(corner[r]);
+            s_max[r] = s_max[r].max(corner[r]);
+        }
+    }
+    let layout = Layout::new(s_min, s_max);
+
+    // The tip held in the target: the slices go through it, the tool is drawn at it.
+    let mut last = String::new();
+    let mut tip_seen = Vector3::zeros();
+    let shown = wait_until(Duration::from_secs(60), || {
+        let Some(pose) = reader.latest_valid() else {
+            return false;
+        };
+        if !pose
+            .pose
+            .reference_valid_at(posebus_shm_schema::clock::now_ns())
+        {
+            return false;
+        }
+        let r = &pose.pose.reference.reference_from_tool;
+        let tip_reference = {
+            let [w, x, y, z] = r.orientation_wxyz;
+            UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)) * Point3::from(tip_tool_mm)
+                + Vector3::from(r.position_mm)
+        };
+        let tip_model = (model_from_reference * tip_reference).coords;
+        let Some(snapshot) = Snapshot::read(&snapshot_path, started) else {
+            return false;
+        };
+        let mut problems = Vec::new();
+        for view in View::ALL {
+            let plot = layout.plot(view);
+            let pixel_of =
+                |p: Vector3<f64>| within_outline(plot, view, (s_min, s_max), screen_of(p));
+            let tip_px = pixel_of(tip_model);
+            // The phantom's grey levels across the slice's plane, from the phantom's own
+            // definition, where no edge lies within 2.5 mm (interpolation and the plane's
+            // placement blur edges) and no drawing covers the image (the tool near its tip,
+            // the target's marks in their own grey).
+            let (a, b) = match view {
+                View::Axial => (0, 1),
+                View::Coronal => (0, 2),
+                View::Sagittal => (1, 2),
+            };
+            let (mut compared, mut wrong) = (0, Vec::new());
+            for u in 0..=60 {
+                for w in 0..=60 {
+                    let mut p = tip_model;
+                    p[a] = min[a] + 3.0 + (max[a] - min[a] - 6.0) * f64::from(u) / 60.0;
+                    p[b] = min[b] + 3.0 + (max[b] - min[b] - 6.0) * f64::from(w) / 60.0;
+                    let level = grey_level(p);
+                    let edge = (0..3).any(|axis| {
+                        [-2.5, 2.5].iter().any(|d| {
+                            let mut q = p;
+                            q[axis] += d;
+                            grey_level(q) != level
+                        })
+                    });
+                    let px = pixel_of(p);
+                    if edge || (px[0] - tip_px[0]).hypot(px[1] - tip_px[1]) < 40.0 {
+                        continue;
+                    }
+                    let Some(c) = snapshot.pixel(px[0].floor() as i32, px[1].floor() as i32) else {
+                        continue;
+                    };
+                    // The image is grey: other colours are drawings over it.
+                    if c == colours::TARGET || c.0 != c.1 || c.1 != c.2 {
+                        continue;
+                    }
+                    compared += 1;
+                    let expected = grey_of(level);
+                    if (i32::from(c.0) - i32::from(expected)).abs() > 4 {
+                        wrong.push((p, expected, c));
+                    }
+                }
+            }
+            let tracked = near(
+                &snapshot.find(layout.cell(view), colours::TRACKED),
+                tip_px,
+                3.0,
+            );
+            if compared < 500 || !wrong.is_empty() || tracked < 9 {
+                problems.push(format!(
+                    "{view:?}: {} of {compared} points not the phantom's grey (first {:?}), \
+                     {tracked} tracked pixels at the tip",
+                    wrong.len(),
+                    wrong.first()
+                ));
+            }
+        }
+        last = format!("tip {tip_model:?}: {problems:?}");
+        tip_seen = tip_model;
+        problems.is_empty()
+    });
+    assert!(shown, "{last}; stderr:\n{}", display.stderr());
+
+    // The patient reference hidden: the pointer is still tracked, but its pose relative to
+    // the patient is not current, and the image says so.
+    let mut seen = String::new();
+    let lost = wait_until(Duration::from_secs(60), || {
+        let Some(snapshot) = Snapshot::read(
+            &snapshot_path,
+            SystemTime::now() - Duration::from_millis(300),
+        ) else {
+            return false;
+        };
+        let banner = snapshot.share(layout.banner, colours::ALERT);
+        let tracked: usize = View::ALL
+            .iter()
+            .map(|v| snapshot.find(layout.cell(*v), colours::TRACKED).len())
+            .sum();
+        // A grey ring where the tip was last known relative to the patient.
+        let grey: Vec<usize> = View::ALL
+            .iter()
+            .map(|v| {
+                let tip_px =
+                    within_outline(layout.plot(*v), *v, (s_min, s_max), screen_of(tip_seen));
+                near(
+                    &snapshot.find(layout.cell(*v), colours::NOT_TRACKED_TOOL),
+                    tip_px,
+                    12.0,
+                )
+            })
+            .collect();
+        seen = format!("banner {banner:.2}, {tracked} tracked pixels, grey {grey:?}");
+        banner > 0.5 && tracked == 0 && grey.iter().all(|n| *n >= 10)
+    });
+    assert!(lost, "{seen}; stderr:\n{}", display.stderr());
+    let pose = reader.latest().unwrap().pose;
+    assert!(
+        pose.is_valid_at(posebus_shm_schema::clock::now_ns()),
+        "the pointer itself stays tracked"
+    );
+    assert!(display.terminate().success(), "{}", display.stderr());
 }

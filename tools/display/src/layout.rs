@@ -235,6 +235,17 @@ impl Layout {
         ]
     }
 
+    /// The inverse of [`project`](Self::project): the coordinates a view shows (to the
+    /// right, upwards) at the canvas pixel `px`.
+    pub fn unproject(&self, view: View, px: [f64; 2]) -> [f64; 2] {
+        let p = &self.views[view.index()];
+        let (h, v) = view.axes();
+        [
+            self.volume_min_mm[h] + (px[0] - p.origin_px[0]) / p.px_per_mm,
+            self.volume_min_mm[v] + (p.origin_px[1] - px[1]) / p.px_per_mm,
+        ]
+    }
+
     /// [`project`](Self::project) rounded to a pixel (clamped far outside the canvas for
     /// absurd coordinates, so drawing never overflows).
     pub fn project_px(&self, view: View, point_mm: [f64; 3]) -> (i32, i32) {

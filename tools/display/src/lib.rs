@@ -15,6 +15,7 @@
 //! shows the canvas in a highgui window, or writes it as PNG snapshots (`--headless`).
 #![deny(missing_docs)]
 
+pub mod image;
 pub mod layout;
 pub mod render;
 pub mod status;

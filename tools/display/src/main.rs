@@ -18,6 +18,7 @@ use opencv::core::{Mat, Vector};
 use opencv::{highgui, imgcodecs};
 use posebus_client::PoseReader;
 use posebus_config::{Deployment, DeploymentArgs, DeviceKind, NavigationDisplay};
+use posebus_display::image::PatientImage;
 use posebus_display::layout::{CANVAS_HEIGHT, CANVAS_WIDTH, PixelRect, image_area};
 use posebus_display::trail::Trail;
 use posebus_display::video::VideoPane;
@@ -195,10 +196,23 @@ fn run(s: &Settings) -> anyhow::Result<()> {
         frame_ns: Histogram::new_with_bounds(1, 60_000_000_000, 3)?,
     };
     let mut last_banner = None;
+    let mut image_loader = s.display.image.clone().map(ImageLoader::new);
     let mut ticks = DeadlineLoop::starting_now(s.period_ns);
     while let Some(tick) = ticks.wait(shutdown.flag()) {
         let now = clock::now_ns();
         health.tick(now);
+        if let Some(loader) = &mut image_loader
+            && let Some(loaded) = loader.poll(now)
+        {
+            match loaded {
+                Ok(image) => {
+                    renderer = Renderer::new(image.layout())?;
+                    model.image = Some(Ok(image));
+                    image_loader = None;
+                }
+                Err(why) => model.image = Some(Err(why)),
+            }
+        }
         inputs.read(&mut model, now);
         model.footer = format!(
             "{:.0} Hz, frame {:.1} ms p50, {} skipped",
@@ -265,6 +279,11 @@ impl Inputs {
             tools,
             video: video.map(|d| VideoPane::new(&d.name, &d.service())),
             target_mm: s.display.target_mm,
+            image: s
+                .display
+                .image
+                .as_ref()
+                .map(|image| Err(format!("waiting for the image {}", image.volume.display()))),
             now_ns: clock::now_ns(),
             footer: String::new(),
         };
@@ -286,6 +305,59 @@ impl Inputs {
             take_newest_frame(subscriber, pane, self.video_area);
         }
         model.now_ns = now_ns;
+    }
+}
+
+/// Loads the patient's image once its files are there (the simulator of a deployment
+/// writes them when it starts), trying again each second while they are missing or cannot
+/// be read.
+struct ImageLoader {
+    image: posebus_config::DisplayImage,
+    next_try_ns: u64,
+    last_problem: Option<String>,
+}
+
+impl ImageLoader {
+    const RETRY_NS: u64 = 1_000_000_000;
+
+    fn new(image: posebus_config::DisplayImage) -> Self {
+        Self {
+            image,
+            next_try_ns: 0,
+            last_problem: None,
+        }
+    }
+
+    /// `None` until it is time to try again; then the image, or what keeps it from being
+    /// shown (logged when it changes).
+    fn poll(&mut self, now_ns: u64) -> Option<Result<PatientImage, String>> {
+        if now_ns < self.next_try_ns {
+            return None;
+        }
+        self.next_try_ns = now_ns + Self::RETRY_NS;
+        let result = if PatientImage::files_exist(&self.image) {
+            PatientImage::load(&self.image)
+        } else {
+            Err(format!(
+                "waiting for the image {} and its registration {}",
+                self.image.volume.display(),
+                self.image.registration.display()
+            ))
+        };
+        match &result {
+            Ok(image) => info!(
+                volume = %self.image.volume.display(),
+                size = ?image.volume.size(),
+                fre_mm = image.registration.fre_mm,
+                "image loaded"
+            ),
+            Err(why) if self.last_problem.as_ref() != Some(why) => {
+                warn!("{why}");
+                self.last_problem = Some(why.clone());
+            }
+            Err(_) => {}
+        }
+        Some(result)
     }
 }
 
@@ -506,7 +578,7 @@ mod tests {
         assert_eq!(s.period_ns, 16_666_667, "the default deployment's 60 Hz");
         let snap = s.snapshot.unwrap();
         assert_eq!((snap.after_ns, snap.every_ns), (2_000_000_000, None));
-        assert_eq!(s.display.target_mm, Some([40.0, -60.0, -1480.0]));
+        assert_eq!(s.display.target_mm, Some([40.0, 0.0, -30.0]));
         let s = parse(&["--headless", "--rate-hz", "30", "--duration", "1.5"]).unwrap();
         assert_eq!(
             (s.period_ns, s.duration_ns),

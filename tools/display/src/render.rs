@@ -11,8 +11,11 @@ use opencv::imgproc;
 use opencv::prelude::*;
 use posebus_shm_schema::FusedPose;
 
+use crate::image::{self, PatientImage};
 use crate::layout::{self, CANVAS_HEIGHT, CANVAS_WIDTH, Layout, PixelRect, View};
-use crate::status::{Banner, Bgr, EmLevel, ToolState, colours, detail, duration_words};
+use crate::status::{
+    Banner, Bgr, EmLevel, ToolState, colours, detail, duration_words, reference_words,
+};
 use crate::trail::Trail;
 use crate::video::VideoPane;
 
@@ -55,6 +58,14 @@ pub struct ToolModel {
     pub publishers: usize,
     /// The recent path of its tip.
     pub trail: Trail,
+    /// The tool it is tracked relative to (`reference` in the deployment), if any.
+    pub reference: Option<String>,
+    /// Whether its pose relative to the reference was valid at the last update.
+    pub relative_valid: bool,
+    /// The newest pose whose reference-relative part was valid when the display read it.
+    pub last_valid_relative: Option<FusedPose>,
+    /// The recent path of its tip relative to the reference (reference frame).
+    pub relative_trail: Trail,
 }
 
 impl ToolModel {
@@ -69,7 +80,11 @@ impl ToolModel {
             last_valid: None,
             state: ToolState::Waiting,
             publishers: 0,
+            relative_trail: trail.clone(),
             trail,
+            reference: tool.reference.clone(),
+            relative_valid: false,
+            last_valid_relative: None,
         }
     }
 
@@ -87,6 +102,31 @@ impl ToolModel {
             }
             _ => self.trail.clear(),
         }
+        self.relative_valid = newest.is_some_and(|p| p.reference_valid_at(now_ns));
+        match newest {
+            Some(pose) if self.relative_valid => {
+                self.last_valid_relative = Some(pose);
+                let tip = layout::tip_mm(&pose.reference.reference_from_tool, self.tip_tool_mm);
+                self.relative_trail.push(pose.t_pose_ns, tip);
+            }
+            _ => self.relative_trail.clear(),
+        }
+    }
+
+    /// The reference-relative pose drawn in the image: the newest while valid, else the
+    /// last valid one (grey).
+    pub fn drawn_relative_pose(&self) -> Option<&FusedPose> {
+        if self.relative_valid {
+            self.newest.as_ref()
+        } else {
+            self.last_valid_relative.as_ref()
+        }
+    }
+
+    /// The tip drawn in the image, relative to the reference, mm.
+    pub fn drawn_relative_tip_mm(&self) -> Option<[f64; 3]> {
+        self.drawn_relative_pose()
+            .map(|p| layout::tip_mm(&p.reference.reference_from_tool, self.tip_tool_mm))
     }
 
     /// The pose drawn: the newest while valid, else the last valid one (grey).
@@ -111,8 +151,11 @@ pub struct Model {
     pub tools: Vec<ToolModel>,
     /// The ultrasound pane, if the deployment has a video device.
     pub video: Option<VideoPane>,
-    /// The target point, tracker frame, mm.
+    /// The target point, mm: in the image's frame when an image is shown, else in the
+    /// tracker frame.
     pub target_mm: Option<[f64; 3]>,
+    /// The patient's image, if the deployment names one: loaded, or why not (yet).
+    pub image: Option<Result<PatientImage, String>>,
     /// The display's clock at this frame.
     pub now_ns: u64,
     /// A line about the display itself (rate, render time), at the bottom of the panel.
@@ -127,6 +170,20 @@ impl Model {
             .iter()
             .map(|t| (t.name.as_str(), t.state, t.service.as_str()))
             .collect();
+        if let Some(Ok(image)) = &self.image {
+            let reference = &image.registration.reference;
+            let lost = self
+                .in_image(reference)
+                .find(|t| t.state.is_valid() && !t.relative_valid);
+            if let Some(tool) = lost {
+                let why = tool
+                    .newest
+                    .as_ref()
+                    .and_then(|p| reference_words(p, self.now_ns))
+                    .unwrap_or("stale");
+                return Banner::Alert(format!("{}: {reference} {why}", tool.name));
+            }
+        }
         match Banner::of(&tools) {
             Banner::Clear => match &self.video {
                 Some(v) if v.header.is_none() => {
@@ -207,6 +264,30 @@ fn rect(r: PixelRect) -> Rect {
     Rect::new(r.x, r.y, r.width, r.height)
 }
 
+impl Model {
+    /// The tools drawn in the image: those tracked relative to its registration's reference.
+    pub fn in_image<'a>(&'a self, reference: &'a str) -> impl Iterator<Item = &'a ToolModel> {
+        self.tools
+            .iter()
+            .filter(move |t| t.reference.as_deref() == Some(reference))
+    }
+
+    /// The screen-frame point the image's slices go through: the tip of the first tool
+    /// drawn in it (its last valid place when it is not valid), else the image's centre.
+    pub fn slice_point(&self, image: &PatientImage) -> [f64; 3] {
+        let tip = self
+            .in_image(&image.registration.reference)
+            .find_map(ToolModel::drawn_relative_tip_mm);
+        match tip {
+            Some(tip) => image.screen_of_reference_point(tip),
+            None => {
+                let (min, max) = image.volume.bounds_mm();
+                image.screen_of_model_point([0, 1, 2].map(|r| (min[r] + max[r]) / 2.0))
+            }
+        }
+    }
+}
+
 /// Draws [`Model`]s onto a canvas of [`CANVAS_WIDTH`] x [`CANVAS_HEIGHT`] BGR pixels.
 pub struct Renderer {
     layout: Layout,
@@ -214,6 +295,8 @@ pub struct Renderer {
     /// A view is drawn here, then copied into its cell: drawing never spills into a
     /// neighbour.
     scratch: Mat,
+    /// Each view's slice of the image, and the screen-frame point it goes through.
+    slices: [Option<([f64; 3], Mat)>; 3],
 }
 
 impl Renderer {
@@ -232,6 +315,7 @@ impl Renderer {
             layout,
             canvas,
             scratch: Mat::default(),
+            slices: [None, None, None],
         })
     }
 
@@ -247,8 +331,12 @@ impl Renderer {
     pub fn render(&mut self, model: &Model) -> opencv::Result<&Mat> {
         self.canvas
             .set_to(&scalar(colours::BACKGROUND), &opencv::core::no_array())?;
-        for view in View::ALL {
-            self.draw_view(view, model)?;
+        for (n, view) in View::ALL.into_iter().enumerate() {
+            match &model.image {
+                None => self.draw_view(view, model)?,
+                Some(Ok(image)) => self.draw_image_view(n, view, model, image)?,
+                Some(Err(why)) => self.draw_missing_image(view, why)?,
+            }
         }
         self.draw_video(model)?;
         self.draw_panel(model)?;
@@ -264,17 +352,8 @@ impl Renderer {
         let (ox, oy) = (cell.x, cell.y);
         let at = |p: (i32, i32)| (p.0 - ox, p.1 - oy);
         let project = |p: [f64; 3]| at(layout.project_px(view, p));
+        clear(&mut self.scratch, cell)?;
         let img = &mut self.scratch;
-        if img.rows() == cell.height && img.cols() == cell.width {
-            img.set_to(&scalar(colours::BACKGROUND), &opencv::core::no_array())?;
-        } else {
-            *img = Mat::new_rows_cols_with_default(
-                cell.height,
-                cell.width,
-                opencv::core::CV_8UC3,
-                scalar(colours::BACKGROUND),
-            )?;
-        }
         let plot = layout.plot(view);
         let local = PixelRect {
             x: plot.x - ox,
@@ -390,6 +469,171 @@ impl Renderer {
         Ok(())
     }
 
+    /// A view of the patient's image: the slice through the tip, the tools tracked relative
+    /// to the image's reference, their trails and the target.
+    fn draw_image_view(
+        &mut self,
+        n: usize,
+        view: View,
+        model: &Model,
+        image: &PatientImage,
+    ) -> opencv::Result<()> {
+        let cell = self.layout.cell(view);
+        let plot = self.layout.plot(view);
+        let through = model.slice_point(image);
+        // A slice is cut again when the point it goes through has moved off its plane by a
+        // quarter of a voxel.
+        let (h, v) = view.axes();
+        let fixed = 3 - h - v;
+        let tolerance = image
+            .volume
+            .spacing_mm()
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+            / 4.0;
+        let stale = match &self.slices[n] {
+            Some((at, _)) => (at[fixed] - through[fixed]).abs() > tolerance,
+            None => true,
+        };
+        if stale {
+            self.slices[n] = Some((through, image.slice(&self.layout, view, through)?));
+        }
+        clear(&mut self.scratch, cell)?;
+        let (ox, oy) = (cell.x, cell.y);
+        let layout = &self.layout;
+        let project = |p: [f64; 3]| {
+            let (x, y) = layout.project_px(view, p);
+            (x - ox, y - oy)
+        };
+        let img = &mut self.scratch;
+        let local = PixelRect {
+            x: plot.x - ox,
+            y: plot.y - oy,
+            ..plot
+        };
+        if let Some((_, slice)) = &self.slices[n] {
+            let mut roi = Mat::roi_mut(img, rect(local))?;
+            slice.copy_to(&mut roi)?;
+        }
+        imgproc::rectangle(
+            img,
+            rect(local),
+            scalar(colours::OUTLINE),
+            1,
+            imgproc::LINE_8,
+            0,
+        )?;
+        text(img, image::title(view), 8, 18, 0.5, colours::DIM_TEXT, 1)?;
+        // Where the slice is: the model-frame coordinate of its plane.
+        let plane = image::plane_words(view, through);
+        text(
+            img,
+            &plane,
+            cell.width - 130,
+            18,
+            0.45,
+            colours::DIM_TEXT,
+            1,
+        )?;
+
+        let target = model.target_mm.map(|t| image.screen_of_model_point(t));
+        if let Some(target) = target {
+            let c = project(target);
+            line(img, (c.0 - 10, c.1), (c.0 + 10, c.1), colours::TARGET, 1)?;
+            line(img, (c.0, c.1 - 10), (c.0, c.1 + 10), colours::TARGET, 1)?;
+            circle(img, c, 5, colours::TARGET, 1)?;
+        }
+        for tool in model.in_image(&image.registration.reference) {
+            let Some(pose) = tool.drawn_relative_pose() else {
+                continue;
+            };
+            let relative = &pose.reference.reference_from_tool;
+            let tip = project(
+                image.screen_of_reference_point(layout::tip_mm(relative, tool.tip_tool_mm)),
+            );
+            let axis_end = project(image.screen_of_reference_point(layout::axis_end_mm(
+                relative,
+                tool.tip_tool_mm,
+                AXIS_LENGTH_MM,
+            )));
+            if tool.relative_valid && tool.state.is_valid() {
+                let colour = tool.state.tool_colour();
+                let trail: Vector<Point> = tool
+                    .relative_trail
+                    .points(model.now_ns)
+                    .map(|p| {
+                        let (x, y) = project(image.screen_of_reference_point(p));
+                        Point::new(x, y)
+                    })
+                    .collect();
+                if trail.len() > 1 {
+                    imgproc::polylines(
+                        img,
+                        &trail,
+                        false,
+                        scalar(colour.dimmed(70)),
+                        2,
+                        imgproc::LINE_8,
+                        0,
+                    )?;
+                }
+                if let Some(target) = target {
+                    dashed(img, tip, project(target), colours::TARGET)?;
+                }
+                line(img, tip, axis_end, colour, 2)?;
+                circle(img, tip, TIP_RADIUS_PX, colour, imgproc::FILLED)?;
+                text(img, &tool.name, tip.0 + 10, tip.1 - 8, 0.5, colour, 1)?;
+            } else {
+                // Not current: where it was last known relative to the patient, in grey.
+                let grey = colours::NOT_TRACKED_TOOL;
+                let ring = TIP_RADIUS_PX + 2;
+                if let Some(start) = leave_circle(tip, axis_end, ring + 1) {
+                    line(img, start, axis_end, grey, 1)?;
+                }
+                circle(img, tip, ring, grey, 2)?;
+                let why = (tool.newest.as_ref())
+                    .and_then(|p| reference_words(p, model.now_ns))
+                    .unwrap_or("stale");
+                let words = format!("{} {}", tool.name, why.to_uppercase());
+                text(img, &words, tip.0 + 12, tip.1 - 8, 0.5, colours::ALERT, 1)?;
+            }
+        }
+        let mut roi = Mat::roi_mut(&mut self.canvas, rect(cell))?;
+        self.scratch.copy_to(&mut roi)?;
+        Ok(())
+    }
+
+    /// A view while the image is not shown: what the display waits for, or what is wrong.
+    fn draw_missing_image(&mut self, view: View, why: &str) -> opencv::Result<()> {
+        let cell = self.layout.cell(view);
+        let img = &mut self.canvas;
+        imgproc::rectangle(
+            img,
+            rect(cell),
+            scalar(colours::GRID),
+            1,
+            imgproc::LINE_8,
+            0,
+        )?;
+        text(
+            img,
+            image::title(view),
+            cell.x + 8,
+            cell.y + 18,
+            0.5,
+            colours::DIM_TEXT,
+            1,
+        )?;
+        // The reason, wrapped to the cell.
+        let mut y = cell.y + cell.height / 2 - 20;
+        for chunk in wrap(why, 52) {
+            text(img, &chunk, cell.x + 12, y, 0.45, colours::ALERT, 1)?;
+            y += 18;
+        }
+        Ok(())
+    }
+
     fn draw_video(&mut self, model: &Model) -> opencv::Result<()> {
         let cell = self.layout.ultrasound;
         let img = &mut self.canvas;
@@ -482,10 +726,25 @@ impl Renderer {
                 Some(p) => (
                     detail(p, model.now_ns),
                     // A distance only from a pose that may be acted on.
-                    match (state.is_valid(), model.target_mm, tool.drawn_tip_mm()) {
-                        (true, Some(target), Some(tip)) => Some(layout::distance_mm(tip, target)),
-                        _ => None,
-                    },
+                    model
+                        .target_mm
+                        .filter(|_| state.is_valid())
+                        .and_then(|target| {
+                            match &model.image {
+                                // In the image: from the tip relative to the patient, valid now.
+                                Some(Ok(image)) => tool
+                                    .drawn_relative_tip_mm()
+                                    .filter(|_| tool.relative_valid)
+                                    .map(|tip| {
+                                        let at = image.model_from_reference
+                                            * nalgebra::Point3::from(tip);
+                                        layout::distance_mm(at.into(), target)
+                                    }),
+                                _ => tool
+                                    .drawn_tip_mm()
+                                    .map(|tip| layout::distance_mm(tip, target)),
+                            }
+                        }),
                     EmLevel::of(p, tool.has_coil),
                 ),
             };
@@ -522,6 +781,26 @@ impl Renderer {
             }
             y += 16;
         }
+        if let Some(image) = &model.image {
+            let words = match image {
+                Ok(image) => format!(
+                    "image registered to {}: FRE {:.2} mm, {} landmarks",
+                    image.registration.reference,
+                    image.registration.fre_mm,
+                    image.registration.landmarks
+                ),
+                Err(_) => "image: not shown (see the views)".to_string(),
+            };
+            text(
+                img,
+                &words,
+                x,
+                panel.y + panel.height - 40,
+                0.45,
+                colours::TEXT,
+                1,
+            )?;
+        }
         text(
             img,
             &model.footer,
@@ -556,6 +835,36 @@ impl Renderer {
         };
         text(img, &words, area.x + 16, area.y + 38, scale, colour, 2)
     }
+}
+
+/// Makes `img` a cell-sized canvas of the background colour.
+fn clear(img: &mut Mat, cell: PixelRect) -> opencv::Result<()> {
+    if img.rows() == cell.height && img.cols() == cell.width {
+        img.set_to(&scalar(colours::BACKGROUND), &opencv::core::no_array())?;
+    } else {
+        *img = Mat::new_rows_cols_with_default(
+            cell.height,
+            cell.width,
+            opencv::core::CV_8UC3,
+            scalar(colours::BACKGROUND),
+        )?;
+    }
+    Ok(())
+}
+
+/// `words` cut into lines of at most `width` characters, at spaces where it can.
+fn wrap(words: &str, width: usize) -> Vec<String> {
+    let mut lines: Vec<String> = Vec::new();
+    for word in words.split(' ') {
+        match lines.last_mut() {
+            Some(last) if last.len() + 1 + word.len() <= width => {
+                last.push(' ');
+                last.push_str(word);
+            }
+            _ => lines.push(word.chars().take(width).collect()),
+        }
+    }
+    lines
 }
 
 /// A point with `value` on `axis` and 0 elsewhere (for grid lines).
@@ -642,6 +951,7 @@ mod tests {
             tools: vec![tool],
             video: None,
             target_mm: Some([40.0, -60.0, -1480.0]),
+            image: None,
             now_ns: now,
             footer: String::new(),
         }
@@ -733,5 +1043,91 @@ mod tests {
         for area in [l.ultrasound, l.banner] {
             assert_eq!(count(&img, area, colours::TRACKED), 0);
         }
+    }
+
+    /// A 41 x 41 x 41 volume of 2 mm voxels, grey 0 to 80 along x, placed on the patient
+    /// reference 100 mm along its x axis.
+    fn patient_image() -> PatientImage {
+        use posebus_config::registration_file::{FilePose, RegistrationFile};
+        let voxels = (0..41 * 41 * 41).map(|n| (n % 41) as f32 * 2.0).collect();
+        let volume =
+            posebus_seqfile::volume::Volume::new([41; 3], [2.0; 3], [-40.0; 3], voxels).unwrap();
+        let registration = RegistrationFile {
+            reference: "patient".into(),
+            fre_mm: 0.4,
+            landmarks: 6,
+            reference_from_model: FilePose {
+                position_mm: [100.0, 0.0, 0.0],
+                orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+            },
+        };
+        PatientImage::new(volume, registration, Some(80.0), Some(40.0))
+    }
+
+    #[test]
+    fn in_the_image_a_tool_is_drawn_relative_to_its_reference_and_never_as_current_without_it() {
+        let d = deployment();
+        let image = patient_image();
+        let mut renderer = Renderer::new(image.layout()).unwrap();
+        let mut tool = ToolModel::new(&d.tools[0], Trail::for_rate(1.5, 60.0));
+        assert_eq!(tool.reference.as_deref(), Some("patient"));
+        let now = 100_000_000_000;
+        // Far from the image in the tracker frame: only the relative pose counts.
+        let mut p = pose(now, [5000.0, 5000.0, 5000.0]);
+        p.reference.reference = posebus_shm_schema::Name::new("patient").unwrap();
+        p.reference.valid = 1;
+        p.reference.t_meas_ns = p.t_meas_ns;
+        // The tip (0, -100, 0 on the tool) at (110, 5, -7) on the reference: model (10, 5, -7).
+        p.reference.reference_from_tool = Pose {
+            position_mm: [110.0, 105.0, -7.0],
+            orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+        };
+        tool.update(Some(p), 1, now);
+        let mut m = model(tool.clone(), now);
+        m.target_mm = None;
+        m.image = Some(Ok(image));
+        let Some(Ok(image)) = &m.image else {
+            unreachable!()
+        };
+        let tip = image.screen_of_model_point([10.0, 5.0, -7.0]);
+        let img = renderer.render(&m).unwrap().clone();
+        for view in View::ALL {
+            let at = renderer.layout().project_px(view, tip);
+            assert_eq!(pixel(&img, at), colours::TRACKED, "{view:?}");
+        }
+        // The slices go through the tip: in the sagittal view (a plane of constant x) every
+        // pixel of the image shows x = 10 mm: grey (10 + 40) / 80.
+        let plot = renderer.layout().plot(View::Sagittal);
+        let corner = pixel(&img, (plot.x + 3, plot.y + 3));
+        assert_eq!(corner, Bgr(159, 159, 159), "{corner:?}");
+        assert_eq!(m.banner(), Banner::Clear);
+
+        // The reference lost: the tool is still tracked, but not drawn as current in the
+        // image, and the banner says why.
+        p.reference.valid = 0;
+        p.reference.status = posebus_shm_schema::reference_status::REFERENCE_INVALID;
+        tool.update(Some(p), 1, now);
+        assert_eq!(tool.state, ToolState::Tracked);
+        m.tools = vec![tool];
+        let img = renderer.render(&m).unwrap().clone();
+        for view in View::ALL {
+            let cell = renderer.layout().cell(view);
+            assert_eq!(count(&img, cell, colours::TRACKED), 0, "{view:?}");
+            let (x, y) = renderer.layout().project_px(view, tip);
+            let ring = PixelRect {
+                x: x - 10,
+                y: y - 10,
+                width: 21,
+                height: 21,
+            };
+            assert!(
+                count(&img, ring, colours::NOT_TRACKED_TOOL) > 20,
+                "{view:?}"
+            );
+        }
+        assert_eq!(
+            m.banner(),
+            Banner::Alert("pointer: patient reference lost".into())
+        );
     }
 }

@@ -176,26 +176,34 @@ pub fn detail(pose: &FusedPose, now_ns: u64) -> String {
     } else {
         ""
     };
-    let r = &pose.reference;
-    let reference = if r.status & reference_status::NO_REFERENCE != 0 {
-        String::new()
-    } else {
-        let name = r.reference.as_str().unwrap_or("?");
-        let why = if pose.reference_valid_at(now_ns) {
-            "ok"
-        } else if r.status & reference_status::REFERENCE_INVALID != 0 {
-            "reference lost"
-        } else if r.status & reference_status::TOOL_INVALID != 0 {
-            "tool lost"
-        } else {
-            "stale"
-        };
-        format!(", to {name}: {why}")
+    let reference = match reference_words(pose, now_ns) {
+        None => String::new(),
+        Some(why) => format!(
+            ", to {}: {why}",
+            pose.reference.reference.as_str().unwrap_or("?")
+        ),
     };
     format!(
         "{}/{} markers{imu}, {age}{reference}",
         pose.markers_used, pose.markers_total
     )
+}
+
+/// Whether the pose relative to the tool's reference is valid now, in words (`ok`,
+/// `reference lost`, `tool lost`, `stale`); `None` for a tool without a reference.
+pub fn reference_words(pose: &FusedPose, now_ns: u64) -> Option<&'static str> {
+    let r = &pose.reference;
+    if r.status & reference_status::NO_REFERENCE != 0 {
+        None
+    } else if pose.reference_valid_at(now_ns) {
+        Some("ok")
+    } else if r.status & reference_status::REFERENCE_INVALID != 0 {
+        Some("reference lost")
+    } else if r.status & reference_status::TOOL_INVALID != 0 {
+        Some("tool lost")
+    } else {
+        Some("stale")
+    }
 }
 
 /// A duration for a reader: milliseconds below 10 s, else seconds.

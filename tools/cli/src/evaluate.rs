@@ -1,5 +1,5 @@
-//! `posebus evaluate occlusion|distortion|imu --out DIR`: the thesis' experiments and the
-//! OTS+IMU evaluation on simulated data (see the posebus-evaluate crate), with a progress
+//! `posebus evaluate occlusion|distortion|imu|moving --out DIR`: the thesis' experiments,
+//! the OTS+IMU evaluation and the moved camera or field generator, on simulated data (see the posebus-evaluate crate), with a progress
 //! bar; `occlusion` and `imu` also on a user's own recording (`--recording F.mcap`, in
 //! `evaluate_recording`).
 
@@ -24,6 +24,43 @@ pub enum Experiment {
     /// OTS+IMU: full occlusions of 0.5, 1 and 2 s, the 1 kHz output between camera frames
     /// and sudden motion; OTS+IMU against NSF, SF and constant-velocity extrapolation.
     Imu(ImuArgs),
+    /// The camera or the EM field generator moved during a run: SF with a fixed
+    /// camera-to-generator calibration against SF through the generator's own markers, and
+    /// NSF, over full occlusions after the move.
+    Moving(MovingArgs),
+}
+
+/// Arguments of `posebus evaluate moving`.
+#[derive(clap::Args)]
+pub struct MovingArgs {
+    /// Output directory (results.json, report.md).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of every simulated recording.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Recordings (the thesis' 30-trajectory class mix, in turn), each played in every case.
+    #[arg(long, default_value_t = 30)]
+    recordings: usize,
+}
+
+fn run_moving(args: &MovingArgs) -> ExitCode {
+    if args.recordings == 0 {
+        eprintln!("--recordings must be at least 1");
+        return ExitCode::from(2);
+    }
+    let bar = progress_bar("moving", args.recordings * 3, "runs");
+    let evaluation = posebus_evaluate::moving::evaluate(
+        &Setup::thesis(),
+        args.recordings,
+        args.seed,
+        |done, _| bar.set_position(done as u64),
+    );
+    bar.finish();
+    written(
+        posebus_evaluate::moving::write(&evaluation, &args.out),
+        &args.out,
+    )
 }
 
 /// Arguments of `posebus evaluate imu`.
@@ -121,6 +158,7 @@ pub fn run(experiment: &Experiment) -> ExitCode {
         Experiment::Occlusion(args) => ("occlusion", args, Setup::thesis()),
         Experiment::Distortion(args) => ("distortion", args, posebus_evaluate::distortion_setup()),
         Experiment::Imu(args) => return run_imu(args),
+        Experiment::Moving(args) => return run_moving(args),
     };
     if args.recorded.recording().is_some() {
         if name != "occlusion" {

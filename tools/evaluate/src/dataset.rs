@@ -131,11 +131,13 @@ pub struct Recording {
     pub calibrated_y: Isometry3<f64>,
 }
 
-fn pose(p: &PoseConfig) -> Isometry3<f64> {
+/// A configured pose as a rigid transform.
+pub(crate) fn pose_of(p: &PoseConfig) -> Isometry3<f64> {
     posebus_math::geometry::isometry_from_parts(&p.position_mm, &p.orientation_wxyz)
 }
 
-fn gaussian(rng: &mut StdRng) -> f64 {
+/// A standard normal sample.
+pub(crate) fn gaussian(rng: &mut StdRng) -> f64 {
     StandardNormal.sample(rng)
 }
 
@@ -145,7 +147,12 @@ fn random_direction(rng: &mut StdRng) -> Vector3<f64> {
 }
 
 /// `pose` moved by a rigid error of exactly `mm` and `deg` in random directions.
-fn perturbed(pose: &Isometry3<f64>, mm: f64, deg: f64, rng: &mut StdRng) -> Isometry3<f64> {
+pub(crate) fn perturbed(
+    pose: &Isometry3<f64>,
+    mm: f64,
+    deg: f64,
+    rng: &mut StdRng,
+) -> Isometry3<f64> {
     let error = Isometry3::from_parts(
         Translation3::from(random_direction(rng) * mm),
         UnitQuaternion::from_scaled_axis(random_direction(rng) * deg.to_radians()),
@@ -179,7 +186,10 @@ pub fn record(setup: &Setup, class: TrajectoryKind, index: usize, seed: u64) -> 
     };
     let trajectory = Trajectory::new(&tool, rng.random());
     let phase = rng.random_range(0.0..tool.period_s);
-    let (x, y) = (pose(&setup.tool_from_coil), pose(&setup.optical_from_em));
+    let (x, y) = (
+        pose_of(&setup.tool_from_coil),
+        pose_of(&setup.optical_from_em),
+    );
     let calibrated_x = perturbed(
         &x,
         setup.calibration_error_mm,
@@ -256,7 +266,7 @@ mod tests {
             let rms = (sum / 300.0).sqrt();
             assert!((rms / sigma - 1.0).abs() < 0.2, "axis {axis}: {rms}");
         }
-        let error = a.calibrated_x.inverse() * pose(&setup.tool_from_coil);
+        let error = a.calibrated_x.inverse() * pose_of(&setup.tool_from_coil);
         assert!((error.translation.vector.norm() - 0.3).abs() < 1e-9);
     }
 }

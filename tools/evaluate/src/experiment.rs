@@ -196,9 +196,20 @@ pub fn filter_settings(
     tuning: &Tuning,
     em: bool,
 ) -> FilterSettings {
-    let aiding = em.then(|| EmAiding {
-        tool_from_coil: recording.calibrated_x,
-        optical_from_em: recording.calibrated_y,
+    let calibration = em.then_some((recording.calibrated_x, recording.calibrated_y));
+    settings_with(setup, calibration, tuning)
+}
+
+/// The settings of a filter aided by EM through the calibration `(X, Y)` (SF), or not
+/// (`None`: NSF).
+pub fn settings_with(
+    setup: &Setup,
+    calibration: Option<(Isometry3<f64>, Isometry3<f64>)>,
+    tuning: &Tuning,
+) -> FilterSettings {
+    let aiding = calibration.map(|(x, y)| EmAiding {
+        tool_from_coil: x,
+        optical_from_em: y,
         sigma_mm: setup.em_sigma_mm,
         sigma_rad: setup.em_sigma_deg.to_radians(),
         calibration_sigma_mm: setup.calibration_error_mm,

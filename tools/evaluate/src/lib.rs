@@ -7,6 +7,8 @@
 //! - Experiment 2 (distortion, [`distortion_setup`]): the same with a strong static EM
 //!   distortion field around the working volume.
 //!
+//! - Moving the camera or the field generator ([`moving`]): SF with a fixed
+//!   camera-to-generator calibration against SF through the generator's own markers.
 //! - The OTS+IMU evaluation ([`imu`]): full occlusions of 0.5 to 2 s, the 1 kHz output
 //!   between camera frames and sudden motion, OTS+IMU against NSF, SF and constant-velocity
 //!   extrapolation.
@@ -18,6 +20,7 @@ pub mod dataset;
 pub mod experiment;
 pub mod imu;
 pub mod imu_report;
+pub mod moving;
 pub mod plot;
 pub mod recorded;
 pub mod recorded_report;

@@ -268,7 +268,8 @@ impl Volume {
                 return None;
             }
             let x = x.clamp(0.0, last);
-            let b = (x.floor() as usize).min(self.size[axis].saturating_sub(2));
+            // Truncation is the floor of a non-negative number (and needs no libm call).
+            let b = (x as usize).min(self.size[axis].saturating_sub(2));
             base[axis] = b;
             frac[axis] = (x - b as f64) as f32;
         }

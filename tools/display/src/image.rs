@@ -148,21 +148,35 @@ impl PatientImage {
     /// The grey level of a voxel value, through the window.
     pub fn grey(&self, value: f32) -> u8 {
         let t = (f64::from(value) - (self.level - self.window / 2.0)) / self.window;
-        (t.clamp(0.0, 1.0) * 255.0).round() as u8
+        // Rounded by adding a half before truncating (no libm call in the per-pixel path).
+        (t.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
     }
 
     /// The slice a view shows through the screen-frame point `through` (its coordinate on
     /// the axis the view does not show), as a BGR image covering the view's plot:
     /// trilinear samples of the volume through the window, black outside the volume.
     ///
+    /// Where a voxel spans several pixels, the volume is sampled once per block of pixels
+    /// about a voxel wide and the samples are interpolated up (OpenCV's bilinear resize):
+    /// the image holds nothing finer, and the display keeps up with a moving tool.
+    ///
     /// # Errors
     /// OpenCV's, if the image cannot be allocated.
     pub fn slice(&self, layout: &Layout, view: View, through: [f64; 3]) -> opencv::Result<Mat> {
         let plot = layout.plot(view);
-        let mut image = Mat::new_rows_cols_with_default(
-            plot.height.max(1),
-            plot.width.max(1),
-            opencv::core::CV_8UC3,
+        let (width, height) = (plot.width.max(1), plot.height.max(1));
+        let voxel = self
+            .volume
+            .spacing_mm()
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min);
+        let block = ((layout.px_per_mm(view) * voxel).floor() as i32).clamp(1, 16);
+        let (columns, rows) = ((width + block - 1) / block, (height + block - 1) / block);
+        let mut samples = Mat::new_rows_cols_with_default(
+            rows,
+            columns,
+            opencv::core::CV_8UC1,
             Scalar::all(0.0),
         )?;
         let (h, v) = view.axes();
@@ -178,22 +192,40 @@ impl PatientImage {
             let model = model_from_screen * Vector3::from(s);
             Vector3::from(self.volume.index_of(model.into()))
         };
-        // Pixel centres.
-        let (x0, y0) = (f64::from(plot.x) + 0.5, f64::from(plot.y) + 0.5);
+        // Sample (i, j) at the centre of its block of pixels.
+        let b = f64::from(block);
+        let (x0, y0) = (f64::from(plot.x) + b / 2.0, f64::from(plot.y) + b / 2.0);
         let start = index_at(x0, y0);
-        let step_x = index_at(x0 + 1.0, y0) - start;
-        let step_y = index_at(x0, y0 + 1.0) - start;
-        let width = plot.width.max(1) as usize;
-        let bytes = image.data_bytes_mut()?;
-        for (row, pixels) in bytes.chunks_exact_mut(3 * width).enumerate() {
+        let step_x = index_at(x0 + b, y0) - start;
+        let step_y = index_at(x0, y0 + b) - start;
+        let bytes = samples.data_bytes_mut()?;
+        for (row, pixels) in bytes.chunks_exact_mut(columns as usize).enumerate() {
             let mut index = start + step_y * row as f64;
-            for pixel in pixels.chunks_exact_mut(3) {
+            for pixel in pixels {
                 if let Some(value) = self.volume.value_at_index(index.into()) {
-                    pixel.fill(self.grey(value));
+                    *pixel = self.grey(value);
                 }
                 index += step_x;
             }
         }
+        let grey = if block == 1 {
+            samples
+        } else {
+            // Each sample's centre lands on its block's centre when the samples are scaled
+            // up by exactly `block`; the plot is the top-left part of that.
+            let mut scaled = Mat::default();
+            opencv::imgproc::resize(
+                &samples,
+                &mut scaled,
+                opencv::core::Size::new(columns * block, rows * block),
+                0.0,
+                0.0,
+                opencv::imgproc::INTER_LINEAR,
+            )?;
+            Mat::roi(&scaled, opencv::core::Rect::new(0, 0, width, height))?.try_clone()?
+        };
+        let mut image = Mat::default();
+        opencv::imgproc::cvt_color_def(&grey, &mut image, opencv::imgproc::COLOR_GRAY2BGR)?;
         Ok(image)
     }
 }

@@ -748,8 +748,11 @@ impl Renderer {
                     EmLevel::of(p, tool.has_coil),
                 ),
             };
-            text(img, &details, x, y, 0.5, colours::DIM_TEXT, 1)?;
-            y += 22;
+            // Two lines when long (the reference's part on the second): the panel is narrow.
+            for line in wrap_at_comma(&details, 34) {
+                text(img, &line, x, y, 0.5, colours::DIM_TEXT, 1)?;
+                y += 22;
+            }
             if model.target_mm.is_some() {
                 let words = match target {
                     Some(d) => format!("tip to target {d:.1} mm"),
@@ -782,24 +785,23 @@ impl Renderer {
             y += 16;
         }
         if let Some(image) = &model.image {
-            let words = match image {
-                Ok(image) => format!(
-                    "image registered to {}: FRE {:.2} mm, {} landmarks",
-                    image.registration.reference,
-                    image.registration.fre_mm,
-                    image.registration.landmarks
-                ),
-                Err(_) => "image: not shown (see the views)".to_string(),
+            let lines = match image {
+                Ok(image) => [
+                    format!("image registered to {}", image.registration.reference),
+                    format!(
+                        "FRE {:.2} mm, {} landmarks",
+                        image.registration.fre_mm, image.registration.landmarks
+                    ),
+                ],
+                Err(_) => [
+                    "image: not shown".to_string(),
+                    "(see the views)".to_string(),
+                ],
             };
-            text(
-                img,
-                &words,
-                x,
-                panel.y + panel.height - 40,
-                0.45,
-                colours::TEXT,
-                1,
-            )?;
+            for (k, line) in lines.iter().enumerate() {
+                let at = panel.y + panel.height - 62 + 22 * k as i32;
+                text(img, line, x, at, 0.5, colours::TEXT, 1)?;
+            }
         }
         text(
             img,
@@ -850,6 +852,21 @@ fn clear(img: &mut Mat, cell: PixelRect) -> opencv::Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// `words` cut after a comma into lines of at most `width` characters where it is longer.
+fn wrap_at_comma(words: &str, width: usize) -> Vec<String> {
+    let mut lines: Vec<String> = Vec::new();
+    for part in words.split_inclusive(", ") {
+        match lines.last_mut() {
+            Some(last) if last.len() + part.len() <= width => last.push_str(part),
+            _ => lines.push(part.to_string()),
+        }
+    }
+    lines
+        .iter()
+        .map(|l| l.trim_end_matches(", ").to_string())
+        .collect()
 }
 
 /// `words` cut into lines of at most `width` characters, at spaces where it can.

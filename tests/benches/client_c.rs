@@ -38,6 +38,8 @@ struct Reading {
     age_ns: u64,
     freshness: u32,
     is_new: u32,
+    reference_freshness: u32,
+    reserved: u32,
 }
 
 type Open = unsafe extern "C" fn(*const c_char, *const Options, *mut *mut c_void) -> i32;

@@ -265,11 +265,9 @@ pub unsafe extern "C" fn posebus_reader_latest(
             Ok(a) => a,
             Err(e) => return e,
         };
-        match r.reader.try_latest() {
-            Ok(Some(reading)) => {
-                fill(&reading, out);
-                PosebusResult::Ok
-            }
+        // Filled from where the reader keeps it: one copy of the pose.
+        match r.reader.try_latest_with(|reading| fill(reading, out)) {
+            Ok(Some(())) => PosebusResult::Ok,
             Ok(None) => PosebusResult::NoPose,
             Err(e) => {
                 set_error(e.to_string());

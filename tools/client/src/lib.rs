@@ -225,7 +225,9 @@ impl PoseReading {
 /// [`open`](Self::open); callable from a real-time loop.
 pub struct PoseReader {
     subscriber: Subscriber<FusedPose>,
-    newest: Option<(FusedPose, u64)>,
+    /// The newest pose received and when; handed out from here, so a reading costs one
+    /// copy of the pose.
+    newest: Option<PoseReading>,
     returned_seq: Option<u64>,
     max_valid_for_ns: u64,
     accepted_provenance: u32,
@@ -284,24 +286,33 @@ impl PoseReader {
             .receive_copy()
             .map_err(ClientError::Receive)?
         {
-            self.newest = Some((pose, clock::now_ns()));
+            self.newest = Some(PoseReading {
+                pose,
+                received_ns: clock::now_ns(),
+                read_ns: 0,
+                is_new: true,
+                max_valid_for_ns: self.max_valid_for_ns,
+                accepted_provenance: self.accepted_provenance,
+            });
             arrived += 1;
         }
         Ok(arrived)
     }
 
+    /// The newest reading, stamped as read now (and as returned).
+    fn touch(&mut self) -> Option<&PoseReading> {
+        let read_ns = clock::now_ns();
+        let reading = self.newest.as_mut()?;
+        reading.is_new = self.returned_seq != Some(reading.pose.seq);
+        reading.read_ns = read_ns;
+        reading.max_valid_for_ns = self.max_valid_for_ns;
+        reading.accepted_provenance = self.accepted_provenance;
+        self.returned_seq = Some(reading.pose.seq);
+        Some(reading)
+    }
+
     fn reading(&mut self) -> Option<PoseReading> {
-        let (pose, received_ns) = self.newest?;
-        let is_new = self.returned_seq != Some(pose.seq);
-        self.returned_seq = Some(pose.seq);
-        Some(PoseReading {
-            pose,
-            received_ns,
-            read_ns: clock::now_ns(),
-            is_new,
-            max_valid_for_ns: self.max_valid_for_ns,
-            accepted_provenance: self.accepted_provenance,
-        })
+        self.touch().copied()
     }
 
     /// The newest pose received so far, judged now; `None` if none ever arrived. Never
@@ -322,6 +333,20 @@ impl PoseReader {
         Ok(self.reading())
     }
 
+    /// Like [`try_latest`](Self::try_latest), handing the reading to `f` where it lies
+    /// instead of copying it out (for a caller that copies it somewhere itself, as the C
+    /// client does).
+    ///
+    /// # Errors
+    /// [`ClientError::Receive`].
+    pub fn try_latest_with<R>(
+        &mut self,
+        f: impl FnOnce(&PoseReading) -> R,
+    ) -> Result<Option<R>, ClientError> {
+        self.drain()?;
+        Ok(self.touch().map(f))
+    }
+
     /// The newest pose only if it may be acted on now ([`Freshness::Valid`]).
     pub fn latest_valid(&mut self) -> Option<PoseReading> {
         self.latest().filter(PoseReading::is_valid)
@@ -336,8 +361,8 @@ impl PoseReader {
         let deadline = clock::now_ns() + timeout.as_nanos() as u64;
         loop {
             self.drain()?;
-            if let Some((pose, _)) = self.newest
-                && self.returned_seq != Some(pose.seq)
+            if let Some(newest) = &self.newest
+                && self.returned_seq != Some(newest.pose.seq)
             {
                 return Ok(self.reading());
             }

@@ -581,6 +581,26 @@ fn header_lines(
     Ok((lines, pos))
 }
 
+fn find<'a>(lines: &'a [HeaderLine], key: &str) -> Option<&'a HeaderLine> {
+    lines.iter().find(|(_, k, _)| k == key)
+}
+
+fn required<'a>(lines: &'a [HeaderLine], key: &str) -> Result<&'a HeaderLine, VolumeError> {
+    find(lines, key).ok_or_else(|| VolumeError::Inconsistent(format!("the header has no {key}")))
+}
+
+/// Refuses a header whose dimension line (`NDims`, `dimension`) is not 3; `separator` is
+/// how the format writes it (for the message).
+fn three_dimensions((line, key, value): &HeaderLine, separator: &str) -> Result<(), VolumeError> {
+    if value == "3" {
+        Ok(())
+    } else {
+        Err(VolumeError::Unsupported(format!(
+            "line {line}: {key}{separator} {value}: not a 3-D volume"
+        )))
+    }
+}
+
 fn numbers<const N: usize>(line: usize, key: &str, value: &str) -> Result<[f64; N], VolumeError> {
     let values: Vec<f64> = value
         .split(|c: char| c.is_whitespace() || c == ',' || c == '(' || c == ')')
@@ -642,7 +662,7 @@ fn boolean(line: usize, key: &str, value: &str) -> Result<bool, VolumeError> {
 
 fn parse_metaio(bytes: &[u8], folder: Option<&Path>) -> Result<Volume, VolumeError> {
     let (lines, data_start) = header_lines(bytes, "=", false, |key, _| key == "ElementDataFile")?;
-    let get = |key: &str| lines.iter().find(|(_, k, _)| k == key);
+    let get = |key: &str| find(&lines, key);
     let any = |keys: &[&str]| keys.iter().find_map(|k| get(k));
     if lines.is_empty() {
         return Err(VolumeError::Inconsistent(
@@ -656,15 +676,8 @@ fn parse_metaio(bytes: &[u8], folder: Option<&Path>) -> Result<Volume, VolumeErr
             "line {line}: ObjectType = {value}: not an image"
         )));
     }
-    let require = |key: &str| {
-        get(key).ok_or_else(|| VolumeError::Inconsistent(format!("the header has no {key}")))
-    };
-    let (line, _, ndims) = require("NDims")?;
-    if ndims != "3" {
-        return Err(VolumeError::Unsupported(format!(
-            "line {line}: NDims = {ndims}: not a 3-D volume"
-        )));
-    }
+    let require = |key: &str| required(&lines, key);
+    three_dimensions(require("NDims")?, " =")?;
     let (line, key, value) = require("DimSize")?;
     let size = sizes(*line, key, value)?;
     let spacing_mm = match any(&["ElementSpacing", "ElementSize"]) {
@@ -757,16 +770,9 @@ fn parse_metaio(bytes: &[u8], folder: Option<&Path>) -> Result<Volume, VolumeErr
 
 fn parse_nrrd(bytes: &[u8], folder: Option<&Path>) -> Result<Volume, VolumeError> {
     let (lines, data_start) = header_lines(bytes, ":", true, |_, _| false)?;
-    let get = |key: &str| lines.iter().find(|(_, k, _)| k == key);
-    let require = |key: &str| {
-        get(key).ok_or_else(|| VolumeError::Inconsistent(format!("the header has no {key} field")))
-    };
-    let (line, _, dimension) = require("dimension")?;
-    if dimension != "3" {
-        return Err(VolumeError::Unsupported(format!(
-            "line {line}: dimension: {dimension}: not a 3-D volume"
-        )));
-    }
+    let get = |key: &str| find(&lines, key);
+    let require = |key: &str| required(&lines, key);
+    three_dimensions(require("dimension")?, ":")?;
     let (line, key, value) = require("sizes")?;
     let size = sizes(*line, key, value)?;
     let (line, _, type_name) = require("type")?;
@@ -797,7 +803,7 @@ fn parse_nrrd(bytes: &[u8], folder: Option<&Path>) -> Result<Volume, VolumeError
         None if element.bytes() == 1 => false,
         None => {
             return Err(VolumeError::Inconsistent(format!(
-                "the header has no endian field, which {type_name} data needs"
+                "the header has no endian, which {type_name} data needs"
             )));
         }
     };

@@ -61,6 +61,26 @@ fn still_scene() -> String {
     toml::to_string(&file).unwrap()
 }
 
+/// `posebus-display --headless`, rewriting `snapshot` every 0.25 s from 0.5 s on, printing
+/// its summary when it stops.
+fn headless_display(ns: &Namespace, config: &str, snapshot: &str) -> posebus_tests::Proc {
+    ns.spawn(
+        "posebus-display",
+        &[
+            "--config",
+            config,
+            "--headless",
+            "--snapshot",
+            snapshot,
+            "--after",
+            "0.5",
+            "--every",
+            "0.25",
+            "--summary",
+        ],
+    )
+}
+
 struct Snapshot {
     image: Mat,
 }
@@ -198,21 +218,7 @@ fn a_display_started_first_waits_then_draws_the_tool_where_it_projects_then_show
 
     // 1. Started before the pipeline: it waits, and says so on screen and in its log.
     let started = SystemTime::now();
-    let mut display = ns.spawn(
-        "posebus-display",
-        &[
-            "--config",
-            config,
-            "--headless",
-            "--snapshot",
-            snapshot_arg,
-            "--after",
-            "0.5",
-            "--every",
-            "0.25",
-            "--summary",
-        ],
-    );
+    let mut display = headless_display(&ns, config, snapshot_arg);
     let mut waiting = None;
     assert!(
         wait_until(Duration::from_secs(30), || {
@@ -448,20 +454,7 @@ fn the_display_shows_the_tool_in_the_slices_of_the_patients_image_and_not_as_cur
     let snapshot_path = ns.path("image.png");
     let snapshot_arg = snapshot_path.to_str().unwrap();
     let started = SystemTime::now();
-    let mut display = ns.spawn(
-        "posebus-display",
-        &[
-            "--config",
-            config,
-            "--headless",
-            "--snapshot",
-            snapshot_arg,
-            "--after",
-            "0.5",
-            "--every",
-            "0.25",
-        ],
-    );
+    let mut display = headless_display(&ns, config, snapshot_arg);
     // Before the simulator writes the phantom the display says what it waits for.
     assert!(
         wait_until(Duration::from_secs(30), || display

@@ -402,10 +402,7 @@ impl Renderer {
         )?;
 
         if let Some(target) = model.target_mm {
-            let c = project(target);
-            line(img, (c.0 - 10, c.1), (c.0 + 10, c.1), colours::TARGET, 1)?;
-            line(img, (c.0, c.1 - 10), (c.0, c.1 + 10), colours::TARGET, 1)?;
-            circle(img, c, 5, colours::TARGET, 1)?;
+            draw_target(img, project(target))?;
         }
 
         for tool in &model.tools {
@@ -419,50 +416,23 @@ impl Renderer {
                 tool.tip_tool_mm,
                 AXIS_LENGTH_MM,
             ));
-            if tool.state.is_valid() {
-                let colour = tool.state.tool_colour();
-                let trail: Vector<Point> = tool
-                    .trail
-                    .points(model.now_ns)
-                    .map(|p| {
-                        let (x, y) = project(p);
-                        Point::new(x, y)
-                    })
-                    .collect();
-                if trail.len() > 1 {
-                    imgproc::polylines(
-                        img,
-                        &trail,
-                        false,
-                        scalar(colour.dimmed(70)),
-                        2,
-                        imgproc::LINE_8,
-                        0,
-                    )?;
+            let look = if tool.state.is_valid() {
+                let trail = tool.trail.points(model.now_ns).map(project).collect();
+                Look::Current {
+                    colour: tool.state.tool_colour(),
+                    trail,
                 }
-                if let Some(target) = model.target_mm {
-                    dashed(img, tip, project(target), colours::TARGET)?;
-                }
-                line(img, tip, axis_end, colour, 2)?;
-                circle(img, tip, TIP_RADIUS_PX, colour, imgproc::FILLED)?;
-                text(img, &tool.name, tip.0 + 10, tip.1 - 8, 0.5, colour, 1)?;
             } else {
-                let grey = colours::NOT_TRACKED_TOOL;
-                let ring = TIP_RADIUS_PX + 2;
-                if let Some(start) = leave_circle(tip, axis_end, ring + 1) {
-                    line(img, start, axis_end, grey, 1)?;
-                }
-                circle(img, tip, ring, grey, 2)?;
-                text(
-                    img,
-                    &format!("{} {}", tool.name, tool.state.words()),
-                    tip.0 + 12,
-                    tip.1 - 8,
-                    0.5,
-                    colours::ALERT,
-                    1,
-                )?;
-            }
+                Look::NotCurrent(format!("{} {}", tool.name, tool.state.words()))
+            };
+            draw_tool(
+                img,
+                &tool.name,
+                tip,
+                axis_end,
+                &look,
+                model.target_mm.map(project),
+            )?;
         }
         let mut roi = Mat::roi_mut(&mut self.canvas, rect(cell))?;
         self.scratch.copy_to(&mut roi)?;
@@ -539,10 +509,7 @@ impl Renderer {
 
         let target = model.target_mm.map(|t| image.screen_of_model_point(t));
         if let Some(target) = target {
-            let c = project(target);
-            line(img, (c.0 - 10, c.1), (c.0 + 10, c.1), colours::TARGET, 1)?;
-            line(img, (c.0, c.1 - 10), (c.0, c.1 + 10), colours::TARGET, 1)?;
-            circle(img, c, 5, colours::TARGET, 1)?;
+            draw_target(img, project(target))?;
         }
         for tool in model.in_image(&image.registration.reference) {
             let Some(pose) = tool.drawn_relative_pose() else {
@@ -557,47 +524,22 @@ impl Renderer {
                 tool.tip_tool_mm,
                 AXIS_LENGTH_MM,
             )));
-            if tool.relative_valid && tool.state.is_valid() {
-                let colour = tool.state.tool_colour();
-                let trail: Vector<Point> = tool
-                    .relative_trail
-                    .points(model.now_ns)
-                    .map(|p| {
-                        let (x, y) = project(image.screen_of_reference_point(p));
-                        Point::new(x, y)
-                    })
+            let look = if tool.relative_valid && tool.state.is_valid() {
+                let trail = (tool.relative_trail.points(model.now_ns))
+                    .map(|p| project(image.screen_of_reference_point(p)))
                     .collect();
-                if trail.len() > 1 {
-                    imgproc::polylines(
-                        img,
-                        &trail,
-                        false,
-                        scalar(colour.dimmed(70)),
-                        2,
-                        imgproc::LINE_8,
-                        0,
-                    )?;
+                Look::Current {
+                    colour: tool.state.tool_colour(),
+                    trail,
                 }
-                if let Some(target) = target {
-                    dashed(img, tip, project(target), colours::TARGET)?;
-                }
-                line(img, tip, axis_end, colour, 2)?;
-                circle(img, tip, TIP_RADIUS_PX, colour, imgproc::FILLED)?;
-                text(img, &tool.name, tip.0 + 10, tip.1 - 8, 0.5, colour, 1)?;
             } else {
                 // Not current: where it was last known relative to the patient, in grey.
-                let grey = colours::NOT_TRACKED_TOOL;
-                let ring = TIP_RADIUS_PX + 2;
-                if let Some(start) = leave_circle(tip, axis_end, ring + 1) {
-                    line(img, start, axis_end, grey, 1)?;
-                }
-                circle(img, tip, ring, grey, 2)?;
                 let why = (tool.newest.as_ref())
                     .and_then(|p| reference_words(p, model.now_ns))
                     .unwrap_or("stale");
-                let words = format!("{} {}", tool.name, why.to_uppercase());
-                text(img, &words, tip.0 + 12, tip.1 - 8, 0.5, colours::ALERT, 1)?;
-            }
+                Look::NotCurrent(format!("{} {}", tool.name, why.to_uppercase()))
+            };
+            draw_tool(img, &tool.name, tip, axis_end, &look, target.map(project))?;
         }
         let mut roi = Mat::roi_mut(&mut self.canvas, rect(cell))?;
         self.scratch.copy_to(&mut roi)?;
@@ -836,6 +778,65 @@ impl Renderer {
             _ => (1.0, colours::TEXT),
         };
         text(img, &words, area.x + 16, area.y + 38, scale, colour, 2)
+    }
+}
+
+/// The target's mark at `c` (view pixels): a cross in a circle.
+fn draw_target(img: &mut Mat, c: (i32, i32)) -> opencv::Result<()> {
+    line(img, (c.0 - 10, c.1), (c.0 + 10, c.1), colours::TARGET, 1)?;
+    line(img, (c.0, c.1 - 10), (c.0, c.1 + 10), colours::TARGET, 1)?;
+    circle(img, c, 5, colours::TARGET, 1)
+}
+
+/// How a tool is drawn.
+enum Look {
+    /// Valid now: in its state's colour, with its trail (view pixels).
+    Current { colour: Bgr, trail: Vec<(i32, i32)> },
+    /// Not valid now: grey and hollow where it was last known, with these words beside it.
+    NotCurrent(String),
+}
+
+/// Draws one tool at `tip` (view pixels), its axis towards `axis_end`: a current tool as a
+/// disc in its colour with its trail and a dashed line to the target, one that is not as a
+/// grey ring with its words in the alert colour.
+fn draw_tool(
+    img: &mut Mat,
+    name: &str,
+    tip: (i32, i32),
+    axis_end: (i32, i32),
+    look: &Look,
+    target: Option<(i32, i32)>,
+) -> opencv::Result<()> {
+    match look {
+        Look::Current { colour, trail } => {
+            if trail.len() > 1 {
+                let points: Vector<Point> = trail.iter().map(|&(x, y)| Point::new(x, y)).collect();
+                imgproc::polylines(
+                    img,
+                    &points,
+                    false,
+                    scalar(colour.dimmed(70)),
+                    2,
+                    imgproc::LINE_8,
+                    0,
+                )?;
+            }
+            if let Some(target) = target {
+                dashed(img, tip, target, colours::TARGET)?;
+            }
+            line(img, tip, axis_end, *colour, 2)?;
+            circle(img, tip, TIP_RADIUS_PX, *colour, imgproc::FILLED)?;
+            text(img, name, tip.0 + 10, tip.1 - 8, 0.5, *colour, 1)
+        }
+        Look::NotCurrent(words) => {
+            let grey = colours::NOT_TRACKED_TOOL;
+            let ring = TIP_RADIUS_PX + 2;
+            if let Some(start) = leave_circle(tip, axis_end, ring + 1) {
+                line(img, start, axis_end, grey, 1)?;
+            }
+            circle(img, tip, ring, grey, 2)?;
+            text(img, words, tip.0 + 12, tip.1 - 8, 0.5, colours::ALERT, 1)
+        }
     }
 }
 

@@ -550,23 +550,7 @@ impl Renderer {
     fn draw_missing_image(&mut self, view: View, why: &str) -> opencv::Result<()> {
         let cell = self.layout.cell(view);
         let img = &mut self.canvas;
-        imgproc::rectangle(
-            img,
-            rect(cell),
-            scalar(colours::GRID),
-            1,
-            imgproc::LINE_8,
-            0,
-        )?;
-        text(
-            img,
-            image::title(view),
-            cell.x + 8,
-            cell.y + 18,
-            0.5,
-            colours::DIM_TEXT,
-            1,
-        )?;
+        framed(img, cell, image::title(view))?;
         // The reason, wrapped to the cell.
         let mut y = cell.y + cell.height / 2 - 20;
         for chunk in wrap(why, 52) {
@@ -579,6 +563,9 @@ impl Renderer {
     fn draw_video(&mut self, model: &Model) -> opencv::Result<()> {
         let cell = self.layout.ultrasound;
         let img = &mut self.canvas;
+        let Some(video) = &model.video else {
+            return framed(img, cell, "no ultrasound device");
+        };
         imgproc::rectangle(
             img,
             rect(cell),
@@ -587,18 +574,6 @@ impl Renderer {
             imgproc::LINE_8,
             0,
         )?;
-        let Some(video) = &model.video else {
-            text(
-                img,
-                "no ultrasound device",
-                cell.x + 8,
-                cell.y + 18,
-                0.5,
-                colours::DIM_TEXT,
-                1,
-            )?;
-            return Ok(());
-        };
         let title = match &video.header {
             None => format!("ultrasound: waiting for {}", video.service),
             Some(h) => format!(
@@ -779,6 +754,27 @@ impl Renderer {
         };
         text(img, &words, area.x + 16, area.y + 38, scale, colour, 2)
     }
+}
+
+/// A cell's outline and its title at the top left.
+fn framed(img: &mut Mat, cell: PixelRect, title: &str) -> opencv::Result<()> {
+    imgproc::rectangle(
+        img,
+        rect(cell),
+        scalar(colours::GRID),
+        1,
+        imgproc::LINE_8,
+        0,
+    )?;
+    text(
+        img,
+        title,
+        cell.x + 8,
+        cell.y + 18,
+        0.5,
+        colours::DIM_TEXT,
+        1,
+    )
 }
 
 /// The target's mark at `c` (view pixels): a cross in a circle.

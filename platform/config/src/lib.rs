@@ -658,6 +658,23 @@ pub struct Tool {
     /// its table; default the engine's): a tool that rests (a patient reference, the EM
     /// field generator's tool) is averaged over longer with smaller values.
     pub process: Option<ProcessNoiseConfig>,
+    /// The ultrasound image it carries, if it is a calibrated probe (`[tools.ultrasound]`).
+    pub ultrasound: Option<ProbeImage>,
+}
+
+/// The image of an ultrasound probe (`[tools.ultrasound]`: `device`, `probe_from_image`): the
+/// probe calibration placing the image in the probe's (marker) frame, as PLUS's
+/// `ImageToProbe` without its scale. The image frame has its origin at the corner of pixel
+/// (0, 0), x along the rows (columns increasing), y down the columns, z out of the image;
+/// millimetres through the device's `spacing_mm`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProbeImage {
+    /// The ultrasound device whose frames it is.
+    pub device: String,
+    /// Image (mm) -> probe.
+    pub probe_from_image: PoseConfig,
+    /// The image's width and height, mm (the device's pixels times its spacing).
+    pub size_mm: [f64; 2],
 }
 
 impl Tool {

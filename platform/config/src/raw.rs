@@ -232,6 +232,14 @@ pub struct Tool {
     pub reference: Option<Spanned<String>>,
     pub process_accel_mm_s2: Option<Spanned<f64>>,
     pub process_angular_accel_deg_s2: Option<Spanned<f64>>,
+    pub ultrasound: Option<ToolUltrasound>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ToolUltrasound {
+    pub device: Spanned<String>,
+    pub probe_from_image: Pose,
 }
 
 #[derive(Debug, Deserialize)]

@@ -1506,6 +1506,7 @@ fn resolve_tools(
             imu_calibration: resolve_imu_calibration(c, t, &key)?,
             reference: None,
             process: resolve_tool_process(c, t, &key)?,
+            ultrasound: resolve_tool_ultrasound(c, t, &key, devices)?,
         });
     }
     resolve_references(c, raw_tools, &mut tools)?;
@@ -1605,6 +1606,56 @@ fn resolve_tool_process(
 }
 
 /// The IMU mounted on a tool (`imu_device`): an IMU of the deployment.
+fn resolve_tool_ultrasound(
+    c: &Checker,
+    t: &raw::Tool,
+    key: &str,
+    devices: &[Device],
+) -> Result<Option<ProbeImage>, ConfigError> {
+    let Some(u) = &t.ultrasound else {
+        return Ok(None);
+    };
+    let name = c.name(&u.device, &format!("{key}.ultrasound.device"))?;
+    let us = match devices.iter().find(|d| d.name == name) {
+        Some(Device {
+            driver: Driver::Us(us),
+            ..
+        }) => us,
+        Some(_) => {
+            return Err(c.at(
+                u.device.span(),
+                format!("{key}.ultrasound.device {name:?} is not an ultrasound device"),
+            ));
+        }
+        None => {
+            return Err(c.at(
+                u.device.span(),
+                format!("{key}.ultrasound.device {name:?} is not a device of this deployment"),
+            ));
+        }
+    };
+    if !us.spacing_mm.iter().all(|s| *s > 0.0) {
+        return Err(c.at(
+            u.device.span(),
+            format!(
+                "{key}.ultrasound: the device {name:?} has no pixel spacing (its us.spacing_mm), \
+                 so its image has no size in millimetres"
+            ),
+        ));
+    }
+    Ok(Some(ProbeImage {
+        device: name,
+        probe_from_image: c.pose(
+            &u.probe_from_image,
+            &format!("{key}.ultrasound.probe_from_image"),
+        )?,
+        size_mm: [
+            f64::from(us.width) * us.spacing_mm[0],
+            f64::from(us.height) * us.spacing_mm[1],
+        ],
+    }))
+}
+
 fn resolve_tool_imu(
     c: &Checker,
     t: &raw::Tool,
@@ -1865,6 +1916,7 @@ fn resolve_em_only_tool(
         imu_calibration: resolve_imu_calibration(c, t, key)?,
         reference: None,
         process: resolve_tool_process(c, t, key)?,
+        ultrasound: resolve_tool_ultrasound(c, t, key, devices)?,
     })
 }
 

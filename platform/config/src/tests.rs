@@ -1488,3 +1488,46 @@ fn a_phantom_needs_a_reference_tool_and_sane_values() {
         assert!(err.contains(expected), "{expected:?} not in {err}");
     }
 }
+
+#[test]
+fn a_probe_s_ultrasound_image_needs_a_calibrated_video_device() {
+    let probe = |device_extra: &str, table: &str| {
+        DEFAULT_DEPLOYMENT
+            .replace("height = 576\n", &format!("height = 576\n{device_extra}"))
+            .replacen(
+                "marker_sigma_mm = 0.3\n\n[scene]",
+                &format!("marker_sigma_mm = 0.3\n\n[tools.ultrasound]\n{table}\n\n[scene]"),
+                1,
+            )
+    };
+    let good = "device = \"us\"\nprobe_from_image = { position_mm = [-36, -5, 0], orientation_wxyz = [1, 0, 0, 0] }";
+    let d = Deployment::from_toml(&probe("spacing_mm = [0.1, 0.125]\n", good), "t.toml").unwrap();
+    let image = d.tools[1].ultrasound.clone().unwrap();
+    assert_eq!(image.device, "us");
+    assert_eq!(image.size_mm, [72.0, 72.0]);
+    assert_eq!(image.probe_from_image.position_mm, [-36.0, -5.0, 0.0]);
+    assert!(d.tools[0].ultrasound.is_none());
+    let cases = [
+        (probe("", good), "has no pixel spacing"),
+        (
+            probe(
+                "spacing_mm = [0.1, 0.1]\n",
+                &good.replace("\"us\"", "\"optical\""),
+            ),
+            "\"optical\" is not an ultrasound device",
+        ),
+        (
+            probe(
+                "spacing_mm = [0.1, 0.1]\n",
+                &good.replace("\"us\"", "\"nope\""),
+            ),
+            "\"nope\" is not a device of this deployment",
+        ),
+    ];
+    for (text, expected) in cases {
+        let err = Deployment::from_toml(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(expected), "{expected:?} not in {err}");
+    }
+}

@@ -66,6 +66,8 @@ pub struct ToolModel {
     pub last_valid_relative: Option<FusedPose>,
     /// The recent path of its tip relative to the reference (reference frame).
     pub relative_trail: Trail,
+    /// The ultrasound image it carries, if it is a calibrated probe.
+    pub ultrasound: Option<posebus_config::ProbeImage>,
 }
 
 impl ToolModel {
@@ -83,6 +85,7 @@ impl ToolModel {
             relative_trail: trail.clone(),
             trail,
             reference: tool.reference.clone(),
+            ultrasound: tool.ultrasound.clone(),
             relative_valid: false,
             last_valid_relative: None,
         }
@@ -121,6 +124,25 @@ impl ToolModel {
         } else {
             self.last_valid_relative.as_ref()
         }
+    }
+
+    /// The corners of its ultrasound image relative to the reference, mm (pixel (0, 0)'s
+    /// corner first, then along the first row, ...), while its relative pose is valid.
+    pub fn ultrasound_corners_mm(&self) -> Option<[[f64; 3]; 4]> {
+        let probe = self.ultrasound.as_ref()?;
+        let pose = self.newest.as_ref().filter(|_| self.relative_valid)?;
+        let r = &pose.reference.reference_from_tool;
+        let reference_from_image =
+            posebus_math::geometry::isometry_from_parts(&r.position_mm, &r.orientation_wxyz)
+                * posebus_math::geometry::isometry_from_parts(
+                    &probe.probe_from_image.position_mm,
+                    &probe.probe_from_image.orientation_wxyz,
+                );
+        let [w, h] = probe.size_mm;
+        Some(
+            [[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]]
+                .map(|[x, y]| (reference_from_image * nalgebra::Point3::new(x, y, 0.0)).into()),
+        )
     }
 
     /// The tip drawn in the image, relative to the reference, mm.
@@ -539,6 +561,26 @@ impl Renderer {
                     .unwrap_or("stale");
                 Look::NotCurrent(format!("{} {}", tool.name, why.to_uppercase()))
             };
+            // A tracked probe's ultrasound image: its outline, seen along the view's
+            // axis, under the tool.
+            if let Some(corners) = tool.ultrasound_corners_mm() {
+                let outline: Vector<Point> = corners
+                    .iter()
+                    .map(|c| {
+                        let (x, y) = project(image.screen_of_reference_point(*c));
+                        Point::new(x, y)
+                    })
+                    .collect();
+                imgproc::polylines(
+                    img,
+                    &outline,
+                    true,
+                    scalar(colours::ULTRASOUND),
+                    1,
+                    imgproc::LINE_8,
+                    0,
+                )?;
+            }
             draw_tool(img, &tool.name, tip, axis_end, &look, target.map(project))?;
         }
         let mut roi = Mat::roi_mut(&mut self.canvas, rect(cell))?;
@@ -1002,6 +1044,7 @@ mod tests {
         for view in View::ALL {
             let cell = renderer.layout().cell(view);
             assert_eq!(count(&img, cell, colours::TRACKED), 0, "{view:?}");
+            assert_eq!(count(&img, cell, colours::ULTRASOUND), 0, "{view:?}");
             let (x, y) = renderer.layout().project_px(view, tip);
             // A ring where the disc was, empty inside.
             let centre = pixel(&img, (x, y));
@@ -1085,6 +1128,15 @@ mod tests {
         let mut renderer = Renderer::new(image.layout()).unwrap();
         let mut tool = ToolModel::new(&d.tools[0], Trail::for_rate(1.5, 60.0));
         assert_eq!(tool.reference.as_deref(), Some("patient"));
+        // A probe: its 40 x 30 mm image in the plane z = 0 of the tool, beside the tip.
+        tool.ultrasound = Some(posebus_config::ProbeImage {
+            device: "us".into(),
+            probe_from_image: posebus_config::PoseConfig {
+                position_mm: [-20.0, -110.0, 0.0],
+                orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+            },
+            size_mm: [40.0, 30.0],
+        });
         let now = 100_000_000_000;
         // Far from the image in the tracker frame: only the relative pose counts.
         let mut p = pose(now, [5000.0, 5000.0, 5000.0]);
@@ -1109,6 +1161,19 @@ mod tests {
             let at = renderer.layout().project_px(view, tip);
             assert_eq!(pixel(&img, at), colours::TRACKED, "{view:?}");
         }
+        // The image's outline: its corners (model (-10, -5, -7) to (30, 25, -7)) in every
+        // view (seen edge-on in two).
+        for view in View::ALL {
+            let corner = image.screen_of_model_point([-10.0, -5.0, -7.0]);
+            let (x, y) = renderer.layout().project_px(view, corner);
+            let around = PixelRect {
+                x: x - 1,
+                y: y - 1,
+                width: 3,
+                height: 3,
+            };
+            assert!(count(&img, around, colours::ULTRASOUND) > 0, "{view:?}");
+        }
         // The slices go through the tip: in the sagittal view (a plane of constant x) every
         // pixel of the image shows x = 10 mm: grey (10 + 40) / 80.
         let plot = renderer.layout().plot(View::Sagittal);
@@ -1127,6 +1192,7 @@ mod tests {
         for view in View::ALL {
             let cell = renderer.layout().cell(view);
             assert_eq!(count(&img, cell, colours::TRACKED), 0, "{view:?}");
+            assert_eq!(count(&img, cell, colours::ULTRASOUND), 0, "{view:?}");
             let (x, y) = renderer.layout().project_px(view, tip);
             let ring = PixelRect {
                 x: x - 10,

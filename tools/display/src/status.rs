@@ -42,6 +42,8 @@ pub mod colours {
     pub const WAITING: Bgr = Bgr(140, 70, 0);
     /// The target point.
     pub const TARGET: Bgr = Bgr(245, 245, 245);
+    /// The outline of a tracked probe's ultrasound image in the patient's image.
+    pub const ULTRASOUND: Bgr = Bgr(0, 140, 255);
     /// Text.
     pub const TEXT: Bgr = Bgr(235, 235, 235);
     /// Secondary text.

@@ -139,6 +139,29 @@ pub struct Namespace {
 }
 
 impl Namespace {
+    /// `posebus calibrate hand-eye --live` of the pointer over 10 stations of the running
+    /// deployment `config`, writing the calibration to `out`, giving up after 100 s.
+    pub fn live_hand_eye(&self, config: &std::path::Path, out: &std::path::Path) -> Proc {
+        self.spawn(
+            "posebus",
+            &[
+                "calibrate",
+                "hand-eye",
+                "--live",
+                "--tool",
+                "pointer",
+                "--stations",
+                "10",
+                "--config",
+                config.to_str().expect("a UTF-8 path"),
+                "--out",
+                out.to_str().expect("a UTF-8 path"),
+                "--timeout",
+                "100",
+            ],
+        )
+    }
+
     /// A namespace named after the test and this process.
     pub fn new(test: &str) -> Self {
         let prefix = format!("pbt_{test}_{}_", std::process::id());

@@ -51,24 +51,7 @@ fn live_hand_eye_stations_from_the_simulator_recover_its_x_and_y() {
     );
     let out = ns.file("calibration.toml", "");
     let mut sim = ns.spawn("posebus-sim", &["--config", config.to_str().unwrap()]);
-    let mut calibrate = ns.spawn(
-        "posebus",
-        &[
-            "calibrate",
-            "hand-eye",
-            "--live",
-            "--tool",
-            "pointer",
-            "--stations",
-            "10",
-            "--config",
-            config.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--timeout",
-            "100",
-        ],
-    );
+    let mut calibrate = ns.live_hand_eye(&config, &out);
     let status = calibrate
         .wait_timeout(Duration::from_secs(120))
         .expect("calibration ends");

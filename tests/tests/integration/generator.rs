@@ -277,24 +277,7 @@ fn live_hand_eye_through_the_generator_s_markers_finds_the_em_frame_in_its_tool(
     let config = ns.file("stations.toml", &text);
     let out = ns.path("calibration.toml");
     let mut sim = ns.spawn("posebus-sim", &["--config", config.to_str().unwrap()]);
-    let mut calibrate = ns.spawn(
-        "posebus",
-        &[
-            "calibrate",
-            "hand-eye",
-            "--live",
-            "--tool",
-            "pointer",
-            "--stations",
-            "10",
-            "--config",
-            config.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--timeout",
-            "100",
-        ],
-    );
+    let mut calibrate = ns.live_hand_eye(&config, &out);
     let status = calibrate.wait_timeout(Duration::from_secs(120));
     assert!(sim.terminate().success());
     assert!(

@@ -68,14 +68,9 @@ pub fn run(args: &ImuArgs) -> Result<(), String> {
 /// Live: records the tool's optical channel and its IMU's channel for `--duration` s;
 /// returns the recording and whether it is a temporary file.
 fn record_live(args: &ImuArgs) -> Result<(PathBuf, bool), String> {
-    if !(args.duration.is_finite() && args.duration > 0.0) {
-        return Err("--duration must be a positive number of seconds".into());
-    }
-    let deployment = posebus_config::Deployment::load_or_default(args.config.as_deref())
-        .map_err(|e| e.to_string())?;
-    let tool = (deployment.tools.iter())
-        .find(|t| t.name == args.tool)
-        .ok_or_else(|| format!("the deployment has no tool {:?}", args.tool))?;
+    let (deployment, index) =
+        crate::live::deployment_and_tool(args.config.as_deref(), &args.tool, args.duration)?;
+    let tool = &deployment.tools[index];
     let service = |device: &Option<String>, what: &str| {
         device
             .as_deref()

@@ -21,6 +21,7 @@ mod igtl;
 mod inspect;
 mod json;
 mod list;
+mod live;
 mod monitor;
 mod plan;
 mod record;

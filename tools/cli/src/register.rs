@@ -277,14 +277,9 @@ fn tip_path(args: &LandmarkArgs) -> Result<TipPath, String> {
 /// others are counted as left out).
 fn live_tip_path(args: &LandmarkArgs) -> Result<(String, TipPath), String> {
     use posebus_shm_schema::provenance;
-    if !(args.duration.is_finite() && args.duration > 0.0) {
-        return Err("--duration must be a positive number of seconds".into());
-    }
-    let deployment = posebus_config::Deployment::load_or_default(args.config.as_deref())
-        .map_err(|e| e.to_string())?;
-    let tool = (deployment.tools.iter())
-        .find(|t| t.name == args.tool)
-        .ok_or_else(|| format!("the deployment has no tool {:?}", args.tool))?;
+    let (deployment, index) =
+        crate::live::deployment_and_tool(args.config.as_deref(), &args.tool, args.duration)?;
+    let tool = &deployment.tools[index];
     let reference = tool.reference.clone().ok_or_else(|| {
         format!(
             "tool {:?} has no reference tool: give it one (reference = \"...\" in its [[tools]] table)",

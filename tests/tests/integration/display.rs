@@ -575,7 +575,7 @@ fn the_display_shows_the_tool_in_the_slices_of_the_patients_image_and_not_as_cur
                 tip_px,
                 3.0,
             );
-            if compared < 500 || !wrong.is_empty() || tracked < 9 {
+            if compared < 2000 || !wrong.is_empty() || tracked < 9 {
                 problems.push(format!(
                     "{view:?}: {} of {compared} points not the phantom's grey (first {:?}), \
                      {tracked} tracked pixels at the tip",

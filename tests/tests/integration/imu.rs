@@ -453,14 +453,17 @@ fn imu_to_tool_calibration_from_a_recording_recovers_the_emulators_mount() {
         (gravity - nalgebra::Vector3::new(0.0, -9806.65, 0.0)).norm() < 60.0,
         "{c}"
     );
-    // The lever arm, when the fit says it is observable: within four of its standard
-    // deviations (at most 3 mm) of where the scene mounts the IMU.
+    // The lever arm, when the fit says it is observable: near where the scene mounts the
+    // IMU. The fit's standard deviation (at most 3 mm) takes its rows as independent, but
+    // the rows of one motion share smoothed samples, so its real spread is larger: a CI run
+    // found 7.0 mm at a stated 1.5 mm (4.7 of them), and 4 of them plus 1 mm failed twice
+    // in some thirty runs. Within six of them plus 2 mm.
     if c["lever_arm_observable"] == true {
         let p = vector(&c["tool_from_imu"]["position_mm"]);
         let lever = nalgebra::Vector3::new(p[0], p[1], p[2]);
         let sigma = number(&c, "lever_arm_sigma_mm");
         assert!(
-            (lever - nalgebra::Vector3::new(10.0, 40.0, -5.0)).norm() < 4.0 * sigma + 1.0,
+            (lever - nalgebra::Vector3::new(10.0, 40.0, -5.0)).norm() < 6.0 * sigma + 2.0,
             "{c}"
         );
     }

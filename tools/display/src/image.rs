@@ -90,12 +90,23 @@ impl PatientImage {
         window: Option<f64>,
         level: Option<f64>,
     ) -> PatientImage {
-        let (low, high) = (volume.percentile(0.01), volume.percentile(0.99));
+        // The volume's range is looked at only for what the settings leave open.
+        let range = || (volume.percentile(0.01), volume.percentile(0.99));
+        let (window, level) = match (window, level) {
+            (Some(window), Some(level)) => (window, level),
+            _ => {
+                let (low, high) = range();
+                (
+                    window.unwrap_or_else(|| f64::from(high - low).max(1.0)),
+                    level.unwrap_or_else(|| f64::from(low + high) / 2.0),
+                )
+            }
+        };
         let p = &registration.reference_from_model;
         let reference_from_model = isometry_from_parts(&p.position_mm, &p.orientation_wxyz);
         PatientImage {
-            window: window.unwrap_or_else(|| f64::from(high - low).max(1.0)),
-            level: level.unwrap_or_else(|| f64::from(low + high) / 2.0),
+            window,
+            level,
             volume,
             registration,
             model_from_reference: reference_from_model.inverse(),

@@ -1002,6 +1002,17 @@ mod tests {
         n
     }
 
+    /// The not-tracked grey pixels within 10 px of `(x, y)`: a stale tool's ring.
+    fn grey_ring_at(img: &Mat, (x, y): (i32, i32)) -> usize {
+        let around = PixelRect {
+            x: x - 10,
+            y: y - 10,
+            width: 21,
+            height: 21,
+        };
+        count(img, around, colours::NOT_TRACKED_TOOL)
+    }
+
     fn model(tool: ToolModel, now: u64) -> Model {
         Model {
             tools: vec![tool],
@@ -1052,16 +1063,7 @@ mod tests {
                 centre == colours::BACKGROUND || centre == colours::GRID,
                 "hollow: {centre:?}"
             );
-            let ring = PixelRect {
-                x: x - 10,
-                y: y - 10,
-                width: 21,
-                height: 21,
-            };
-            assert!(
-                count(&img, ring, colours::NOT_TRACKED_TOOL) > 20,
-                "{view:?}"
-            );
+            assert!(grey_ring_at(&img, (x, y)) > 20, "{view:?}");
         }
         assert!(count(&img, renderer.layout().banner, colours::ALERT) > 10_000);
     }
@@ -1194,16 +1196,7 @@ mod tests {
             assert_eq!(count(&img, cell, colours::TRACKED), 0, "{view:?}");
             assert_eq!(count(&img, cell, colours::ULTRASOUND), 0, "{view:?}");
             let (x, y) = renderer.layout().project_px(view, tip);
-            let ring = PixelRect {
-                x: x - 10,
-                y: y - 10,
-                width: 21,
-                height: 21,
-            };
-            assert!(
-                count(&img, ring, colours::NOT_TRACKED_TOOL) > 20,
-                "{view:?}"
-            );
+            assert!(grey_ring_at(&img, (x, y)) > 20, "{view:?}");
         }
         assert_eq!(
             m.banner(),

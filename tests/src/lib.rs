@@ -46,6 +46,23 @@ pub fn direct_default_deployment() -> String {
     direct(posebus_config::DEFAULT_DEPLOYMENT)
 }
 
+/// Makes the first scene tool of a deployment file (the pointer) visit calibration
+/// stations: still for 60 % of each `period_s`, 60 mm apart, turned by up to
+/// `rotation_amplitude_deg`.
+pub fn visit_stations(file: &mut toml::Table, period_s: f64, rotation_amplitude_deg: f64) {
+    let pointer = file["scene"]["tools"].as_array_mut().expect("scene tools")[0]
+        .as_table_mut()
+        .expect("a scene tool table");
+    for (key, value) in [
+        ("trajectory", toml::Value::from("stations")),
+        ("period_s", period_s.into()),
+        ("amplitude_mm", 60.into()),
+        ("rotation_amplitude_deg", rotation_amplitude_deg.into()),
+    ] {
+        pointer.insert(key.into(), value);
+    }
+}
+
 /// The pipeline the side-by-side benches measure a consumer against: the default
 /// deployment with the simulator's devices played directly, the ultrasound driver, the
 /// fusion and the robot loop, in one namespace.

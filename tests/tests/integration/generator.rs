@@ -260,19 +260,8 @@ fn live_hand_eye_through_the_generator_s_markers_finds_the_em_frame_in_its_tool(
     let _watchdog = Watchdog::start("generator hand-eye", Duration::from_secs(150));
     let ns = Namespace::new("genhandeye");
     let mut file: toml::Table = deployment(true, Moved::Nothing).parse().unwrap();
-    let scene = file["scene"].as_table_mut().unwrap();
-    scene.remove("occlusions");
-    let pointer = scene["tools"].as_array_mut().unwrap()[0]
-        .as_table_mut()
-        .unwrap();
-    for (key, value) in [
-        ("trajectory", toml::Value::from("stations")),
-        ("period_s", 2.into()),
-        ("amplitude_mm", 60.into()),
-        ("rotation_amplitude_deg", 35.into()),
-    ] {
-        pointer.insert(key.into(), value);
-    }
+    file["scene"].as_table_mut().unwrap().remove("occlusions");
+    posebus_tests::visit_stations(&mut file, 2.0, 35.0);
     let text = toml::to_string(&file).unwrap();
     let config = ns.file("stations.toml", &text);
     let out = ns.path("calibration.toml");

@@ -289,19 +289,8 @@ fn live_landmark_registration_recovers_the_model_s_pose_in_the_reference_frame()
     let _watchdog = Watchdog::start("live landmark registration", Duration::from_secs(120));
     let ns = Namespace::new("reglive");
     let mut file: toml::Table = deployment().parse().unwrap();
-    let scene = file["scene"].as_table_mut().unwrap();
-    scene.remove("camera_moves");
-    let pointer = scene["tools"].as_array_mut().unwrap()[0]
-        .as_table_mut()
-        .unwrap();
-    for (key, value) in [
-        ("trajectory", toml::Value::from("stations")),
-        ("period_s", 3.into()),
-        ("amplitude_mm", 60.into()),
-        ("rotation_amplitude_deg", 20.into()),
-    ] {
-        pointer.insert(key.into(), value);
-    }
+    file["scene"].as_table_mut().unwrap().remove("camera_moves");
+    posebus_tests::visit_stations(&mut file, 3.0, 20.0);
     let text = toml::to_string(&file).unwrap();
     let config = ns.file("register.toml", &text);
     let config = config.to_str().unwrap();

@@ -137,6 +137,13 @@ pub const IGTL_RATE_HZ: f64 = 60.0;
 /// copy of every tick's messages.
 pub const IGTL_MAX_CLIENTS: u32 = 16;
 
+/// `bridge.listen`: Zenoh's registered port, on this host only (another host is reached
+/// only when the deployment says so).
+pub const BRIDGE_LISTEN: &str = "tcp/127.0.0.1:7447";
+/// `bridge.clock_exchange_hz`: four-timestamp clock exchanges per second with each imported
+/// deployment (a few hundred bytes a second; 60 s of them estimate the drift).
+pub const BRIDGE_CLOCK_EXCHANGE_HZ: f64 = 20.0;
+
 /// `display.rate_hz`, Hz.
 pub const DISPLAY_RATE_HZ: f64 = 60.0;
 /// `display.volume_min_mm`: the corner of the drawn volume nearest the camera, tracker frame.

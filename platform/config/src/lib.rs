@@ -1004,6 +1004,58 @@ pub struct IgtlServer {
     pub max_clients: u32,
 }
 
+/// The Zenoh bridge (`posebus-bridge`) that `posebus up` starts, `[bridge]` in the file: it
+/// exports this deployment's fused poses to other hosts and imports other deployments'.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Bridge {
+    /// Whether `posebus up` starts it (default true when the section is present).
+    pub enabled: bool,
+    /// This deployment's name on the network, the second level of its key expressions
+    /// (`posebus/<name>/fused/<tool>`): letters, digits, `-` and `_`.
+    pub name: String,
+    /// Zenoh's session mode.
+    pub mode: BridgeMode,
+    /// Locators to listen on (default `tcp/127.0.0.1:7447`: this host only).
+    pub listen: Vec<String>,
+    /// Locators of peers or routers to connect to (retried until they answer).
+    pub connect: Vec<String>,
+    /// What is exported (default fused poses only).
+    pub export: Vec<BridgeExport>,
+    /// Remote deployments whose fused poses are republished here, on
+    /// `posebus/remote/<deployment>/fused/<tool>`.
+    pub import: Vec<String>,
+    /// Clock exchanges per second with each imported deployment's bridge (default 20).
+    pub clock_exchange_hz: f64,
+}
+
+/// Zenoh's session mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BridgeMode {
+    /// A peer: it listens and connects, and talks directly to the peers it finds.
+    Peer,
+    /// A client of a Zenoh router (`connect` names it).
+    Client,
+}
+
+impl BridgeMode {
+    /// Zenoh's name of the mode.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Peer => "peer",
+            Self::Client => "client",
+        }
+    }
+}
+
+/// A stream the bridge exports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BridgeExport {
+    /// Every tool's fused poses (`posebus/<name>/fused/<tool>`).
+    Fused,
+    /// The fusion loop's statistics (`posebus/<name>/engine/stats`).
+    Stats,
+}
+
 /// The navigation display (`posebus-display`), `[display]` in the file.
 ///
 /// It draws three orthogonal views of the box `volume_min_mm`..`volume_max_mm` of the
@@ -1135,6 +1187,8 @@ pub struct Deployment {
     pub robot_loops: Vec<RobotLoop>,
     /// The OpenIGTLink server, if the deployment runs one.
     pub igtl: Option<IgtlServer>,
+    /// The Zenoh bridge, if the deployment has a `[bridge]` section.
+    pub bridge: Option<Bridge>,
     /// The navigation display, if the deployment has a `[display]` section.
     pub display: Option<NavigationDisplay>,
     /// The headless latency monitor, if the deployment has a `[monitor]` section.

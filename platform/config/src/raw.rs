@@ -17,6 +17,7 @@ pub struct File {
     #[serde(default)]
     pub robot_loops: Vec<RobotLoop>,
     pub igtl: Option<Igtl>,
+    pub bridge: Option<Bridge>,
     pub display: Option<Display>,
     pub monitor: Option<Monitor>,
     pub recorder: Option<Recorder>,
@@ -70,6 +71,19 @@ pub struct Igtl {
     pub port: Option<Spanned<i64>>,
     pub rate_hz: Option<Spanned<f64>>,
     pub max_clients: Option<Spanned<i64>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Bridge {
+    pub enabled: Option<bool>,
+    pub name: Spanned<String>,
+    pub mode: Option<Spanned<String>>,
+    pub listen: Option<Vec<Spanned<String>>>,
+    pub connect: Option<Vec<Spanned<String>>>,
+    pub export: Option<Vec<Spanned<String>>>,
+    pub import: Option<Vec<Spanned<String>>>,
+    pub clock_exchange_hz: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Default, Deserialize)]

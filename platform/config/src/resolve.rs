@@ -360,6 +360,10 @@ pub(crate) fn resolve(
             },
         }),
     };
+    let bridge = match &file.bridge {
+        Some(raw) => Some(resolve_bridge(&c, raw)?),
+        None => None,
+    };
     let display = match &file.display {
         Some(raw) => Some(resolve_display(&c, raw)?),
         None => None,
@@ -393,6 +397,7 @@ pub(crate) fn resolve(
         scene,
         robot_loops,
         igtl,
+        bridge,
         display,
         monitor,
         recorder,
@@ -428,6 +433,123 @@ fn resolve_recorder(c: &Checker, raw: &raw::Recorder) -> Result<Recorder, Config
         dir: c.beside_file(raw.dir.get_ref()),
         services,
         compression,
+    })
+}
+
+/// A deployment's name on the network: a single key-expression chunk of at most
+/// `NAME_LEN` bytes with none of Zenoh's special characters.
+fn is_network_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= NAME_LEN
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
+/// A Zenoh TCP locator, `tcp/<host>:<port>` (the bridge is built with the TCP transport
+/// only).
+fn is_tcp_locator(locator: &str) -> bool {
+    locator.strip_prefix("tcp/").is_some_and(|address| {
+        address
+            .rsplit_once(':')
+            .is_some_and(|(host, port)| !host.is_empty() && port.parse::<u16>().is_ok())
+    })
+}
+
+fn resolve_bridge(c: &Checker, raw: &raw::Bridge) -> Result<Bridge, ConfigError> {
+    const NAME_RULE: &str = "1 to 32 letters, digits, '-' or '_'";
+    if !is_network_name(raw.name.get_ref()) {
+        return Err(c.at(raw.name.span(), format!("bridge.name must be {NAME_RULE}")));
+    }
+    let mode = match raw.mode.as_ref().map(|m| (m.get_ref().as_str(), m.span())) {
+        None | Some(("peer", _)) => BridgeMode::Peer,
+        Some(("client", _)) => BridgeMode::Client,
+        Some((_, span)) => {
+            return Err(c.at(span, "bridge.mode must be \"peer\" or \"client\""));
+        }
+    };
+    let locators = |list: &Option<Vec<Spanned<String>>>, key: &str| {
+        let mut out = Vec::new();
+        for locator in list.iter().flatten() {
+            if !is_tcp_locator(locator.get_ref()) {
+                return Err(c.at(
+                    locator.span(),
+                    format!(
+                        "{key}: {:?} is not a TCP locator \"tcp/<host>:<port>\"",
+                        locator.get_ref()
+                    ),
+                ));
+            }
+            out.push(locator.get_ref().clone());
+        }
+        Ok(out)
+    };
+    let listen = match &raw.listen {
+        None => vec![defaults::BRIDGE_LISTEN.to_string()],
+        Some(_) => locators(&raw.listen, "bridge.listen")?,
+    };
+    let connect = locators(&raw.connect, "bridge.connect")?;
+    if mode == BridgeMode::Client && connect.is_empty() {
+        return Err(c.at(
+            raw.name.span(),
+            "bridge.mode = \"client\" needs bridge.connect: the router to connect to",
+        ));
+    }
+    let export = match &raw.export {
+        None => vec![BridgeExport::Fused],
+        Some(list) => {
+            let mut out = Vec::new();
+            for stream in list {
+                let kind = match stream.get_ref().as_str() {
+                    "fused" => BridgeExport::Fused,
+                    "stats" => BridgeExport::Stats,
+                    _ => {
+                        return Err(c.at(
+                            stream.span(),
+                            "bridge.export: the streams are \"fused\" and \"stats\"",
+                        ));
+                    }
+                };
+                if !out.contains(&kind) {
+                    out.push(kind);
+                }
+            }
+            out
+        }
+    };
+    let mut import = Vec::new();
+    for name in raw.import.iter().flatten() {
+        if !is_network_name(name.get_ref()) {
+            return Err(c.at(
+                name.span(),
+                format!("bridge.import: a name must be {NAME_RULE}"),
+            ));
+        }
+        if name.get_ref() == raw.name.get_ref() {
+            return Err(c.at(
+                name.span(),
+                "bridge.import names this deployment itself (bridge.name)",
+            ));
+        }
+        if import.contains(name.get_ref()) {
+            return Err(c.at(name.span(), "bridge.import names a deployment twice"));
+        }
+        import.push(name.get_ref().clone());
+    }
+    Ok(Bridge {
+        enabled: raw.enabled.unwrap_or(true),
+        name: raw.name.get_ref().clone(),
+        mode,
+        listen,
+        connect,
+        export,
+        import,
+        clock_exchange_hz: c.optional(
+            &raw.clock_exchange_hz,
+            defaults::BRIDGE_CLOCK_EXCHANGE_HZ,
+            "bridge.clock_exchange_hz",
+            Bounds::above(0.0, 1000.0, "positive and at most 1000 Hz"),
+        )?,
     })
 }
 

@@ -583,6 +583,63 @@ fn an_igtl_server_resolves_with_defaults_and_bad_ports_are_refused() {
 }
 
 #[test]
+fn a_bridge_resolves_with_loopback_defaults_and_bad_names_and_locators_are_refused() {
+    let d = resolve(&format!("{}\n[bridge]\nname = \"theatre\"\n", minimal())).unwrap();
+    assert_eq!(
+        d.bridge,
+        Some(Bridge {
+            enabled: true,
+            name: "theatre".into(),
+            mode: BridgeMode::Peer,
+            listen: vec!["tcp/127.0.0.1:7447".into()],
+            connect: vec![],
+            export: vec![BridgeExport::Fused],
+            import: vec![],
+            clock_exchange_hz: 20.0,
+        })
+    );
+    assert!(resolve(&minimal()).unwrap().bridge.is_none());
+    let full = resolve(&format!(
+        "{}\n[bridge]\nname = \"robot-cell\"\nmode = \"client\"\nlisten = []\n\
+         connect = [\"tcp/10.0.0.2:7447\"]\nexport = [\"fused\", \"stats\", \"fused\"]\n\
+         import = [\"theatre\"]\nclock_exchange_hz = 5\n",
+        minimal()
+    ))
+    .unwrap()
+    .bridge
+    .unwrap();
+    assert_eq!(full.mode, BridgeMode::Client);
+    assert!(full.listen.is_empty());
+    assert_eq!(full.export, [BridgeExport::Fused, BridgeExport::Stats]);
+    assert_eq!(full.import, ["theatre"]);
+    for (table, expected) in [
+        ("", "missing field `name`"),
+        ("name = \"a/b\"", "bridge.name must be"),
+        ("name = \"\"", "bridge.name must be"),
+        ("name = \"t\"\nmode = \"router\"", "bridge.mode must be"),
+        ("name = \"t\"\nmode = \"client\"", "needs bridge.connect"),
+        (
+            "name = \"t\"\nlisten = [\"udp/1.2.3.4:7447\"]",
+            "not a TCP locator",
+        ),
+        (
+            "name = \"t\"\nconnect = [\"tcp/host\"]",
+            "not a TCP locator",
+        ),
+        ("name = \"t\"\nexport = [\"frames\"]", "the streams are"),
+        ("name = \"t\"\nimport = [\"t\"]", "this deployment itself"),
+        ("name = \"t\"\nimport = [\"u\", \"u\"]", "twice"),
+        ("name = \"t\"\nimport = [\"u*\"]", "a name must be"),
+        ("name = \"t\"\nclock_exchange_hz = 0", "clock_exchange_hz"),
+    ] {
+        let err = resolve(&format!("{}\n[bridge]\n{table}\n", minimal()))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(expected), "{table}: {err}");
+    }
+}
+
+#[test]
 fn a_display_resolves_with_defaults_and_the_default_deployment_has_one() {
     let d = resolve(&format!("{}\n[display]\n", minimal())).unwrap();
     assert_eq!(d.display, Some(NavigationDisplay::default()));

@@ -614,8 +614,51 @@ typedef struct PosebusImuSample {
   uint32_t flags;
 } PosebusImuSample;
 
+// The offset and drift of a remote deployment's clock against this host's, from
+// four-timestamp exchanges (NTP's: the local send and receive times, the remote receive
+// and reply times) filtered over many exchanges.
+typedef struct PosebusPeerClock {
+  // Sequence number of this estimate.
+  uint64_t seq;
+  // When it was published (local clock).
+  uint64_t t_publish_ns;
+  // The local time at which [`offset_ns`](Self::offset_ns) holds.
+  uint64_t t_estimate_ns;
+  // When the newest exchange was answered (local clock; 0 if none yet).
+  uint64_t t_last_exchange_ns;
+  // The remote clock minus the local clock at `t_estimate_ns`, ns: a remote stamp `r`
+  // is the local time `r - offset` (corrected for the drift since `t_estimate_ns`).
+  int64_t offset_ns;
+  // A hard bound on the offset's error, ns: each exchange's one-way delays are unknown
+  // but not negative, so its offset is within half its round trip of the truth; the bound
+  // carries those half round trips through the fit.
+  uint64_t offset_bound_ns;
+  // The offset's standard deviation from the fit's residuals, ns.
+  double offset_sigma_ns;
+  // How fast the remote clock gains on the local one, ms per minute (the thesis' unit;
+  // 1 ms/min is 16.7 ppm); positive: the remote clock runs fast.
+  double drift_ms_per_min;
+  // The drift's standard deviation from the fit's residuals, ms per minute.
+  double drift_sigma_ms_per_min;
+  // A hard bound on the drift's error, ms per minute (the half round trips carried
+  // through the fit's slope, as for the offset).
+  double drift_bound_ms_per_min;
+  // The smallest round trip of the exchanges in the fit, ns.
+  uint64_t min_round_trip_ns;
+  // Exchanges answered since the bridge started.
+  uint64_t exchanges;
+  // Exchanges that got no answer in time since the bridge started.
+  uint64_t lost_exchanges;
+  // Exchanges in the fit (the faster half of the window's round trips).
+  uint32_t exchanges_used;
+  // [`peer_clock_flags`] bits.
+  uint32_t flags;
+  // The remote deployment's name.
+  struct PosebusName peer;
+} PosebusPeerClock;
+
 /* Flag bits (the Rust modules tool_flags, em_flags, imu_flags, status, reference_status,
-   provenance, rt_flags). */
+   provenance, rt_flags, peer_clock_flags). */
 #define POSEBUS_TOOL_FLAG_TRANSFORM_VALID 0x1u
 #define POSEBUS_TOOL_FLAG_MISSING 0x2u
 #define POSEBUS_TOOL_FLAG_DISABLED 0x4u
@@ -654,6 +697,9 @@ typedef struct PosebusImuSample {
 #define POSEBUS_PROVENANCE_EMULATED 0x2u
 #define POSEBUS_PROVENANCE_SIMULATED 0x4u
 #define POSEBUS_PROVENANCE_REPLAY 0x8u
+#define POSEBUS_PEER_CLOCK_FLAG_SYNCHRONIZED 0x1u
+#define POSEBUS_PEER_CLOCK_FLAG_DRIFT_ESTIMATED 0x2u
+#define POSEBUS_PEER_CLOCK_FLAG_PEER_LOST 0x4u
 #define POSEBUS_RT_FLAG_PINNED 0x1u
 #define POSEBUS_RT_FLAG_FIFO 0x2u
 #define POSEBUS_RT_FLAG_MEMORY_LOCKED 0x4u
@@ -677,6 +723,7 @@ typedef struct PosebusImuSample {
 #define POSEBUS_TYPE_NAME_TOOL_STATS "posebus.ToolStats.v4"
 #define POSEBUS_TYPE_NAME_ENGINE_STATS "posebus.EngineStats.v4"
 #define POSEBUS_TYPE_NAME_HEALTH "posebus.Health.v4"
+#define POSEBUS_TYPE_NAME_PEER_CLOCK "posebus.PeerClock.v4"
 #define POSEBUS_TYPE_NAME_TRUTH_TOOL "posebus.TruthTool.v4"
 #define POSEBUS_TYPE_NAME_TRUTH_FRAME "posebus.TruthFrame.v4"
 #define POSEBUS_TYPE_NAME_US_FRAME_HEADER "posebus.UsFrameHeader.v4"

@@ -40,6 +40,7 @@ mod health;
 pub mod histogram;
 mod imu;
 mod optical;
+mod peer_clock;
 pub mod services;
 mod stats;
 mod truth;
@@ -58,6 +59,7 @@ pub use imu::{
     ImuSample, MAX_ANGULAR_RATE_RAD_S, MAX_SPECIFIC_FORCE_MM_S2, STANDARD_GRAVITY_MM_S2, imu_flags,
 };
 pub use optical::{OpticalFrame, OpticalTool, tool_flags};
+pub use peer_clock::{PeerClock, peer_clock_flags};
 pub use stats::{EngineStats, InputStats, ToolStats, rt_flags};
 pub use truth::{TruthFrame, TruthTool};
 pub use us::{MAX_IMAGE_SIDE, UsFrameHeader, pixel_format};

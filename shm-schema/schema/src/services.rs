@@ -19,8 +19,8 @@ use core::fmt::Debug;
 use iceoryx2::prelude::ZeroCopySend;
 
 use crate::{
-    EmFrame, EngineStats, FusedPose, Health, ImuSample, InvalidSample, OpticalFrame, TruthFrame,
-    UsFrameHeader,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, InvalidSample, OpticalFrame, PeerClock,
+    TruthFrame, UsFrameHeader,
 };
 
 /// Every posebus service name starts with this.
@@ -47,6 +47,26 @@ pub fn device_samples(device: &str) -> String {
 /// The fused poses of the tool named `tool`.
 pub fn fused(tool: &str) -> String {
     format!("{PREFIX}fused/{tool}")
+}
+
+/// The fused poses of the tool `tool` of the remote deployment `deployment`, as the bridge
+/// importing it republishes them here (every time stamp translated into this host's clock).
+///
+/// ```
+/// use posebus_shm_schema::services;
+/// assert_eq!(
+///     services::remote_fused("theatre", "pointer"),
+///     "posebus/remote/theatre/fused/pointer"
+/// );
+/// ```
+pub fn remote_fused(deployment: &str, tool: &str) -> String {
+    format!("{PREFIX}remote/{deployment}/fused/{tool}")
+}
+
+/// The clock of the remote deployment `deployment` as the bridge importing it measures it
+/// ([`PeerClock`]).
+pub fn remote_clock(deployment: &str) -> String {
+    format!("{PREFIX}remote/{deployment}/clock")
 }
 
 /// The health reports of the process named `process`.
@@ -223,6 +243,14 @@ topic!(
     },
     own
 );
+topic!(
+    PeerClock,
+    PubSubQos {
+        subscriber_max_buffer_size: 16,
+        ..STREAM_QOS
+    },
+    own
+);
 // Video frames are large (up to 6 MB): the publisher's pool holds a sample for every slot
 // a subscriber may queue or borrow, so queues are short. A recorder keeps up at 60 Hz with
 // a queue of 8 (133 ms); a display reads the newest frame.
@@ -276,11 +304,13 @@ pub enum ChannelKind {
     Health,
     /// The simulator's ground truth ([`TruthFrame`]).
     Truth,
+    /// A remote deployment's clock as a bridge measures it ([`PeerClock`]).
+    PeerClock,
 }
 
 impl ChannelKind {
     /// Every kind.
-    pub const ALL: [Self; 8] = [
+    pub const ALL: [Self; 9] = [
         Self::Optical,
         Self::Em,
         Self::Imu,
@@ -289,6 +319,7 @@ impl ChannelKind {
         Self::EngineStats,
         Self::Health,
         Self::Truth,
+        Self::PeerClock,
     ];
 
     /// Lower-case name, as in reports.
@@ -302,6 +333,7 @@ impl ChannelKind {
             Self::EngineStats => "engine_stats",
             Self::Health => "health",
             Self::Truth => "truth",
+            Self::PeerClock => "peer_clock",
         }
     }
 
@@ -317,6 +349,7 @@ impl ChannelKind {
             Self::EngineStats => EngineStats::iceoryx_type_name(),
             Self::Health => Health::iceoryx_type_name(),
             Self::Truth => TruthFrame::iceoryx_type_name(),
+            Self::PeerClock => PeerClock::iceoryx_type_name(),
         }
     }
 
@@ -341,6 +374,7 @@ impl ChannelKind {
             Self::EngineStats => EngineStats::QOS,
             Self::Health => Health::QOS,
             Self::Truth => TruthFrame::QOS,
+            Self::PeerClock => PeerClock::QOS,
         }
     }
 

@@ -226,6 +226,28 @@ fn layouts() -> Vec<Layout> {
             ]
         ),
         layout!(
+            PeerClock,
+            "PosebusPeerClock",
+            [
+                seq,
+                t_publish_ns,
+                t_estimate_ns,
+                t_last_exchange_ns,
+                offset_ns,
+                offset_bound_ns,
+                offset_sigma_ns,
+                drift_ms_per_min,
+                drift_sigma_ms_per_min,
+                drift_bound_ms_per_min,
+                min_round_trip_ns,
+                exchanges,
+                lost_exchanges,
+                exchanges_used,
+                flags,
+                peer
+            ]
+        ),
+        layout!(
             TruthTool,
             "PosebusTruthTool",
             [
@@ -275,7 +297,7 @@ fn generate_header() -> String {
     let mut header = without_associated_constants(&header);
     let guard_end = header.rfind("#endif").expect("include guard");
     let mut names = String::from(
-        "/* Flag bits (the Rust modules tool_flags, em_flags, imu_flags, status, reference_status,\n   provenance, rt_flags). */\n",
+        "/* Flag bits (the Rust modules tool_flags, em_flags, imu_flags, status, reference_status,\n   provenance, rt_flags, peer_clock_flags). */\n",
     );
     for (name, value) in flag_defines() {
         writeln!(names, "#define {name} 0x{value:X}u").unwrap();
@@ -398,6 +420,11 @@ fn flag_defines() -> Vec<(&'static str, u32)> {
         provenance,
         "POSEBUS_PROVENANCE_",
         [LIVE, EMULATED, SIMULATED, REPLAY]
+    ));
+    all.extend(flags!(
+        peer_clock_flags,
+        "POSEBUS_PEER_CLOCK_FLAG_",
+        [SYNCHRONIZED, DRIFT_ESTIMATED, PEER_LOST]
     ));
     all.extend(flags!(
         rt_flags,

@@ -6,7 +6,7 @@ use core::time::Duration;
 
 use posebus_shm_schema::services::{ChannelKind, Topic};
 use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, ImuSample, OpticalFrame, Stamp, TruthFrame,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, OpticalFrame, PeerClock, Stamp, TruthFrame,
     UsFrameHeader,
 };
 
@@ -31,6 +31,8 @@ pub enum AnySubscriber {
     Health(Subscriber<Health>),
     /// The simulator's ground truth.
     Truth(Subscriber<TruthFrame>),
+    /// A remote deployment's clock, as the bridge importing it measures it.
+    PeerClock(Subscriber<PeerClock>),
 }
 
 /// A sample an [`AnySubscriber`] received, borrowed from shared memory.
@@ -51,6 +53,8 @@ pub enum AnyReceived {
     Health(Received<Health>),
     /// Ground truth.
     Truth(Received<TruthFrame>),
+    /// A remote clock's estimate.
+    PeerClock(Received<PeerClock>),
 }
 
 impl AnyReceived {
@@ -63,7 +67,7 @@ impl AnyReceived {
             Self::Imu(f) => Some(&f.stamp),
             Self::Ultrasound(f) => Some(&f.user_header().stamp),
             Self::Truth(f) => Some(&f.stamp),
-            Self::Fused(_) | Self::EngineStats(_) | Self::Health(_) => None,
+            Self::Fused(_) | Self::EngineStats(_) | Self::Health(_) | Self::PeerClock(_) => None,
         }
     }
 }
@@ -111,6 +115,7 @@ impl AnySubscriber {
             ChannelKind::EngineStats => Self::EngineStats(sub(node, service, buffer)?),
             ChannelKind::Health => Self::Health(sub(node, service, buffer)?),
             ChannelKind::Truth => Self::Truth(sub(node, service, buffer)?),
+            ChannelKind::PeerClock => Self::PeerClock(sub(node, service, buffer)?),
         })
     }
 
@@ -125,6 +130,7 @@ impl AnySubscriber {
             Self::EngineStats(_) => ChannelKind::EngineStats,
             Self::Health(_) => ChannelKind::Health,
             Self::Truth(_) => ChannelKind::Truth,
+            Self::PeerClock(_) => ChannelKind::PeerClock,
         }
     }
 
@@ -142,6 +148,7 @@ impl AnySubscriber {
             Self::EngineStats(s) => s.receive()?.map(AnyReceived::EngineStats),
             Self::Health(s) => s.receive()?.map(AnyReceived::Health),
             Self::Truth(s) => s.receive()?.map(AnyReceived::Truth),
+            Self::PeerClock(s) => s.receive()?.map(AnyReceived::PeerClock),
         })
     }
 
@@ -162,6 +169,7 @@ impl AnySubscriber {
             Self::EngineStats(s) => s.wait(timeout),
             Self::Health(s) => s.wait(timeout),
             Self::Truth(s) => s.wait(timeout),
+            Self::PeerClock(s) => s.wait(timeout),
         }
     }
 
@@ -176,6 +184,7 @@ impl AnySubscriber {
             Self::EngineStats(s) => s.counters(),
             Self::Health(s) => s.counters(),
             Self::Truth(s) => s.counters(),
+            Self::PeerClock(s) => s.counters(),
         }
     }
 
@@ -190,6 +199,7 @@ impl AnySubscriber {
             Self::EngineStats(s) => s.publishers(),
             Self::Health(s) => s.publishers(),
             Self::Truth(s) => s.publishers(),
+            Self::PeerClock(s) => s.publishers(),
         }
     }
 }

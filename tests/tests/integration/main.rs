@@ -3,6 +3,7 @@
 //! (`cargo build --workspace --all-targets`; `./dev test` does). `layers` checks the
 //! workspace's manifests against the crate table.
 
+mod bridge;
 mod calibrate;
 mod cli;
 mod client_c;

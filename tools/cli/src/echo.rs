@@ -11,7 +11,7 @@ use posebus_rt::Shutdown;
 use posebus_shm_schema::clock;
 use posebus_shm_schema::services::Topic;
 use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, ImuSample, OpticalFrame, TruthFrame, status,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, OpticalFrame, PeerClock, TruthFrame, status,
 };
 use posebus_transport::iceoryx2::prelude::*;
 use posebus_transport::{Node, Subscriber};
@@ -117,6 +117,13 @@ fn echo(args: &Args) -> anyhow::Result<ExitCode> {
             &shutdown,
             |f, _| json::truth(f),
             move |f, _| text(json::truth(f)),
+        ),
+        t if t == PeerClock::iceoryx_type_name() => print_samples::<PeerClock>(
+            &node,
+            args,
+            &shutdown,
+            |c, _| json::peer_clock(c),
+            move |c, _| text(json::peer_clock(c)),
         ),
         other => anyhow::bail!(
             "{} carries {other:?}, which this posebus build does not know (another schema version?)",

@@ -1,8 +1,9 @@
 //! Samples as JSON objects, for `posebus echo --json` (one object per line).
 
 use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, ImuSample, LatencyHistogram, Name, OpticalFrame, Pose,
-    STATE_DIM, Stamp, TruthFrame, em_flags, imu_flags, reference_status, status, tool_flags,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, LatencyHistogram, Name, OpticalFrame,
+    PeerClock, Pose, STATE_DIM, Stamp, TruthFrame, em_flags, imu_flags, reference_status, status,
+    tool_flags,
 };
 use serde_json::{Value, json};
 
@@ -206,6 +207,24 @@ pub fn health(h: &Health) -> Value {
         "seq": h.seq, "t_publish_ns": h.t_publish_ns, "process": name(&h.process), "pid": h.pid,
         "state": h.state().map(|s| s.as_str()), "detail": h.detail(), "published": h.published,
         "rejected": h.rejected, "errors": h.errors, "reconnects": h.reconnects,
+    })
+}
+
+/// A remote deployment's clock as a bridge measures it.
+pub fn peer_clock(c: &PeerClock) -> Value {
+    json!({
+        "seq": c.seq, "t_publish_ns": c.t_publish_ns, "peer": name(&c.peer),
+        "t_estimate_ns": c.t_estimate_ns, "t_last_exchange_ns": c.t_last_exchange_ns,
+        "offset_ns": c.offset_ns, "offset_bound_ns": c.offset_bound_ns,
+        "offset_sigma_ns": c.offset_sigma_ns, "drift_ms_per_min": c.drift_ms_per_min,
+        "drift_sigma_ms_per_min": c.drift_sigma_ms_per_min,
+        "drift_bound_ms_per_min": c.drift_bound_ms_per_min,
+        "min_round_trip_ns": c.min_round_trip_ns, "exchanges": c.exchanges,
+        "lost_exchanges": c.lost_exchanges, "exchanges_used": c.exchanges_used,
+        "flags": c.flags,
+        "synchronized": c.is_synchronized(),
+        "drift_estimated": c.flags & posebus_shm_schema::peer_clock_flags::DRIFT_ESTIMATED != 0,
+        "peer_lost": c.flags & posebus_shm_schema::peer_clock_flags::PEER_LOST != 0,
     })
 }
 

@@ -8,9 +8,11 @@
 //! - `posebus calibrate` and `posebus evaluate`: the spatial and temporal calibrations and
 //!   the thesis' evaluation.
 //! - `posebus igtl` serves the fused poses and ultrasound frames over OpenIGTLink.
+//! - `posebus bridge` runs the deployment's Zenoh bridge to other hosts.
 //! - `posebus monitor` shows every channel's timing live, or writes a report.
 //! - `posebus record`, `replay`, `fuse-offline` and `inspect` work with MCAP recordings.
 
+mod bridge;
 mod calibrate;
 mod calibrate_imu;
 mod echo;
@@ -64,6 +66,9 @@ enum Command {
     Evaluate(evaluate::Experiment),
     /// Serve fused poses and ultrasound frames over OpenIGTLink (3D Slicer).
     Igtl(igtl::Args),
+    /// Run the deployment's Zenoh bridge (`[bridge]`): export its poses to other hosts,
+    /// import theirs with their clocks translated (the `posebus-bridge` binary).
+    Bridge(bridge::Args),
     /// Live latency view of every channel, or a headless report (`--report DIR`).
     Monitor(monitor::Args),
     /// Record channels to an MCAP file.
@@ -100,6 +105,7 @@ fn main() -> ExitCode {
             }
         },
         Command::Igtl(args) => igtl::run(&args),
+        Command::Bridge(args) => bridge::run(&args),
         Command::Monitor(args) => monitor::run(&args),
         Command::Record(args) => record::run(&args),
         Command::Replay(args) => replay::run(&args),

@@ -82,6 +82,13 @@ pub fn plan(
         ]);
         plan.push(Planned::new("igtl", "posebus", args));
     }
+    if deployment.bridge.as_ref().is_some_and(|b| b.enabled) {
+        plan.push(Planned::new(
+            "bridge",
+            "posebus-bridge",
+            config_args.clone(),
+        ));
+    }
     for r in &deployment.robot_loops {
         let mut args = config_args.clone();
         args.extend(["--name".to_string(), r.name.clone()]);

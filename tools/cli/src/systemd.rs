@@ -125,7 +125,9 @@ fn units(
             let after = match (&simulator, p.name.as_str()) {
                 (_, "sim") => None,
                 // Consumers of fused poses start once the fusion is ready.
-                (_, "igtl" | "monitor" | "recorder") => Some("posebus-fusion.service".to_string()),
+                (_, "igtl" | "bridge" | "monitor" | "recorder") => {
+                    Some("posebus-fusion.service".to_string())
+                }
                 _ if deployment.robot_loops.iter().any(|r| r.name == p.name) => {
                     Some("posebus-fusion.service".to_string())
                 }

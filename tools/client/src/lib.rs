@@ -249,7 +249,23 @@ impl PoseReader {
     /// # Errors
     /// [`ClientError::Open`] if the channel cannot be opened or the queue is too long.
     pub fn open_with_queue(node: &Node, tool: &str, queue: usize) -> Result<Self, ClientError> {
-        let subscriber = Subscriber::open(node, &services::fused(tool), queue)?;
+        Self::open_service(node, &services::fused(tool), queue)
+    }
+
+    /// Opens the fused-pose channel of `tool` of the remote deployment `deployment`, as the
+    /// bridge importing it republishes it here (`posebus/remote/<deployment>/fused/<tool>`),
+    /// with a queue of one pose. Its stamps are in this host's clock, and its `valid_for_ns`
+    /// is already shortened by the bound on the clock's error, so every reading is judged as
+    /// a local one is.
+    ///
+    /// # Errors
+    /// [`ClientError::Open`] if the channel cannot be opened.
+    pub fn open_remote(node: &Node, deployment: &str, tool: &str) -> Result<Self, ClientError> {
+        Self::open_service(node, &services::remote_fused(deployment, tool), 1)
+    }
+
+    fn open_service(node: &Node, service: &str, queue: usize) -> Result<Self, ClientError> {
+        let subscriber = Subscriber::open(node, service, queue)?;
         Ok(Self {
             subscriber,
             newest: None,

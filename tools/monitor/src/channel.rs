@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 
 use posebus_config::{Deployment, Driver};
 use posebus_shm_schema::services;
-use posebus_shm_schema::{EngineStats, Health, status};
+use posebus_shm_schema::{EngineStats, Health, PeerClock, peer_clock_flags, status};
 use posebus_transport::{AnyReceived, AnySubscriber, Node, TransportError};
 
 use crate::drift::DriftEstimator;
@@ -48,6 +48,9 @@ pub fn processes(d: &Deployment) -> Vec<String> {
     names.push("fusion".to_string());
     if d.igtl.is_some() {
         names.push("igtl".to_string());
+    }
+    if d.bridge.as_ref().is_some_and(|b| b.enabled) {
+        names.push("bridge".to_string());
     }
     names.extend(d.robot_loops.iter().map(|r| r.name.clone()));
     if d.recorder.as_ref().is_some_and(|r| r.enabled) {
@@ -94,6 +97,16 @@ pub fn expected_channels(d: &Deployment) -> Vec<ExpectedChannel> {
             frame_period_ns: Some(1e9 / scene.truth_rate_hz),
         });
     }
+    for bridge in d.bridge.iter().filter(|b| b.enabled) {
+        for peer in &bridge.import {
+            out.push(ExpectedChannel {
+                service: services::remote_clock(peer),
+                kind: ChannelKind::PeerClock,
+                rate_hz: bridge.clock_exchange_hz,
+                frame_period_ns: None,
+            });
+        }
+    }
     for process in processes(d) {
         out.push(ExpectedChannel {
             service: services::health(&process),
@@ -126,6 +139,7 @@ enum Detail {
     Fused { valid: bool, status: u32 },
     Health(Box<Health>),
     Stats(Box<EngineStats>),
+    PeerClock(Box<PeerClock>),
 }
 
 fn stamped(s: &posebus_shm_schema::Stamp) -> Observation {
@@ -169,6 +183,10 @@ fn next(port: &mut AnySubscriber) -> Result<Option<(Observation, Detail)>, ()> {
             Detail::Stats(Box::new(*st)),
         ),
         AnyReceived::Health(h) => (own(h.seq, h.t_publish_ns, 0), Detail::Health(Box::new(*h))),
+        AnyReceived::PeerClock(c) => (
+            own(c.seq, c.t_publish_ns, 0),
+            Detail::PeerClock(Box::new(*c)),
+        ),
     }))
 }
 
@@ -211,6 +229,55 @@ pub struct HealthSummary {
     pub errors: u64,
     /// Reconnections.
     pub reconnects: u64,
+}
+
+/// The newest estimate of a remote deployment's clock (a bridge's import).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PeerClockSummary {
+    /// The remote deployment.
+    pub peer: String,
+    /// Remote minus local clock, ms.
+    pub offset_ms: f64,
+    /// The hard bound on the offset's error, ms.
+    pub offset_bound_ms: f64,
+    /// The offset's standard deviation, ms.
+    pub offset_sigma_ms: f64,
+    /// The remote clock's drift, ms per minute (`None` until the exchanges span long enough).
+    pub drift_ms_per_min: Option<f64>,
+    /// Its standard deviation, ms per minute.
+    pub drift_sigma_ms_per_min: Option<f64>,
+    /// The hard bound on its error, ms per minute.
+    pub drift_bound_ms_per_min: Option<f64>,
+    /// The fastest round trip, ms.
+    pub min_round_trip_ms: f64,
+    /// Exchanges answered, and lost.
+    pub exchanges: u64,
+    /// Exchanges that got no answer.
+    pub lost_exchanges: u64,
+    /// Whether imported stamps are translated (enough exchanges).
+    pub synchronized: bool,
+    /// Whether the peer stopped answering.
+    pub peer_lost: bool,
+}
+
+impl PeerClockSummary {
+    fn of(c: &PeerClock) -> Self {
+        let drift = c.flags & peer_clock_flags::DRIFT_ESTIMATED != 0;
+        Self {
+            peer: c.peer.as_str().unwrap_or("?").to_string(),
+            offset_ms: c.offset_ns as f64 * 1e-6,
+            offset_bound_ms: c.offset_bound_ns as f64 * 1e-6,
+            offset_sigma_ms: c.offset_sigma_ns * 1e-6,
+            drift_ms_per_min: drift.then_some(c.drift_ms_per_min),
+            drift_sigma_ms_per_min: drift.then_some(c.drift_sigma_ms_per_min),
+            drift_bound_ms_per_min: drift.then_some(c.drift_bound_ms_per_min),
+            min_round_trip_ms: c.min_round_trip_ns as f64 * 1e-6,
+            exchanges: c.exchanges,
+            lost_exchanges: c.lost_exchanges,
+            synchronized: c.is_synchronized(),
+            peer_lost: c.flags & peer_clock_flags::PEER_LOST != 0,
+        }
+    }
 }
 
 /// One watched channel and everything measured on it.
@@ -269,6 +336,8 @@ pub struct Channel {
     pub fused_status: BTreeMap<&'static str, u64>,
     /// Health channels: the newest report.
     pub health: Option<HealthSummary>,
+    /// Remote clock channels: the newest estimate.
+    pub peer_clock: Option<PeerClockSummary>,
     /// Engine statistics received in the newest drain (taken by the monitor).
     pub stats_received: Vec<Box<EngineStats>>,
     /// The liveness now.
@@ -294,7 +363,11 @@ impl Channel {
         let mode = match rate {
             Some(r) if r <= event_max_rate_hz => ReceiveMode::Event,
             // Channels the deployment does not describe may be fast: poll them.
-            _ if kind == ChannelKind::Health || kind == ChannelKind::EngineStats => {
+            _ if matches!(
+                kind,
+                ChannelKind::Health | ChannelKind::EngineStats | ChannelKind::PeerClock
+            ) =>
+            {
                 ReceiveMode::Event
             }
             _ => ReceiveMode::Poll,
@@ -328,6 +401,7 @@ impl Channel {
             fused_valid: 0,
             fused_status: BTreeMap::new(),
             health: None,
+            peer_clock: None,
             stats_received: Vec::new(),
             state: ChannelState::Waiting,
             batch: Vec::new(),
@@ -426,6 +500,7 @@ impl Channel {
                     })
                 }
                 Detail::Stats(s) => self.stats_received.push(s),
+                Detail::PeerClock(c) => self.peer_clock = Some(PeerClockSummary::of(&c)),
             }
             taken += 1;
         }

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::channel::{Channel, HealthSummary};
+use crate::channel::{Channel, HealthSummary, PeerClockSummary};
 use crate::drift::DriftEstimate;
 use crate::fusion::{FusionPoint, FusionSummary};
 use crate::liveness::{self, ChannelState};
@@ -140,6 +140,8 @@ pub struct ChannelReport {
     pub fused: Option<FusedReport>,
     /// Health channels: the newest report.
     pub health: Option<HealthSummary>,
+    /// Remote clock channels (a bridge's import): the newest estimate.
+    pub peer_clock: Option<PeerClockSummary>,
     /// Per-bin rate and main latency (fused: end to end; measurements: measurement to
     /// publish; others: publish to receive).
     pub timeline: Vec<TimeBin>,
@@ -209,6 +211,7 @@ pub fn channel_report(c: &Channel, start_ns: u64, now_ns: u64) -> ChannelReport 
             }
         }),
         health: c.health.clone(),
+        peer_clock: c.peer_clock.clone(),
         timeline: c.timeline.bins.clone(),
     }
 }

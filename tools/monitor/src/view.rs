@@ -72,17 +72,58 @@ pub fn row_cells(service: &str, c: &ChannelReport) -> Vec<String> {
         p50_p99(&c.publish_to_receive_ms),
         p50_p99(&c.end_to_end_ms),
         format!("{}/{}", c.lost, c.device_frame_gaps),
-        c.drift
-            .map_or("-".into(), |d| format!("{:+.2}", d.ms_per_min)),
+        match (&c.drift, &c.peer_clock) {
+            (Some(d), _) => format!("{:+.2}", d.ms_per_min),
+            (None, Some(p)) => p
+                .drift_ms_per_min
+                .map_or("-".into(), |d| format!("{d:+.3}")),
+            (None, None) => "-".into(),
+        },
     ]
+}
+
+/// A line about a remote deployment's clock: offset, bound and drift.
+pub fn peer_clock_line(p: &crate::channel::PeerClockSummary) -> String {
+    let state = if p.peer_lost {
+        "LOST"
+    } else if p.synchronized {
+        "synchronized"
+    } else {
+        "measuring"
+    };
+    let drift = match (
+        p.drift_ms_per_min,
+        p.drift_sigma_ms_per_min,
+        p.drift_bound_ms_per_min,
+    ) {
+        (Some(d), Some(s), Some(b)) => format!("drift {d:+.3} ms/min (bound {b:.3}, sigma {s:.3})"),
+        _ => "drift not yet estimated".to_string(),
+    };
+    format!(
+        "clock of {}: {state}, offset {:+.3} ms (bound {:.3} ms, sigma {:.4} ms), {drift}, \
+         round trip {:.3} ms, {} exchanges, {} lost",
+        p.peer,
+        p.offset_ms,
+        p.offset_bound_ms,
+        p.offset_sigma_ms,
+        p.min_round_trip_ms,
+        p.exchanges,
+        p.lost_exchanges
+    )
 }
 
 /// Draws the whole view.
 pub fn draw(frame: &mut Frame, report: &Report, waiting: bool) {
+    let peer_clocks: Vec<Line> = report
+        .channels
+        .values()
+        .filter_map(|c| c.peer_clock.as_ref())
+        .map(|p| Line::raw(peer_clock_line(p)))
+        .collect();
     let [header, table, fusion, footer] = Layout::vertical([
         Constraint::Length(3),
         Constraint::Min(5),
-        Constraint::Length(5),
+        Constraint::Length(5 + peer_clocks.len() as u16),
         Constraint::Length(1),
     ])
     .areas(frame.area());
@@ -151,7 +192,7 @@ pub fn draw(frame: &mut Frame, report: &Report, waiting: bool) {
         table,
     );
 
-    let fusion_lines = match &report.fusion {
+    let mut fusion_lines = match &report.fusion {
         None => vec![Line::raw("no engine statistics yet")],
         Some(f) => {
             let pct = |h: &Option<crate::fusion::HistogramSummary>| {
@@ -181,6 +222,7 @@ pub fn draw(frame: &mut Frame, report: &Report, waiting: bool) {
             ]
         }
     };
+    fusion_lines.extend(peer_clocks);
     frame.render_widget(
         Paragraph::new(fusion_lines)
             .block(Block::default().borders(Borders::TOP).title("fusion loop")),

@@ -21,8 +21,8 @@ use core::mem::{align_of, offset_of, size_of};
 use posebus_shm_schema::{
     EmFrame, EmSensor, EngineStats, FusedPose, HISTOGRAM_BUCKETS, Health, ImuSample, InputStats,
     InvalidSample, LatencyHistogram, MAX_EM_SENSORS, MAX_MARKERS_PER_TOOL, MAX_STRAY_MARKERS,
-    MAX_TOOLS, NAME_LEN, Name, OpticalFrame, OpticalTool, Pose, ReferencePose, Stamp, ToolStats,
-    TruthFrame, TruthTool, UsFrameHeader, services::Topic,
+    MAX_TOOLS, NAME_LEN, Name, OpticalFrame, OpticalTool, PeerClock, Pose, ReferencePose, Stamp,
+    ToolStats, TruthFrame, TruthTool, UsFrameHeader, services::Topic,
 };
 use serde_json::{Value, json};
 
@@ -43,6 +43,8 @@ pub enum Scalar {
     I32,
     /// Unsigned 64-bit integer.
     U64,
+    /// Signed 64-bit integer.
+    I64,
     /// 64-bit IEEE float.
     F64,
 }
@@ -56,7 +58,7 @@ impl Scalar {
         match self {
             Scalar::U8 => 1,
             Scalar::U32 | Scalar::I32 => 4,
-            Scalar::U64 | Scalar::F64 => 8,
+            Scalar::U64 | Scalar::I64 | Scalar::F64 => 8,
         }
     }
 
@@ -66,6 +68,7 @@ impl Scalar {
             Scalar::U32 => "u32",
             Scalar::I32 => "i32",
             Scalar::U64 => "u64",
+            Scalar::I64 => "i64",
             Scalar::F64 => "f64",
         }
     }
@@ -167,7 +170,7 @@ macro_rules! plain_scalar {
         }
     )*};
 }
-plain_scalar!(u8 => U8, u32 => U32, i32 => I32, u64 => U64, f64 => F64);
+plain_scalar!(u8 => U8, u32 => U32, i32 => I32, u64 => U64, i64 => I64, f64 => F64);
 
 impl<T: Plain, const N: usize> Plain for [T; N] {
     const LEAF: Leaf = T::LEAF;
@@ -282,6 +285,7 @@ use FieldType::{Array, Matrix, Struct, StructArray};
 const U32: FieldType = FieldType::Scalar(Scalar::U32);
 const I32: FieldType = FieldType::Scalar(Scalar::I32);
 const U64: FieldType = FieldType::Scalar(Scalar::U64);
+const I64: FieldType = FieldType::Scalar(Scalar::I64);
 const F64: FieldType = FieldType::Scalar(Scalar::F64);
 
 layout!(NAME, Name, "posebus.Name.v4", { bytes: Array(Scalar::U8, NAME_LEN) });
@@ -387,6 +391,12 @@ layout!(HEALTH, Health, "posebus.Health.v4", {
     errors: U64, reconnects: U64, process: Struct(&NAME),
     detail: Array(Scalar::U8, posebus_shm_schema::HEALTH_DETAIL_LEN),
     pid: U32, state: U32,
+});
+layout!(PEER_CLOCK, PeerClock, "posebus.PeerClock.v4", {
+    seq: U64, t_publish_ns: U64, t_estimate_ns: U64, t_last_exchange_ns: U64,
+    offset_ns: I64, offset_bound_ns: U64, offset_sigma_ns: F64, drift_ms_per_min: F64,
+    drift_sigma_ms_per_min: F64, drift_bound_ms_per_min: F64, min_round_trip_ns: U64, exchanges: U64, lost_exchanges: U64,
+    exchanges_used: U32, flags: U32, peer: Struct(&NAME),
 });
 layout!(US_FRAME_HEADER, UsFrameHeader, "posebus.UsFrameHeader.v4", {
     stamp: Struct(&STAMP),
@@ -494,6 +504,7 @@ raw_sample!(TruthFrame, TRUTH_FRAME);
 raw_sample!(FusedPose, FUSED_POSE);
 raw_sample!(EngineStats, ENGINE_STATS);
 raw_sample!(Health, HEALTH);
+raw_sample!(PeerClock, PEER_CLOCK);
 raw_sample!(UsFrameHeader, US_FRAME_HEADER);
 
 /// The version in a type name `posebus.<Type>.v<N>`, if it has that form.

@@ -175,6 +175,7 @@ fn receive(port: &mut AnySubscriber) -> Option<Sample> {
         AnyReceived::Fused(v) => Sample::Fused(Box::new(*v)),
         AnyReceived::EngineStats(v) => Sample::Stats(Box::new(*v)),
         AnyReceived::Health(v) => Sample::Health(Box::new(*v)),
+        AnyReceived::PeerClock(v) => Sample::PeerClock(Box::new(*v)),
         AnyReceived::Ultrasound(f) => Sample::Us(Box::new(*f.user_header()), f.payload().to_vec()),
     })
 }

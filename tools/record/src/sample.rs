@@ -3,8 +3,8 @@
 
 use posebus_shm_schema::services::Topic;
 use posebus_shm_schema::{
-    EmFrame, EngineStats, FusedPose, Health, ImuSample, OpticalFrame, TruthFrame, UsFrameHeader,
-    em_flags, pixel_format, status, tool_flags,
+    EmFrame, EngineStats, FusedPose, Health, ImuSample, OpticalFrame, PeerClock, TruthFrame,
+    UsFrameHeader, em_flags, pixel_format, status, tool_flags,
 };
 
 use crate::foxglove::{self, View};
@@ -33,6 +33,7 @@ impl Recorded for ChannelKind {
             ChannelKind::Fused => &layout::FUSED_POSE,
             ChannelKind::EngineStats => &layout::ENGINE_STATS,
             ChannelKind::Health => &layout::HEALTH,
+            ChannelKind::PeerClock => &layout::PEER_CLOCK,
             ChannelKind::Ultrasound => &layout::US_FRAME_HEADER,
         }
     }
@@ -45,6 +46,7 @@ impl Recorded for ChannelKind {
             // Foxglove has no well-known IMU message: the raw layout is recorded.
             ChannelKind::Imu => &[],
             ChannelKind::EngineStats | ChannelKind::Health => &[View::Log],
+            ChannelKind::PeerClock => &[],
         }
     }
 
@@ -76,6 +78,8 @@ pub enum Sample {
     Stats(Box<EngineStats>),
     /// A health report.
     Health(Box<Health>),
+    /// A remote clock's estimate.
+    PeerClock(Box<PeerClock>),
     /// An ultrasound frame: header and pixels.
     Us(Box<UsFrameHeader>, Vec<u8>),
 }
@@ -91,6 +95,7 @@ impl Sample {
             Sample::Fused(_) => ChannelKind::Fused,
             Sample::Stats(_) => ChannelKind::EngineStats,
             Sample::Health(_) => ChannelKind::Health,
+            Sample::PeerClock(_) => ChannelKind::PeerClock,
             Sample::Us(..) => ChannelKind::Ultrasound,
         }
     }
@@ -105,6 +110,7 @@ impl Sample {
             Sample::Fused(s) => s.t_meas_ns(),
             Sample::Stats(s) => s.t_meas_ns(),
             Sample::Health(s) => s.t_meas_ns(),
+            Sample::PeerClock(s) => s.t_meas_ns(),
             Sample::Us(h, _) => h.t_meas_ns(),
         }
     }
@@ -119,6 +125,7 @@ impl Sample {
             Sample::Fused(s) => s.t_publish_ns,
             Sample::Stats(s) => s.t_publish_ns,
             Sample::Health(s) => s.t_publish_ns,
+            Sample::PeerClock(s) => s.t_publish_ns,
             Sample::Us(h, _) => h.stamp.t_publish_ns,
         }
     }
@@ -133,6 +140,7 @@ impl Sample {
             Sample::Fused(s) => s.seq(),
             Sample::Stats(s) => s.seq(),
             Sample::Health(s) => s.seq(),
+            Sample::PeerClock(s) => s.seq(),
             Sample::Us(h, _) => h.seq(),
         }
     }
@@ -156,6 +164,7 @@ impl Sample {
             Sample::Fused(s) => out.extend_from_slice(s.as_bytes()),
             Sample::Stats(s) => out.extend_from_slice(s.as_bytes()),
             Sample::Health(s) => out.extend_from_slice(s.as_bytes()),
+            Sample::PeerClock(s) => out.extend_from_slice(s.as_bytes()),
             Sample::Us(h, pixels) => {
                 out.extend_from_slice(h.as_bytes());
                 out.extend_from_slice(pixels);
@@ -176,6 +185,7 @@ impl Sample {
             ChannelKind::Fused => Sample::Fused(Box::new(FusedPose::from_bytes(bytes)?)),
             ChannelKind::EngineStats => Sample::Stats(Box::new(EngineStats::from_bytes(bytes)?)),
             ChannelKind::Health => Sample::Health(Box::new(Health::from_bytes(bytes)?)),
+            ChannelKind::PeerClock => Sample::PeerClock(Box::new(PeerClock::from_bytes(bytes)?)),
             ChannelKind::Ultrasound => {
                 let size = layout::US_FRAME_HEADER.size;
                 if bytes.len() < size {

@@ -133,6 +133,13 @@ def _load():
         ctypes.POINTER(ctypes.c_void_p),
     ]
     lib.posebus_reader_open.restype = ctypes.c_int
+    lib.posebus_reader_open_remote.argtypes = [
+        ctypes.c_char_p,
+        ctypes.c_char_p,
+        ctypes.POINTER(_Options),
+        ctypes.POINTER(ctypes.c_void_p),
+    ]
+    lib.posebus_reader_open_remote.restype = ctypes.c_int
     for name in ("posebus_reader_latest", "posebus_reader_latest_valid"):
         getattr(lib, name).argtypes = [ctypes.c_void_p, ctypes.POINTER(_Reading)]
         getattr(lib, name).restype = ctypes.c_int
@@ -269,10 +276,12 @@ class Reader:
 
     ``accept``: the provenances acted on (names of :data:`PROVENANCE`; by default only
     ``"live"``). ``max_valid_for``: the consumer's own bound on K, seconds. ``queue``: poses
-    kept between calls (1: a latest-value reader).
+    kept between calls (1: a latest-value reader). ``deployment``: a remote deployment whose
+    poses the Zenoh bridge imports onto this host (``posebus/remote/<deployment>/fused/<tool>``,
+    stamps in this host's clock).
     """
 
-    def __init__(self, tool, accept=("live",), max_valid_for=None, queue=1):
+    def __init__(self, tool, accept=("live",), max_valid_for=None, queue=1, deployment=None):
         try:
             accepted = 0
             for name in accept:
@@ -286,7 +295,13 @@ class Reader:
         )
         handle = ctypes.c_void_p()
         lib = _lib()
-        if lib.posebus_reader_open(tool.encode("utf-8"), ctypes.byref(options), ctypes.byref(handle)) != _RESULT_OK:
+        if deployment is None:
+            result = lib.posebus_reader_open(tool.encode("utf-8"), ctypes.byref(options), ctypes.byref(handle))
+        else:
+            result = lib.posebus_reader_open_remote(
+                deployment.encode("utf-8"), tool.encode("utf-8"), ctypes.byref(options), ctypes.byref(handle)
+            )
+        if result != _RESULT_OK:
             raise PosebusError(lib.posebus_last_error().decode("utf-8", "replace"))
         self._handle = handle
 

@@ -4,7 +4,7 @@
 //! The binaries must be built first (`cargo build --workspace --all-targets`; the project's
 //! test command does it): the tests find them next to the test executable's directory.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
@@ -38,6 +38,43 @@ pub fn bin(name: &str) -> PathBuf {
         path.display()
     );
     path
+}
+
+/// The workspace's root folder.
+pub fn workspace() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// Compiles the C client's example `example` (`tools/client-c/examples`) with `compiler`
+/// and `std` into `out`, linked to the workspace's `libposebus_client.so`.
+pub fn compile_client_example(compiler: &str, std: &str, example: &str, out: &Path) {
+    let lib = bin_dir();
+    assert!(
+        lib.join("libposebus_client.so").exists(),
+        "{} has no libposebus_client.so: build the workspace first",
+        lib.display()
+    );
+    let root = workspace();
+    let output = Command::new(compiler)
+        .args([std, "-O2", "-Wall", "-Wextra", "-Werror"])
+        .arg(root.join("tools/client-c/examples").join(example))
+        .arg("-I")
+        .arg(root.join("tools/client-c/include"))
+        .arg("-I")
+        .arg(root.join("shm-schema/schema/include"))
+        .arg("-L")
+        .arg(&lib)
+        .arg("-lposebus_client")
+        .arg(format!("-Wl,-rpath,{}", lib.display()))
+        .arg("-o")
+        .arg(out)
+        .output()
+        .unwrap_or_else(|e| panic!("{compiler}: {e}"));
+    assert!(
+        output.status.success(),
+        "{compiler} {example}: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
 }
 
 /// The embedded default deployment with its devices played by the simulator directly; see

@@ -356,6 +356,63 @@ import = ["theatre"]
         max_bound_ns / 1000
     );
 
+    // A C robot loop on the robot cell reads them through libposebus_client as a local tool
+    // ("theatre/pointer": posebus_reader_open_remote) and acts on valid ones only.
+    let c_loop = robot.path("robot_loop");
+    posebus_tests::compile_client_example("cc", "-std=c11", "robot_loop.c", &c_loop);
+    let mut command = Command::new("ip");
+    command
+        .args(["netns", "exec", &hosts.robot])
+        .arg(&c_loop)
+        .args(["theatre/pointer", "1500"])
+        .env(posebus_transport::PREFIX_ENV, &robot.prefix);
+    let mut c_run = Proc::spawn("robot_loop.c", command);
+    let started = Instant::now();
+    while c_run.running() && started.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(20));
+        while let Ok(Some(p)) = exported.receive_copy() {
+            by_key.insert(key(&p), p);
+        }
+    }
+    let status = c_run.wait_timeout(Duration::from_secs(5));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "robot_loop.c: {status:?}\n{}\n{}",
+        c_run.stdout(),
+        c_run.stderr()
+    );
+    let exported_positions: std::collections::HashSet<[u64; 3]> = by_key
+        .values()
+        .map(|p| p.tracker_from_tool.position_mm.map(f64::to_bits))
+        .collect();
+    let mut printed = 0;
+    let mut summary = None;
+    for line in c_run.stdout().lines() {
+        let v: serde_json::Value = serde_json::from_str(line).expect("a JSON line");
+        if let Some(s) = v.get("summary") {
+            summary = Some(s.clone());
+            continue;
+        }
+        let p: Vec<f64> = v["position_mm"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert!(
+            exported_positions.contains(&[p[0].to_bits(), p[1].to_bits(), p[2].to_bits()]),
+            "robot_loop.c acted on a pose the theatre never published: {line}"
+        );
+        printed += 1;
+    }
+    let summary = summary.expect("robot_loop.c's summary");
+    assert_eq!(summary["errors"], 0, "{summary}");
+    assert!(
+        summary["acted"].as_u64().unwrap() * 2 > 1500 && printed > 0,
+        "robot_loop.c acted on {} of 1500 periods, printed {printed}",
+        summary["acted"]
+    );
+
     // A reader on the robot cell judges them with its own clock: valid now.
     let mut reader = PoseReader::open_remote(&robot_node, "theatre", "pointer")
         .unwrap()

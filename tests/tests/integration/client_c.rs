@@ -4,48 +4,14 @@
 //! numbers.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use posebus_tests::{Namespace, Proc, Watchdog, bin_dir};
+use posebus_tests::{
+    Namespace, Proc, Watchdog, bin_dir, compile_client_example as compile, workspace,
+};
 use serde_json::Value;
-
-fn workspace() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-/// Compiles `example` with `compiler` into `out`, linked to the workspace's
-/// `libposebus_client.so`.
-fn compile(compiler: &str, std: &str, example: &str, out: &Path) {
-    let lib = bin_dir();
-    assert!(
-        lib.join("libposebus_client.so").exists(),
-        "{} has no libposebus_client.so: build the workspace first",
-        lib.display()
-    );
-    let root = workspace();
-    let output = Command::new(compiler)
-        .args([std, "-O2", "-Wall", "-Wextra", "-Werror"])
-        .arg(root.join("tools/client-c/examples").join(example))
-        .arg("-I")
-        .arg(root.join("tools/client-c/include"))
-        .arg("-I")
-        .arg(root.join("shm-schema/schema/include"))
-        .arg("-L")
-        .arg(&lib)
-        .arg("-lposebus_client")
-        .arg(format!("-Wl,-rpath,{}", lib.display()))
-        .arg("-o")
-        .arg(out)
-        .output()
-        .unwrap_or_else(|e| panic!("{compiler}: {e}"));
-    assert!(
-        output.status.success(),
-        "{compiler} {example}: {}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-}
 
 /// `seq -> position` of the JSON lines that carry one.
 fn positions(stdout: &str) -> BTreeMap<u64, [f64; 3]> {

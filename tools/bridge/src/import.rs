@@ -11,7 +11,8 @@ use posebus_shm_schema::{
 };
 use posebus_transport::Publisher;
 use tracing::{info, warn};
-use zenoh::handlers::FifoChannel;
+use zenoh::handlers::RingChannel;
+use zenoh::query::ConsolidationMode;
 use zenoh::{Session, Wait};
 
 use crate::clock::{ClockEstimate, ClockEstimator, Exchange};
@@ -112,6 +113,8 @@ fn exchange(session: &Session, key: &str, reply_encoding: &str) -> Option<Exchan
     session
         .get(key)
         .payload(t1_ns.to_le_bytes().to_vec())
+        // Each reply as it arrives (Zenoh's default may hold it until the query ends).
+        .consolidation(ConsolidationMode::None)
         .timeout(EXCHANGE_TIMEOUT)
         .callback(move |reply| {
             // t4 first, on Zenoh's receive thread: no queue before it.
@@ -158,7 +161,9 @@ pub fn import_poses(
     let key = wire::all_fused_key(peer);
     let subscriber = session
         .declare_subscriber(key.clone())
-        .with(FifoChannel::new(1024))
+        // A full queue drops its oldest pose (counted in the remote sequence's gaps) and never
+        // holds up Zenoh's receive thread, which also carries the clock exchanges.
+        .with(RingChannel::new(256))
         .wait()
         .map_err(|e| anyhow::anyhow!("cannot declare the Zenoh subscriber {key}: {e}"))?;
     let mut tools: Vec<ImportedTool> = Vec::new();

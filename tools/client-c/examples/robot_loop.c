@@ -3,6 +3,9 @@
  *
  *   robot_loop [TOOL] [ITERATIONS]      (default: pointer, 3000: three seconds)
  *
+ * TOOL may be DEPLOYMENT/TOOL: a remote deployment's tool, as the Zenoh bridge imports it
+ * onto this host (posebus_reader_open_remote), read and judged as a local one.
+ *
  * Prints one JSON line per 50th pose sequence number it acted on ({"seq", "position_mm",
  * "orientation_wxyz", "age_ns"}) and a summary line at the end. Accepts simulated and
  * emulated devices (a demonstration: a real robot accepts POSEBUS_PROVENANCE_LIVE only). */
@@ -10,6 +13,7 @@
 #include <inttypes.h>
 #include <stdio.h>
 #include <stdlib.h>
+#include <string.h>
 #include <time.h>
 
 #include "posebus_client.h"
@@ -29,7 +33,16 @@ int main(int argc, char **argv) {
     options.accepted_provenance =
         POSEBUS_PROVENANCE_LIVE | POSEBUS_PROVENANCE_EMULATED | POSEBUS_PROVENANCE_SIMULATED;
     PosebusReader *reader = NULL;
-    if (posebus_reader_open(tool, &options, &reader) != POSEBUS_RESULT_OK) {
+    char deployment[64] = {0};
+    const char *slash = strchr(tool, '/');
+    enum PosebusResult opened;
+    if (slash != NULL && (size_t)(slash - tool) < sizeof deployment) {
+        memcpy(deployment, tool, (size_t)(slash - tool));
+        opened = posebus_reader_open_remote(deployment, slash + 1, &options, &reader);
+    } else {
+        opened = posebus_reader_open(tool, &options, &reader);
+    }
+    if (opened != POSEBUS_RESULT_OK) {
         fprintf(stderr, "robot_loop: %s\n", posebus_last_error());
         return 1;
     }

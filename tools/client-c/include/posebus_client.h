@@ -100,6 +100,20 @@ enum PosebusResult posebus_reader_open(const char *tool,
                                        const struct PosebusReaderOptions *options,
                                        struct PosebusReader **out);
 
+// Opens a reader of `tool` of the remote deployment `deployment`, as the Zenoh bridge
+// importing it republishes it on this host (`posebus/remote/<deployment>/fused/<tool>`,
+// every stamp in this host's clock, K shortened by the bound on the clock's error): read
+// and judged as a local tool is. `options` may be null.
+//
+// # Safety
+// `deployment` and `tool` are NUL-terminated strings; `options` is null or points to
+// options; `out` points to a writable pointer, which receives the reader on
+// [`PosebusResult::Ok`].
+enum PosebusResult posebus_reader_open_remote(const char *deployment,
+                                              const char *tool,
+                                              const struct PosebusReaderOptions *options,
+                                              struct PosebusReader **out);
+
 // The newest pose received so far, judged now; never blocks. [`PosebusResult::NoPose`]
 // when none has arrived.
 //

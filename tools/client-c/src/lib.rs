@@ -178,56 +178,110 @@ pub unsafe extern "C" fn posebus_reader_open(
     options: *const PosebusReaderOptions,
     out: *mut *mut PosebusReader,
 ) -> PosebusResult {
-    guard(|| {
-        if tool.is_null() || out.is_null() {
-            set_error("posebus_reader_open: a null pointer");
-            return PosebusResult::InvalidArgument;
-        }
-        // SAFETY: the caller passes a NUL-terminated string.
-        let Ok(tool) = unsafe { CStr::from_ptr(tool) }.to_str() else {
-            set_error("posebus_reader_open: the tool name is not UTF-8");
-            return PosebusResult::InvalidArgument;
-        };
-        // SAFETY: null or valid options, per the contract.
-        let options = unsafe { options.as_ref() }.copied().unwrap_or_default();
-        if options.queue > 512 {
-            set_error(format!(
-                "posebus_reader_open: a queue of {} poses: at most 512",
-                options.queue
-            ));
-            return PosebusResult::InvalidArgument;
-        }
-        let node = match posebus_transport::create_node("posebus-client-c") {
-            Ok(node) => node,
-            Err(e) => {
-                set_error(format!("cannot create the iceoryx2 node: {e}"));
-                return PosebusResult::OpenFailed;
+    // SAFETY: the caller's contract is this function's.
+    guard(|| unsafe { open("posebus_reader_open", core::ptr::null(), tool, options, out) })
+}
+
+/// Opens a reader of `tool` of the remote deployment `deployment`, as the Zenoh bridge
+/// importing it republishes it on this host (`posebus/remote/<deployment>/fused/<tool>`,
+/// every stamp in this host's clock, K shortened by the bound on the clock's error): read
+/// and judged as a local tool is. `options` may be null.
+///
+/// # Safety
+/// `deployment` and `tool` are NUL-terminated strings; `options` is null or points to
+/// options; `out` points to a writable pointer, which receives the reader on
+/// [`PosebusResult::Ok`].
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn posebus_reader_open_remote(
+    deployment: *const c_char,
+    tool: *const c_char,
+    options: *const PosebusReaderOptions,
+    out: *mut *mut PosebusReader,
+) -> PosebusResult {
+    if deployment.is_null() {
+        set_error("posebus_reader_open_remote: a null pointer");
+        return PosebusResult::InvalidArgument;
+    }
+    // SAFETY: the caller's contract is this function's.
+    guard(|| unsafe { open("posebus_reader_open_remote", deployment, tool, options, out) })
+}
+
+/// The two opens: a local tool when `deployment` is null, else a remote one.
+///
+/// # Safety
+/// As [`posebus_reader_open_remote`], `deployment` null or a NUL-terminated string.
+unsafe fn open(
+    call: &str,
+    deployment: *const c_char,
+    tool: *const c_char,
+    options: *const PosebusReaderOptions,
+    out: *mut *mut PosebusReader,
+) -> PosebusResult {
+    if tool.is_null() || out.is_null() {
+        set_error(format!("{call}: a null pointer"));
+        return PosebusResult::InvalidArgument;
+    }
+    // SAFETY: the caller passes NUL-terminated strings.
+    let Ok(tool) = unsafe { CStr::from_ptr(tool) }.to_str() else {
+        set_error(format!("{call}: the tool name is not UTF-8"));
+        return PosebusResult::InvalidArgument;
+    };
+    let deployment = if deployment.is_null() {
+        None
+    } else {
+        // SAFETY: as above.
+        match unsafe { CStr::from_ptr(deployment) }.to_str() {
+            Ok(d) => Some(d),
+            Err(_) => {
+                set_error(format!("{call}: the deployment name is not UTF-8"));
+                return PosebusResult::InvalidArgument;
             }
-        };
-        let reader = match PoseReader::open_with_queue(&node, tool, options.queue.max(1) as usize) {
-            Ok(reader) => reader,
-            Err(e) => {
-                set_error(format!("cannot open the fused poses of {tool:?}: {e}"));
-                return PosebusResult::OpenFailed;
-            }
-        };
-        let accepted = if options.accepted_provenance == 0 {
-            provenance::LIVE
-        } else {
-            options.accepted_provenance
-        };
-        let mut reader = reader.accepting(accepted);
-        if options.max_valid_for_ns > 0 {
-            reader = reader.with_max_valid_for(Duration::from_nanos(options.max_valid_for_ns));
         }
-        let boxed = Box::new(PosebusReader {
-            reader,
-            _node: node,
-        });
-        // SAFETY: `out` points to a writable pointer, per the contract.
-        unsafe { *out = Box::into_raw(boxed) };
-        PosebusResult::Ok
-    })
+    };
+    // SAFETY: null or valid options, per the contract.
+    let options = unsafe { options.as_ref() }.copied().unwrap_or_default();
+    if options.queue > 512 {
+        set_error(format!(
+            "{call}: a queue of {} poses: at most 512",
+            options.queue
+        ));
+        return PosebusResult::InvalidArgument;
+    }
+    let node = match posebus_transport::create_node("posebus-client-c") {
+        Ok(node) => node,
+        Err(e) => {
+            set_error(format!("cannot create the iceoryx2 node: {e}"));
+            return PosebusResult::OpenFailed;
+        }
+    };
+    let queue = options.queue.max(1) as usize;
+    let opened = match deployment {
+        None => PoseReader::open_with_queue(&node, tool, queue),
+        Some(d) => PoseReader::open_remote_with_queue(&node, d, tool, queue),
+    };
+    let reader = match opened {
+        Ok(reader) => reader,
+        Err(e) => {
+            set_error(format!("cannot open the fused poses of {tool:?}: {e}"));
+            return PosebusResult::OpenFailed;
+        }
+    };
+    let accepted = if options.accepted_provenance == 0 {
+        provenance::LIVE
+    } else {
+        options.accepted_provenance
+    };
+    let mut reader = reader.accepting(accepted);
+    if options.max_valid_for_ns > 0 {
+        reader = reader.with_max_valid_for(Duration::from_nanos(options.max_valid_for_ns));
+    }
+    let boxed = Box::new(PosebusReader {
+        reader,
+        _node: node,
+    });
+    // SAFETY: `out` points to a writable pointer, per the contract.
+    unsafe { *out = Box::into_raw(boxed) };
+    PosebusResult::Ok
 }
 
 /// The reader and the reading slot of a call, or why not.

@@ -261,7 +261,20 @@ impl PoseReader {
     /// # Errors
     /// [`ClientError::Open`] if the channel cannot be opened.
     pub fn open_remote(node: &Node, deployment: &str, tool: &str) -> Result<Self, ClientError> {
-        Self::open_service(node, &services::remote_fused(deployment, tool), 1)
+        Self::open_remote_with_queue(node, deployment, tool, 1)
+    }
+
+    /// Like [`open_remote`](Self::open_remote) with a queue of `queue` poses (at most 512).
+    ///
+    /// # Errors
+    /// [`ClientError::Open`] if the channel cannot be opened or the queue is too long.
+    pub fn open_remote_with_queue(
+        node: &Node,
+        deployment: &str,
+        tool: &str,
+        queue: usize,
+    ) -> Result<Self, ClientError> {
+        Self::open_service(node, &services::remote_fused(deployment, tool), queue)
     }
 
     fn open_service(node: &Node, service: &str, queue: usize) -> Result<Self, ClientError> {

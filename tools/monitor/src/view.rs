@@ -296,4 +296,55 @@ mod tests {
         assert_eq!(cells[0], "optical/frames");
         assert_eq!(cells[2], "60.0/60");
     }
+
+    #[test]
+    fn a_bridges_import_is_expected_and_its_clock_shown() {
+        let mut d = posebus_config::Deployment::embedded_default();
+        d.bridge = Some(posebus_config::Bridge {
+            enabled: true,
+            name: "robot".into(),
+            mode: posebus_config::BridgeMode::Peer,
+            listen: vec![],
+            connect: vec!["tcp/10.0.0.1:7447".into()],
+            export: vec![],
+            import: vec!["theatre".into()],
+            clock_exchange_hz: 20.0,
+        });
+        let expected = crate::channel::expected_channels(&d);
+        let clock = expected
+            .iter()
+            .find(|e| e.service == "posebus/remote/theatre/clock")
+            .expect("the imported deployment's clock is expected");
+        assert_eq!(clock.kind, crate::channel::ChannelKind::PeerClock);
+        assert!(
+            expected
+                .iter()
+                .any(|e| e.service == "posebus/health/bridge")
+        );
+        let summary = crate::channel::PeerClockSummary {
+            peer: "theatre".into(),
+            offset_ms: 250.5,
+            offset_bound_ms: 0.3,
+            offset_sigma_ms: 0.003,
+            drift_ms_per_min: Some(2.02),
+            drift_sigma_ms_per_min: Some(0.02),
+            drift_bound_ms_per_min: Some(2.1),
+            min_round_trip_ms: 0.2,
+            exchanges: 280,
+            lost_exchanges: 0,
+            synchronized: true,
+            peer_lost: false,
+        };
+        let line = peer_clock_line(&summary);
+        assert!(
+            line.contains("clock of theatre: synchronized, offset +250.500 ms (bound 0.300 ms"),
+            "{line}"
+        );
+        assert!(line.contains("drift +2.020 ms/min (bound 2.100"), "{line}");
+        let lost = peer_clock_line(&crate::channel::PeerClockSummary {
+            peer_lost: true,
+            ..summary
+        });
+        assert!(lost.contains("LOST"), "{lost}");
+    }
 }

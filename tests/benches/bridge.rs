@@ -6,7 +6,9 @@
 //!   one iceoryx2 namespace; the release `posebus-bridge` of that "host" exports it, a
 //!   second `posebus-bridge` (another namespace, connected over TCP on loopback) imports it
 //!   onto `posebus/remote/bench/fused/pointer`, where this process waits on the channel's
-//!   event. Latency: receive time minus the time taken right before the first publish.
+//!   event. Latency: receive time minus the time taken right before the first publish; and
+//!   the hop alone: the imported pose's publish time (the importer's republish, this host's
+//!   clock) minus the same.
 //! - **bare**: a Zenoh publisher process (this binary, `--bare-publisher`) puts a payload of
 //!   the same size (a `FusedPose`) at 1 kHz with the same settings the bridge uses (drop on
 //!   congestion, real-time priority, express); this process's subscriber notes the receive
@@ -50,11 +52,15 @@ fn main() {
         posebus_tests::bin_dir().display()
     );
     println!("RESULT | side | p50 us | p90 us | p99 us | max us | received/sent |");
-    let (mut bridge, mut bare) = (Vec::new(), Vec::new());
+    let (mut bridge, mut hop, mut bare) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..rounds {
-        let b = bridge_round(seconds);
+        let (b, h) = bridge_round(seconds);
         let z = bare_round(seconds);
-        for (side, r) in [("bridge", &b), ("bare zenoh", &z)] {
+        for (side, r) in [
+            ("bridge, to the reader's wake-up", &b),
+            ("bridge, to the importer's republish", &h),
+            ("bare zenoh, to the callback", &z),
+        ] {
             println!(
                 "RESULT | {side} | {:.1} | {:.1} | {:.1} | {:.1} | {}/{} |",
                 r.at(0.5) / 1e3,
@@ -66,14 +72,17 @@ fn main() {
             );
         }
         bridge.push(b.at(0.5));
+        hop.push(h.at(0.5));
         bare.push(z.at(0.5));
     }
-    let (b, z) = (median(&mut bridge), median(&mut bare));
+    let (b, h, z) = (median(&mut bridge), median(&mut hop), median(&mut bare));
     println!(
-        "RESULT | median of the rounds' p50 | bridge {:.1} us | bare {:.1} us | ratio {:.2} |",
+        "RESULT | median of the rounds' p50 | to the reader {:.1} us (ratio {:.2}) | to the republish {:.1} us (ratio {:.2}) | bare {:.1} us |",
         b / 1e3,
+        b / z,
+        h / 1e3,
+        h / z,
         z / 1e3,
-        b / z
     );
 }
 
@@ -110,7 +119,9 @@ fn pose(number: u64) -> FusedPose {
     pose
 }
 
-fn bridge_round(seconds: u64) -> Round {
+/// The reader's wake-up, and the importer's republish (the imported pose's publish time):
+/// both counted from the publish on the exporting side.
+fn bridge_round(seconds: u64) -> (Round, Round) {
     let theatre = Namespace::new("bench_bridge_a");
     let robot = Namespace::new("bench_bridge_b");
     let port = free_port();
@@ -198,25 +209,40 @@ fn bridge_round(seconds: u64) -> Round {
     while !done.load(Ordering::Relaxed) && Instant::now() < stop_at {
         let _ = subscriber.wait(Duration::from_millis(100));
         while let Ok(Some(p)) = subscriber.receive_copy() {
-            arrivals.push((p.device_frame, clock::now_ns()));
+            arrivals.push((p.device_frame, p.t_publish_ns, clock::now_ns()));
         }
     }
     std::thread::sleep(Duration::from_millis(100));
     while let Ok(Some(p)) = subscriber.receive_copy() {
-        arrivals.push((p.device_frame, clock::now_ns()));
+        arrivals.push((p.device_frame, p.t_publish_ns, clock::now_ns()));
     }
     publisher.join().expect("publisher");
     let sent = send_times.lock().unwrap();
+    let since_sent = |n: u64, t: u64| {
+        sent.get(n as usize)
+            .filter(|s| **s > 0)
+            .map(|s| t.saturating_sub(*s))
+    };
     let latencies = arrivals
         .iter()
-        .filter_map(|(n, t)| sent.get(*n as usize).filter(|s| **s > 0).map(|s| t - s))
+        .filter_map(|(n, _, t)| since_sent(*n, *t))
+        .collect();
+    let hop = arrivals
+        .iter()
+        .filter_map(|(n, p, _)| since_sent(*n, *p))
         .collect();
     let sent_count = sent.iter().filter(|s| **s > 0).count();
     importer.terminate();
-    Round {
-        latencies,
-        sent: sent_count,
-    }
+    (
+        Round {
+            latencies,
+            sent: sent_count,
+        },
+        Round {
+            latencies: hop,
+            sent: sent_count,
+        },
+    )
 }
 
 fn session_config(listen: &[String], connect: &[String]) -> Config {

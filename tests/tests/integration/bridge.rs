@@ -485,3 +485,163 @@ import = ["theatre"]
     }
     drop(hosts);
 }
+
+/// A fused pose of `tool` measured 5 ms ago.
+fn remote_pose(tool: &str) -> FusedPose {
+    let now = clock::now_ns();
+    let mut pose = FusedPose::EMPTY;
+    pose.tool = posebus_shm_schema::Name::new(tool).unwrap();
+    pose.status = posebus_shm_schema::status::FULL_OPTICAL;
+    pose.valid = 1;
+    pose.provenance = provenance::SIMULATED;
+    pose.valid_for_ns = 50_000_000;
+    pose.t_meas_ns = now - 5_000_000;
+    pose.t_tick_ns = now - 1_000_000;
+    pose.t_pose_ns = pose.t_tick_ns;
+    pose.t_publish_ns = now;
+    pose
+}
+
+#[test]
+fn garbage_and_foreign_samples_on_the_wire_are_counted_and_never_republished() {
+    use zenoh::Wait as _;
+    use zenoh::bytes::Encoding;
+    let _watchdog = Watchdog::start("the bridge garbage test", Duration::from_secs(120));
+    let ns = Namespace::new("bridge_garbage");
+    let port = posebus_tests::free_port();
+    let config = ns.file(
+        "robot.toml",
+        &format!(
+            "[[devices]]\nname = \"optical\"\nkind = \"optical\"\ndriver = \"sim\"\n\
+             [[tools]]\nname = \"arm\"\noptical_device = \"optical\"\n\
+             markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\n[scene]\n\
+             [bridge]\nname = \"robot\"\nlisten = [\"tcp/127.0.0.1:{port}\"]\nimport = [\"theatre\"]\n"
+        ),
+    );
+    let mut importer = ns.spawn(
+        "posebus-bridge",
+        &["--config", config.to_str().unwrap(), "--summary"],
+    );
+    let node = ns.node("test");
+    let mut clock_channel =
+        Subscriber::<PeerClock>::open(&node, &services::remote_clock("theatre"), 16).unwrap();
+    let mut imported =
+        Subscriber::<FusedPose>::open(&node, &services::remote_fused("theatre", "pointer"), 64)
+            .unwrap();
+
+    // A stand-in for the theatre's bridge: it answers the clock exchanges with this host's
+    // clock and puts what it likes.
+    let mut zenoh_config = zenoh::Config::default();
+    for (key, value) in [
+        ("mode", "\"peer\"".to_string()),
+        ("listen/endpoints", "[]".to_string()),
+        ("connect/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
+        ("scouting/multicast/enabled", "false".to_string()),
+    ] {
+        zenoh_config.insert_json5(key, &value).unwrap();
+    }
+    let session = zenoh::open(zenoh_config).wait().unwrap();
+    let _clock = session
+        .declare_queryable("posebus/theatre/clock")
+        .callback(|query| {
+            let t2 = clock::now_ns();
+            let t1 = query
+                .payload()
+                .map(|p| u64::from_le_bytes(p.to_bytes()[..8].try_into().unwrap()))
+                .unwrap();
+            let mut reply = Vec::new();
+            for t in [t1, t2, clock::now_ns()] {
+                reply.extend_from_slice(&t.to_le_bytes());
+            }
+            query
+                .reply(query.key_expr().clone(), reply)
+                .encoding(Encoding::from(
+                    "application/octet-stream;posebus.ClockReply.v1",
+                ))
+                .wait()
+                .unwrap();
+        })
+        .wait()
+        .unwrap();
+    let mut last_clock = None;
+    assert!(
+        wait_until(Duration::from_secs(30), || newest(
+            &mut clock_channel,
+            &mut last_clock
+        )
+        .is_some_and(|c| c.is_synchronized())),
+        "the importer never synchronized: {last_clock:?}\n{}",
+        importer.stderr()
+    );
+
+    let key = "posebus/theatre/fused/pointer";
+    let pose_encoding = "application/octet-stream;posebus.FusedPose.v4";
+    let put = |key: &str, encoding: &str, payload: Vec<u8>| {
+        session
+            .put(key, payload)
+            .encoding(Encoding::from(encoding.to_string()))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .unwrap();
+    };
+    let bytes = |p: &FusedPose| bytemuck::bytes_of(p).to_vec();
+    // Refused and counted: a truncated pose, another schema version, a NaN, a pose under
+    // another tool's key.
+    put(
+        key,
+        pose_encoding,
+        bytes(&remote_pose("pointer"))[..100].to_vec(),
+    );
+    put(
+        key,
+        "application/octet-stream;posebus.FusedPose.v3",
+        bytes(&remote_pose("pointer")),
+    );
+    let mut nan = remote_pose("pointer");
+    nan.tracker_from_tool.position_mm[1] = f64::NAN;
+    put(key, pose_encoding, bytes(&nan));
+    put(key, pose_encoding, bytes(&remote_pose("probe")));
+    // Refused as from the future: stamped a second ahead of this host's clock.
+    let mut future = remote_pose("pointer");
+    future.t_meas_ns += 1_000_000_000;
+    future.t_tick_ns += 1_000_000_000;
+    future.t_pose_ns += 1_000_000_000;
+    future.t_publish_ns += 1_000_000_000;
+    put(key, pose_encoding, bytes(&future));
+    // And fifty good ones, numbered.
+    for seq in 0..50 {
+        let mut p = remote_pose("pointer");
+        p.seq = seq;
+        p.device_frame = 1000 + seq;
+        put(key, pose_encoding, bytes(&p));
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let mut frames = Vec::new();
+    assert!(
+        wait_until(Duration::from_secs(10), || {
+            while let Ok(Some(p)) = imported.receive_copy() {
+                frames.push(p.device_frame);
+            }
+            frames.len() >= 50
+        }),
+        "{} of 50 good poses republished\n{}",
+        frames.len(),
+        importer.stderr()
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    while let Ok(Some(p)) = imported.receive_copy() {
+        frames.push(p.device_frame);
+    }
+    assert_eq!(
+        frames,
+        (1000..1050).collect::<Vec<_>>(),
+        "only the good poses, in order"
+    );
+    assert_eq!(imported.counters().rejected, 0);
+
+    let summary = posebus_tests::summary_on_stop(&mut importer);
+    assert_eq!(summary["imported"], 50, "{summary}");
+    assert_eq!(summary["rejected"], 4, "{summary}");
+    assert_eq!(summary["future"], 1, "{summary}");
+    let _ = session.close().wait();
+}

@@ -57,6 +57,11 @@ pub const PREFIX_ENV: &str = "POSEBUS_IPC_PREFIX";
 /// A posebus node: one per process.
 pub type Node = iceoryx2::node::Node<ipc::Service>;
 
+/// A node whose ports may move between threads (iceoryx2's `ipc_threadsafe`, on the same
+/// shared memory as [`Node`]'s): for a [`Publisher`] driven from another library's
+/// callbacks (the Zenoh bridge's import).
+pub type ThreadSafeNode = iceoryx2::node::Node<ipc_threadsafe::Service>;
+
 /// A received sample: borrowed from shared memory, dereferences to the payload.
 pub type Received<T> = Sample<ipc::Service, T, ()>;
 
@@ -154,7 +159,18 @@ pub fn create_node_with_prefix(name: &str, prefix: &str) -> Result<Node, Transpo
     build_node(name, &config_with_prefix(prefix)?)
 }
 
-fn build_node(name: &str, config: &Config) -> Result<Node, TransportError> {
+/// Like [`create_node`] for a [`ThreadSafeNode`].
+///
+/// # Errors
+/// [`TransportError`] if the name or prefix is invalid or iceoryx2 refuses the node.
+pub fn create_threadsafe_node(name: &str) -> Result<ThreadSafeNode, TransportError> {
+    build_node(name, &ipc_config()?)
+}
+
+fn build_node<S: iceoryx2::service::Service>(
+    name: &str,
+    config: &Config,
+) -> Result<iceoryx2::node::Node<S>, TransportError> {
     let node_name = NodeName::new(name).map_err(|e| TransportError::InvalidName {
         name: name.to_string(),
         reason: format!("{e:?}"),
@@ -164,7 +180,7 @@ fn build_node(name: &str, config: &Config) -> Result<Node, TransportError> {
         .config(config)
         // Processes handle SIGINT/SIGTERM themselves (posebus_rt::Shutdown).
         .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
+        .create::<S>()
         .map_err(|e| TransportError::Node {
             name: name.to_string(),
             reason: format!("{e:?}"),
@@ -222,6 +238,13 @@ pub fn open_service<T: Topic>(
     node: &Node,
     name: &str,
 ) -> Result<PubSubFactory<ipc::Service, T, ()>, TransportError> {
+    open_service_in(node, name)
+}
+
+fn open_service_in<S: iceoryx2::service::Service, T: Topic>(
+    node: &iceoryx2::node::Node<S>,
+    name: &str,
+) -> Result<PubSubFactory<S, T, ()>, TransportError> {
     with_qos(
         node.service_builder(&service_name(name)?)
             .publish_subscribe::<T>(),
@@ -232,10 +255,10 @@ pub fn open_service<T: Topic>(
 }
 
 /// `builder` with every setting of `qos`: the one place a channel's QoS is applied.
-pub(crate) fn with_qos<P, H>(
-    builder: iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service>,
+pub(crate) fn with_qos<P, H, S: iceoryx2::service::Service>(
+    builder: iceoryx2::service::builder::publish_subscribe::Builder<P, H, S>,
     qos: posebus_shm_schema::services::PubSubQos,
-) -> iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service>
+) -> iceoryx2::service::builder::publish_subscribe::Builder<P, H, S>
 where
     P: core::fmt::Debug + IceoryxSend + ?Sized,
     H: core::fmt::Debug + ZeroCopySend,
@@ -300,10 +323,10 @@ fn service_error(
     }
 }
 
-pub(crate) fn open_event(
-    node: &Node,
+pub(crate) fn open_event<S: iceoryx2::service::Service>(
+    node: &iceoryx2::node::Node<S>,
     name: &str,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, TransportError> {
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<S>, TransportError> {
     node.service_builder(&service_name(name)?)
         .event()
         .max_notifiers(EVENT_QOS.max_notifiers)
@@ -344,11 +367,12 @@ pub enum PublishError {
 }
 
 /// The one publisher of a channel: sends zero-copy, numbers the samples, stamps the publish
-/// time and wakes the channel's listeners.
-pub struct Publisher<T: Topic> {
-    service: PubSubFactory<ipc::Service, T, ()>,
-    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
-    notifier: Notifier<ipc::Service>,
+/// time and wakes the channel's listeners. On a [`Node`] it stays on its thread; opened on a
+/// [`ThreadSafeNode`] ([`Publisher::open_threadsafe`]) it is `Send` and `Sync`.
+pub struct Publisher<T: Topic, S: iceoryx2::service::Service = ipc::Service> {
+    service: PubSubFactory<S, T, ()>,
+    publisher: iceoryx2::port::publisher::Publisher<S, T, ()>,
+    notifier: Notifier<S>,
     next_seq: u64,
 }
 
@@ -359,7 +383,24 @@ impl<T: Topic> Publisher<T> {
     /// [`TransportError`]; in particular a [`TransportError::Port`] when another process
     /// already publishes on the channel.
     pub fn open(node: &Node, name: &str) -> Result<Self, TransportError> {
-        let service = open_service::<T>(node, name)?;
+        Self::open_in(node, name)
+    }
+}
+
+impl<T: Topic> Publisher<T, ipc_threadsafe::Service> {
+    /// Like [`Publisher::open`] on a [`ThreadSafeNode`]: a publisher that may be moved to
+    /// and used from any thread (one at a time).
+    ///
+    /// # Errors
+    /// As [`Publisher::open`].
+    pub fn open_threadsafe(node: &ThreadSafeNode, name: &str) -> Result<Self, TransportError> {
+        Self::open_in(node, name)
+    }
+}
+
+impl<T: Topic, S: iceoryx2::service::Service> Publisher<T, S> {
+    fn open_in(node: &iceoryx2::node::Node<S>, name: &str) -> Result<Self, TransportError> {
+        let service = open_service_in::<S, T>(node, name)?;
         let publisher = service.publisher_builder().create().map_err(|e| TransportError::Port {
             port: "publisher",
             service: name.to_string(),

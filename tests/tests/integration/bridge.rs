@@ -244,6 +244,11 @@ import = ["theatre"]
     while let Ok(Some(p)) = exported.receive_copy() {
         by_key.insert(key(&p), p);
     }
+    // The estimate a pose was translated with is published right after it takes effect.
+    while let Ok(Some(c)) = clock_channel.receive_copy() {
+        max_bound_ns = max_bound_ns.max(c.offset_bound_ns);
+        clocks.push(c);
+    }
     assert!(
         received.len() > 500,
         "{} poses imported in 4 s",

@@ -200,6 +200,13 @@ try:
     raise AssertionError("an unknown provenance is accepted")
 except posebus.PosebusError:
     pass
+# A remote deployment's tool, as the Zenoh bridge republishes it here (this test publishes
+# it on posebus/remote/theatre/fused/pointer itself): not the local pointer.
+with posebus.Reader("pointer", accept=("simulated",), deployment="theatre") as remote:
+    pose = remote.wait_next(timeout=5.0)
+    assert pose is not None, "no remote pose within 5 s"
+    assert pose.position_mm.tolist() == [123.25, -4.5, -1500.0], pose.position_mm
+    assert pose.valid
 print(json.dumps({"summary": {"printed": printed, "valid": valid}}))
 "#;
     let mut command = Command::new(&python);
@@ -208,7 +215,9 @@ print(json.dumps({"summary": {"printed": printed, "valid": valid}}))
         .env(posebus_transport::PREFIX_ENV, &ns.prefix)
         .env("POSEBUS_CLIENT_LIB", bin_dir().join("libposebus_client.so"));
     let mut client = Proc::spawn("python client", command);
+    let remote = remote_pointer(&ns.prefix);
     let status = client.wait_timeout(Duration::from_secs(60));
+    remote.store(true, std::sync::atomic::Ordering::Relaxed);
     std::thread::sleep(Duration::from_millis(200));
     echo.terminate();
     fusion.terminate();
@@ -222,4 +231,35 @@ print(json.dumps({"summary": {"printed": printed, "valid": valid}}))
     let s = summary(&client.stdout());
     assert!(s["valid"].as_u64().unwrap() > 1400, "{s}");
     assert_same_as_echoed("Python", &client.stdout(), &echo.stdout());
+}
+
+/// Publishes a fresh pose of `pointer` of the remote deployment `theatre` at 100 Hz on the
+/// channel the bridge would republish it on, until the returned flag is set.
+fn remote_pointer(prefix: &str) -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+    use posebus_shm_schema::{FusedPose, Name, clock, provenance, services, status};
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (prefix, flag) = (prefix.to_string(), stop.clone());
+    std::thread::spawn(move || {
+        let node = posebus_transport::create_node_with_prefix("test-remote", &prefix).unwrap();
+        let mut publisher = posebus_transport::Publisher::<FusedPose>::open(
+            &node,
+            &services::remote_fused("theatre", "pointer"),
+        )
+        .unwrap();
+        while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+            let now = clock::now_ns();
+            let mut pose = FusedPose::EMPTY;
+            pose.tool = Name::new("pointer").unwrap();
+            pose.status = status::FULL_OPTICAL;
+            pose.valid = 1;
+            pose.provenance = provenance::SIMULATED;
+            pose.valid_for_ns = 50_000_000;
+            pose.t_meas_ns = now;
+            pose.t_tick_ns = now;
+            pose.tracker_from_tool.position_mm = [123.25, -4.5, -1500.0];
+            let _ = publisher.publish(&mut pose);
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    });
+    stop
 }

@@ -9,10 +9,11 @@ use posebus_rt::Shutdown;
 use posebus_shm_schema::{
     FusedPose, MAX_TOOLS, Name, PeerClock, clock, peer_clock_flags, services,
 };
-use posebus_transport::Publisher;
+use posebus_transport::iceoryx2::prelude::ipc_threadsafe;
+use posebus_transport::{Publisher, ThreadSafeNode};
 use tracing::{info, warn};
-use zenoh::handlers::RingChannel;
 use zenoh::query::ConsolidationMode;
+use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 
 use crate::clock::{ClockEstimate, ClockEstimator, Exchange};
@@ -141,41 +142,25 @@ fn exchange(session: &Session, key: &str, reply_encoding: &str) -> Option<Exchan
 /// A remote tool's local channel.
 struct ImportedTool {
     tool: String,
-    publisher: Publisher<FusedPose>,
+    publisher: Publisher<FusedPose, ipc_threadsafe::Service>,
     last_remote_seq: Option<u64>,
 }
 
-/// Receives `peer`'s fused poses until `stop` and republishes each on
-/// `posebus/remote/<peer>/fused/<tool>` with its stamps translated by `estimate`.
-///
-/// # Errors
-/// The Zenoh subscriber or a local channel cannot be opened.
-pub fn import_poses(
-    session: &Session,
-    peer: &str,
-    estimate: &SharedEstimate,
-    counters: &Counters,
-    stop: &Shutdown,
-) -> anyhow::Result<()> {
-    let node = posebus_transport::create_node(&format!("bridge-import-{peer}"))?;
-    let key = wire::all_fused_key(peer);
-    let subscriber = session
-        .declare_subscriber(key.clone())
-        // A full queue drops its oldest pose (counted in the remote sequence's gaps) and never
-        // holds up Zenoh's receive thread, which also carries the clock exchanges.
-        .with(RingChannel::new(256))
-        .wait()
-        .map_err(|e| anyhow::anyhow!("cannot declare the Zenoh subscriber {key}: {e}"))?;
-    let mut tools: Vec<ImportedTool> = Vec::new();
-    let mut refusals_logged = 0;
-    while !stop.requested() {
-        let sample = match subscriber.recv_timeout(Duration::from_millis(100)) {
-            Ok(Some(sample)) => sample,
-            Ok(None) => continue,
-            Err(e) => anyhow::bail!("the Zenoh subscriber {key} closed: {e}"),
-        };
+/// What the import callback keeps between samples.
+struct Importer {
+    peer: String,
+    node: ThreadSafeNode,
+    tools: Vec<ImportedTool>,
+    refusals_logged: u32,
+    /// Why importing cannot go on (a local channel that cannot be opened).
+    failure: Option<String>,
+}
+
+impl Importer {
+    /// Checks, translates and republishes one received sample.
+    fn import(&mut self, sample: &Sample, estimate: &SharedEstimate, counters: &Counters) {
         let decoded = decode_pose(
-            peer,
+            &self.peer,
             sample.key_expr().as_str(),
             &sample.encoding().to_string(),
             &sample.payload().to_bytes(),
@@ -184,41 +169,49 @@ pub fn import_poses(
             Ok(pose) => pose,
             Err(why) => {
                 Counters::bump(&counters.rejected);
-                if refusals_logged < 10 {
-                    refusals_logged += 1;
-                    warn!(peer, key = %sample.key_expr(), "refused a sample: {why}");
+                if self.refusals_logged < 10 {
+                    self.refusals_logged += 1;
+                    warn!(peer = self.peer, key = %sample.key_expr(), "refused a sample: {why}");
                 }
-                continue;
+                return;
             }
         };
         let fit = *estimate.lock().unwrap_or_else(|e| e.into_inner());
         let Some(fit) = fit else {
             Counters::bump(&counters.unsynchronized);
-            continue;
+            return;
         };
         let Some(mut pose) = translate(pose, &fit, clock::now_ns()) else {
             Counters::bump(&counters.future);
-            continue;
+            return;
         };
         let tool = pose.tool.as_str().unwrap_or_default().to_string();
-        let index = match tools.iter().position(|t| t.tool == tool) {
+        let index = match self.tools.iter().position(|t| t.tool == tool) {
             Some(i) => i,
-            None if tools.len() < MAX_TOOLS => {
-                let service = services::remote_fused(peer, &tool);
-                info!(peer, tool, service, "importing a tool");
-                tools.push(ImportedTool {
-                    publisher: Publisher::open(&node, &service)?,
-                    tool,
-                    last_remote_seq: None,
-                });
-                tools.len() - 1
+            None if self.tools.len() < MAX_TOOLS => {
+                let service = services::remote_fused(&self.peer, &tool);
+                match Publisher::open_threadsafe(&self.node, &service) {
+                    Ok(publisher) => {
+                        info!(peer = self.peer, tool, service, "importing a tool");
+                        self.tools.push(ImportedTool {
+                            publisher,
+                            tool,
+                            last_remote_seq: None,
+                        });
+                        self.tools.len() - 1
+                    }
+                    Err(e) => {
+                        self.failure = Some(format!("cannot open {service}: {e}"));
+                        return;
+                    }
+                }
             }
             None => {
                 Counters::bump(&counters.rejected);
-                continue;
+                return;
             }
         };
-        let imported = &mut tools[index];
+        let imported = &mut self.tools[index];
         if let Some(last) = imported.last_remote_seq
             && pose.seq > last + 1
         {
@@ -229,9 +222,58 @@ pub fn import_poses(
         imported.last_remote_seq = Some(pose.seq);
         match imported.publisher.publish(&mut pose) {
             Ok(_) => Counters::bump(&counters.imported),
-            Err(e) => warn!(peer, error = ?e, "cannot republish a pose"),
+            Err(e) => warn!(peer = self.peer, error = ?e, "cannot republish a pose"),
         }
     }
+}
+
+/// Receives `peer`'s fused poses until `stop` and republishes each on
+/// `posebus/remote/<peer>/fused/<tool>` with its stamps translated by `estimate`. Each pose
+/// is republished from Zenoh's receive callback (through thread-safe iceoryx2 ports), so no
+/// thread hand-off adds its wake-up to the hop.
+///
+/// # Errors
+/// The Zenoh subscriber or a local channel cannot be opened.
+pub fn import_poses(
+    session: &Session,
+    peer: &str,
+    estimate: &SharedEstimate,
+    counters: &Arc<Counters>,
+    stop: &Shutdown,
+) -> anyhow::Result<()> {
+    let importer = Arc::new(Mutex::new(Importer {
+        peer: peer.to_string(),
+        node: posebus_transport::create_threadsafe_node(&format!("bridge-import-{peer}"))?,
+        tools: Vec::new(),
+        refusals_logged: 0,
+        failure: None,
+    }));
+    let key = wire::all_fused_key(peer);
+    let subscriber = {
+        let (importer, estimate, counters) = (importer.clone(), estimate.clone(), counters.clone());
+        session
+            .declare_subscriber(key.clone())
+            .callback(move |sample| {
+                let mut importer = importer.lock().unwrap_or_else(|e| e.into_inner());
+                if importer.failure.is_none() {
+                    importer.import(&sample, &estimate, &counters);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot declare the Zenoh subscriber {key}: {e}"))?
+    };
+    while !stop.requested() {
+        let _ = clock::sleep_ns(100_000_000, || stop.requested());
+        let failure = importer
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .failure
+            .take();
+        if let Some(why) = failure {
+            anyhow::bail!("importing {peer}: {why}");
+        }
+    }
+    drop(subscriber);
     Ok(())
 }
 

@@ -315,19 +315,9 @@ pub fn translate(mut pose: FusedPose, fit: &ClockEstimate, now_ns: u64) -> Optio
 mod tests {
     use super::*;
     use crate::clock::ClockModel;
-    use posebus_shm_schema::status;
 
     fn remote_pose() -> FusedPose {
-        let mut pose = FusedPose::EMPTY;
-        pose.tool = Name::new("pointer").unwrap();
-        pose.status = status::FULL_OPTICAL;
-        pose.valid = 1;
-        pose.t_meas_ns = 10_250_000_000;
-        pose.t_tick_ns = 10_260_000_000;
-        pose.t_pose_ns = 10_260_000_000;
-        pose.t_publish_ns = 10_260_010_000;
-        pose.valid_for_ns = 50_000_000;
-        pose
+        crate::test_pose(10_250_000_000, 10_260_000_000, 10_260_010_000)
     }
 
     fn fit(offset_ns: f64, bound_ns: f64) -> ClockEstimate {

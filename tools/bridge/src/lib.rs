@@ -144,3 +144,19 @@ impl ExportClock {
         self.from_host(posebus_shm_schema::clock::now_ns())
     }
 }
+
+/// A valid fused pose of the tool `pointer` with these stamps (`t_pose_ns` is the tick's),
+/// for the unit tests.
+#[cfg(test)]
+pub(crate) fn test_pose(t_meas_ns: u64, t_tick_ns: u64, t_publish_ns: u64) -> FusedPose {
+    let mut pose = FusedPose::EMPTY;
+    pose.tool = posebus_shm_schema::Name::new("pointer").expect("a short name");
+    pose.status = posebus_shm_schema::status::FULL_OPTICAL;
+    pose.valid = 1;
+    pose.t_meas_ns = t_meas_ns;
+    pose.t_tick_ns = t_tick_ns;
+    pose.t_pose_ns = t_tick_ns;
+    pose.t_publish_ns = t_publish_ns;
+    pose.valid_for_ns = 50_000_000;
+    pose
+}

@@ -163,19 +163,11 @@ pub fn clock_query_t1(bytes: &[u8]) -> Option<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use posebus_shm_schema::{FusedPose, Health, Name, status};
+    use posebus_shm_schema::{FusedPose, Health};
     use proptest::prelude::*;
 
     fn pose() -> FusedPose {
-        let mut pose = FusedPose::EMPTY;
-        pose.tool = Name::new("pointer").unwrap();
-        pose.status = status::FULL_OPTICAL;
-        pose.valid = 1;
-        pose.t_meas_ns = 1_000;
-        pose.t_tick_ns = 2_000;
-        pose.t_publish_ns = 3_000;
-        pose.valid_for_ns = 50_000_000;
-        pose
+        crate::test_pose(1_000, 2_000, 3_000)
     }
 
     #[test]

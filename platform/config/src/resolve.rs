@@ -436,16 +436,6 @@ fn resolve_recorder(c: &Checker, raw: &raw::Recorder) -> Result<Recorder, Config
     })
 }
 
-/// A deployment's name on the network: a single key-expression chunk of at most
-/// `NAME_LEN` bytes with none of Zenoh's special characters.
-fn is_network_name(name: &str) -> bool {
-    !name.is_empty()
-        && name.len() <= NAME_LEN
-        && name
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
-}
-
 /// A Zenoh TCP locator, `tcp/<host>:<port>` (the bridge is built with the TCP transport
 /// only).
 fn is_tcp_locator(locator: &str) -> bool {
@@ -457,10 +447,8 @@ fn is_tcp_locator(locator: &str) -> bool {
 }
 
 fn resolve_bridge(c: &Checker, raw: &raw::Bridge) -> Result<Bridge, ConfigError> {
-    const NAME_RULE: &str = "1 to 32 letters, digits, '-' or '_'";
-    if !is_network_name(raw.name.get_ref()) {
-        return Err(c.at(raw.name.span(), format!("bridge.name must be {NAME_RULE}")));
-    }
+    // A tool's name rule: one Zenoh key chunk, none of its special characters.
+    let name = c.name(&raw.name, "bridge.name")?;
     let mode = match raw.mode.as_ref().map(|m| (m.get_ref().as_str(), m.span())) {
         None | Some(("peer", _)) => BridgeMode::Peer,
         Some(("client", _)) => BridgeMode::Client,
@@ -518,27 +506,22 @@ fn resolve_bridge(c: &Checker, raw: &raw::Bridge) -> Result<Bridge, ConfigError>
         }
     };
     let mut import = Vec::new();
-    for name in raw.import.iter().flatten() {
-        if !is_network_name(name.get_ref()) {
+    for peer in raw.import.iter().flatten() {
+        let peer_name = c.name(peer, "bridge.import:")?;
+        if peer_name == name {
             return Err(c.at(
-                name.span(),
-                format!("bridge.import: a name must be {NAME_RULE}"),
-            ));
-        }
-        if name.get_ref() == raw.name.get_ref() {
-            return Err(c.at(
-                name.span(),
+                peer.span(),
                 "bridge.import names this deployment itself (bridge.name)",
             ));
         }
-        if import.contains(name.get_ref()) {
-            return Err(c.at(name.span(), "bridge.import names a deployment twice"));
+        if import.contains(&peer_name) {
+            return Err(c.at(peer.span(), "bridge.import names a deployment twice"));
         }
-        import.push(name.get_ref().clone());
+        import.push(peer_name);
     }
     Ok(Bridge {
         enabled: raw.enabled.unwrap_or(true),
-        name: raw.name.get_ref().clone(),
+        name,
         mode,
         listen,
         connect,

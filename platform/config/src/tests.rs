@@ -614,8 +614,8 @@ fn a_bridge_resolves_with_loopback_defaults_and_bad_names_and_locators_are_refus
     assert_eq!(full.import, ["theatre"]);
     for (table, expected) in [
         ("", "missing field `name`"),
-        ("name = \"a/b\"", "bridge.name must be"),
-        ("name = \"\"", "bridge.name must be"),
+        ("name = \"a/b\"", "bridge.name \"a/b\" must be"),
+        ("name = \"\"", "bridge.name \"\" must be"),
         ("name = \"t\"\nmode = \"router\"", "bridge.mode must be"),
         ("name = \"t\"\nmode = \"client\"", "needs bridge.connect"),
         (
@@ -629,7 +629,10 @@ fn a_bridge_resolves_with_loopback_defaults_and_bad_names_and_locators_are_refus
         ("name = \"t\"\nexport = [\"frames\"]", "the streams are"),
         ("name = \"t\"\nimport = [\"t\"]", "this deployment itself"),
         ("name = \"t\"\nimport = [\"u\", \"u\"]", "twice"),
-        ("name = \"t\"\nimport = [\"u*\"]", "a name must be"),
+        (
+            "name = \"t\"\nimport = [\"u*\"]",
+            "bridge.import: \"u*\" must be",
+        ),
         ("name = \"t\"\nclock_exchange_hz = 0", "clock_exchange_hz"),
     ] {
         let err = resolve(&format!("{}\n[bridge]\n{table}\n", minimal()))

@@ -73,30 +73,25 @@ fn run(
     let mut threads: Vec<JoinHandle<anyhow::Result<()>>> = Vec::new();
 
     // Export: one thread per channel, and the clock answered on Zenoh's own thread.
-    let _clock_queryable =
+    let clock_queryable =
         export::answer_clock_exchanges(&session, &bridge.name, export_clock, counters.clone())?;
-    let mut exports: Vec<(String, String, bool)> = Vec::new();
+    let mut exports: Vec<(String, String, BridgeExport)> = Vec::new();
     if bridge.export.contains(&BridgeExport::Fused) {
         for tool in &deployment.tools {
-            exports.push((
-                services::fused(&tool.name),
-                wire::fused_key(&bridge.name, &tool.name),
-                true,
-            ));
+            let key = wire::fused_key(&bridge.name, &tool.name);
+            exports.push((services::fused(&tool.name), key, BridgeExport::Fused));
         }
     }
     if bridge.export.contains(&BridgeExport::Stats) {
-        exports.push((
-            services::ENGINE_STATS.to_string(),
-            wire::stats_key(&bridge.name),
-            false,
-        ));
+        let service = services::ENGINE_STATS.to_string();
+        exports.push((service, wire::stats_key(&bridge.name), BridgeExport::Stats));
     }
-    for (service, key, fused) in exports {
+    for (service, key, kind) in exports {
         let (session, counters, stop) = (session.clone(), counters.clone(), shutdown.clone());
-        threads.push(spawn(&format!("export-{}", threads.len()), move || {
-            if fused {
-                export::export_channel::<FusedPose>(
+        threads.push(spawn(
+            &format!("export-{}", threads.len()),
+            move || match kind {
+                BridgeExport::Fused => export::export_channel::<FusedPose>(
                     &session,
                     &service,
                     &key,
@@ -104,9 +99,8 @@ fn run(
                     |c| Counters::bump(&c.exported_poses),
                     &counters,
                     &stop,
-                )
-            } else {
-                export::export_channel::<EngineStats>(
+                ),
+                BridgeExport::Stats => export::export_channel::<EngineStats>(
                     &session,
                     &service,
                     &key,
@@ -114,9 +108,9 @@ fn run(
                     |c| Counters::bump(&c.exported_stats),
                     &counters,
                     &stop,
-                )
-            }
-        })?);
+                ),
+            },
+        )?);
     }
 
     // Import: per deployment, a thread measuring its clock and one republishing its poses.
@@ -186,7 +180,7 @@ fn run(
     if args.summary {
         println!("{}", serde_json::to_string(&Summary::of(&counters))?);
     }
-    drop(_clock_queryable);
+    drop(clock_queryable);
     let _ = zenoh::Wait::wait(session.close());
     failure.map_or(Ok(()), Err)
 }

@@ -24,7 +24,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use posebus_shm_schema::{FusedPose, Name, clock, provenance, services, status};
+use posebus_shm_schema::{FusedPose, clock, provenance, services};
 use posebus_tests::{Namespace, Proc, free_port};
 use posebus_transport::{Publisher, Subscriber, create_node_with_prefix};
 use zenoh::qos::{CongestionControl, Priority};
@@ -108,13 +108,8 @@ impl Round {
 }
 
 /// The pose the bridge carries, numbered through `device_frame`.
-fn pose(number: u64) -> FusedPose {
-    let mut pose = FusedPose::EMPTY;
-    pose.tool = Name::new("pointer").expect("name");
-    pose.status = status::FULL_OPTICAL;
-    pose.valid = 1;
-    pose.valid_for_ns = 50_000_000;
-    pose.provenance = provenance::SIMULATED;
+fn pose(number: u64, now_ns: u64) -> FusedPose {
+    let mut pose = posebus_tests::valid_pose("pointer", provenance::SIMULATED, now_ns);
     pose.device_frame = number;
     pose
 }
@@ -125,26 +120,19 @@ fn bridge_round(seconds: u64) -> (Round, Round) {
     let theatre = Namespace::new("bench_bridge_a");
     let robot = Namespace::new("bench_bridge_b");
     let port = free_port();
-    let deployment = |name: &str, bridge: &str| {
-        format!(
-            "[[devices]]\nname = \"optical\"\nkind = \"optical\"\ndriver = \"sim\"\n\
-             [[tools]]\nname = \"{name}\"\noptical_device = \"optical\"\n\
-             markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\n[scene]\n[bridge]\n{bridge}\n"
-        )
-    };
     let exporter_config = theatre.file(
         "a.toml",
-        &deployment(
+        &posebus_tests::one_tool_deployment(
             "pointer",
-            &format!("name = \"bench\"\nlisten = [\"tcp/127.0.0.1:{port}\"]"),
+            &format!("[bridge]\nname = \"bench\"\nlisten = [\"tcp/127.0.0.1:{port}\"]"),
         ),
     );
     let importer_config = robot.file(
         "b.toml",
-        &deployment(
+        &posebus_tests::one_tool_deployment(
             "arm",
             &format!(
-                "name = \"benchb\"\nlisten = []\nconnect = [\"tcp/127.0.0.1:{port}\"]\nimport = [\"bench\"]"
+                "[bridge]\nname = \"benchb\"\nlisten = []\nconnect = [\"tcp/127.0.0.1:{port}\"]\nimport = [\"bench\"]"
             ),
         ),
     );
@@ -186,11 +174,8 @@ fn bridge_round(seconds: u64) -> (Round, Round) {
             for number in 1..capacity {
                 let _ = clock::sleep_until_ns(next, || false);
                 next += period_ns;
-                let mut p = pose(number);
                 let now = clock::now_ns();
-                p.t_meas_ns = now;
-                p.t_tick_ns = now;
-                p.t_pose_ns = now;
+                let mut p = pose(number, now);
                 send_times.lock().unwrap()[number as usize] = now;
                 let _ = publisher.publish(&mut p);
                 if number as f64 >= RATE_HZ * seconds as f64 {
@@ -245,28 +230,10 @@ fn bridge_round(seconds: u64) -> (Round, Round) {
     )
 }
 
+/// The bridge's own Zenoh settings (a peer, no scouting, no wait before a drop).
 fn session_config(listen: &[String], connect: &[String]) -> Config {
-    let mut config = Config::default();
-    config.insert_json5("mode", "\"peer\"").expect("mode");
-    config
-        .insert_json5("listen/endpoints", &serde_json::to_string(listen).unwrap())
-        .expect("listen");
-    config
-        .insert_json5(
-            "connect/endpoints",
-            &serde_json::to_string(connect).unwrap(),
-        )
-        .expect("connect");
-    config
-        .insert_json5("scouting/multicast/enabled", "false")
-        .expect("scouting");
-    config
-        .insert_json5(
-            "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
-            "0",
-        )
-        .expect("drop");
-    config
+    posebus_bridge::session::config_of(posebus_config::BridgeMode::Peer, listen, connect)
+        .expect("the bridge's Zenoh configuration")
 }
 
 fn bare_round(seconds: u64) -> Round {

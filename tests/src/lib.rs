@@ -77,6 +77,31 @@ pub fn compile_client_example(compiler: &str, std: &str, example: &str, out: &Pa
     );
 }
 
+/// A deployment of one tool `tool` (three markers) seen by a simulated optical tracker,
+/// followed by `tables` (TOML: `[bridge]`, `[engine]`, ...).
+pub fn one_tool_deployment(tool: &str, tables: &str) -> String {
+    format!(
+        "[[devices]]\nname = \"optical\"\nkind = \"optical\"\ndriver = \"sim\"\n\
+         [[tools]]\nname = \"{tool}\"\noptical_device = \"optical\"\n\
+         markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\n[scene]\n{tables}\n"
+    )
+}
+
+/// A valid pose of `tool`, fully optical, with K = 50 ms, measured, ticked and posed at
+/// `t_ns`, of the data `provenance` names: what a test publishes in the fusion's place.
+pub fn valid_pose(tool: &str, provenance: u32, t_ns: u64) -> posebus_shm_schema::FusedPose {
+    let mut pose = posebus_shm_schema::FusedPose::EMPTY;
+    pose.tool = posebus_shm_schema::Name::new(tool).expect("a short tool name");
+    pose.status = posebus_shm_schema::status::FULL_OPTICAL;
+    pose.valid = 1;
+    pose.provenance = provenance;
+    pose.valid_for_ns = 50_000_000;
+    pose.t_meas_ns = t_ns;
+    pose.t_tick_ns = t_ns;
+    pose.t_pose_ns = t_ns;
+    pose
+}
+
 /// The embedded default deployment with its devices played by the simulator directly; see
 /// [`direct`].
 pub fn direct_default_deployment() -> String {

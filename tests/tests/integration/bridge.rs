@@ -159,29 +159,12 @@ fn a_remote_deployments_poses_arrive_with_their_clock_translated_and_turn_invali
     let theatre_config = theatre.file("theatre.toml", &theatre_file.to_string());
     let robot_config = robot.file(
         "robot.toml",
-        &format!(
-            r#"
-[engine]
-rate_hz = 100
-
-[[devices]]
-name = "optical"
-kind = "optical"
-driver = "sim"
-
-[[tools]]
-name = "arm"
-optical_device = "optical"
-markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]
-
-[scene]
-
-[bridge]
-name = "robot"
-listen = []
-connect = ["tcp/{THEATRE_ADDRESS}:7447"]
-import = ["theatre"]
-"#
+        &posebus_tests::one_tool_deployment(
+            "arm",
+            &format!(
+                "[engine]\nrate_hz = 100\n[bridge]\nname = \"robot\"\nlisten = []\n\
+                 connect = [\"tcp/{THEATRE_ADDRESS}:7447\"]\nimport = [\"theatre\"]"
+            ),
         ),
     );
     // The shifted clock is anchored here, so a restarted bridge keeps the same clock.
@@ -494,13 +477,7 @@ import = ["theatre"]
 /// A fused pose of `tool` measured 5 ms ago.
 fn remote_pose(tool: &str) -> FusedPose {
     let now = clock::now_ns();
-    let mut pose = FusedPose::EMPTY;
-    pose.tool = posebus_shm_schema::Name::new(tool).unwrap();
-    pose.status = posebus_shm_schema::status::FULL_OPTICAL;
-    pose.valid = 1;
-    pose.provenance = provenance::SIMULATED;
-    pose.valid_for_ns = 50_000_000;
-    pose.t_meas_ns = now - 5_000_000;
+    let mut pose = posebus_tests::valid_pose(tool, provenance::SIMULATED, now - 5_000_000);
     pose.t_tick_ns = now - 1_000_000;
     pose.t_pose_ns = pose.t_tick_ns;
     pose.t_publish_ns = now;
@@ -516,11 +493,11 @@ fn garbage_and_foreign_samples_on_the_wire_are_counted_and_never_republished() {
     let port = posebus_tests::free_port();
     let config = ns.file(
         "robot.toml",
-        &format!(
-            "[[devices]]\nname = \"optical\"\nkind = \"optical\"\ndriver = \"sim\"\n\
-             [[tools]]\nname = \"arm\"\noptical_device = \"optical\"\n\
-             markers_mm = [[0, 0, 0], [0, 50, 0], [25, 100, 0]]\n[scene]\n\
-             [bridge]\nname = \"robot\"\nlisten = [\"tcp/127.0.0.1:{port}\"]\nimport = [\"theatre\"]\n"
+        &posebus_tests::one_tool_deployment(
+            "arm",
+            &format!(
+                "[bridge]\nname = \"robot\"\nlisten = [\"tcp/127.0.0.1:{port}\"]\nimport = [\"theatre\"]"
+            ),
         ),
     );
     let mut importer = ns.spawn(
@@ -536,15 +513,12 @@ fn garbage_and_foreign_samples_on_the_wire_are_counted_and_never_republished() {
 
     // A stand-in for the theatre's bridge: it answers the clock exchanges with this host's
     // clock and puts what it likes.
-    let mut zenoh_config = zenoh::Config::default();
-    for (key, value) in [
-        ("mode", "\"peer\"".to_string()),
-        ("listen/endpoints", "[]".to_string()),
-        ("connect/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
-        ("scouting/multicast/enabled", "false".to_string()),
-    ] {
-        zenoh_config.insert_json5(key, &value).unwrap();
-    }
+    let zenoh_config = posebus_bridge::session::config_of(
+        posebus_config::BridgeMode::Peer,
+        &[],
+        &[format!("tcp/127.0.0.1:{port}")],
+    )
+    .unwrap();
     let session = zenoh::open(zenoh_config).wait().unwrap();
     let _clock = session
         .declare_queryable("posebus/theatre/clock")

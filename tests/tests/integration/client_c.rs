@@ -236,7 +236,7 @@ print(json.dumps({"summary": {"printed": printed, "valid": valid}}))
 /// Publishes a fresh pose of `pointer` of the remote deployment `theatre` at 100 Hz on the
 /// channel the bridge would republish it on, until the returned flag is set.
 fn remote_pointer(prefix: &str) -> std::sync::Arc<std::sync::atomic::AtomicBool> {
-    use posebus_shm_schema::{FusedPose, Name, clock, provenance, services, status};
+    use posebus_shm_schema::{FusedPose, clock, provenance, services};
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let (prefix, flag) = (prefix.to_string(), stop.clone());
     std::thread::spawn(move || {
@@ -247,15 +247,8 @@ fn remote_pointer(prefix: &str) -> std::sync::Arc<std::sync::atomic::AtomicBool>
         )
         .unwrap();
         while !flag.load(std::sync::atomic::Ordering::Relaxed) {
-            let now = clock::now_ns();
-            let mut pose = FusedPose::EMPTY;
-            pose.tool = Name::new("pointer").unwrap();
-            pose.status = status::FULL_OPTICAL;
-            pose.valid = 1;
-            pose.provenance = provenance::SIMULATED;
-            pose.valid_for_ns = 50_000_000;
-            pose.t_meas_ns = now;
-            pose.t_tick_ns = now;
+            let mut pose =
+                posebus_tests::valid_pose("pointer", provenance::SIMULATED, clock::now_ns());
             pose.tracker_from_tool.position_mm = [123.25, -4.5, -1500.0];
             let _ = publisher.publish(&mut pose);
             std::thread::sleep(Duration::from_millis(10));
